@@ -1,0 +1,206 @@
+"""Model core: parameter counts, Future-KV cache equivalence, attention routing, RoPE, flow schedule."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from forewam_jax import (ROUTINGS, count_params, denoise_actions, denoise_step, get_config, init_params,
+                         joint_forward, prefill, token_layout, video_forward)
+from forewam_jax import flow
+from forewam_jax.layers import apply_rope, rope_angles, rope_split
+from forewam_jax.model import build_context
+from forewam_jax.video_dit import init_video_dit
+
+
+def _inputs(cfg, seed=0, b=2):
+    ks = jax.random.split(jax.random.key(seed), 5)
+    lh, lw = cfg.latent_hw
+    z = jax.random.normal(ks[0], (b, cfg.num_latent_frames, lh, lw, 16))
+    text = jax.random.normal(ks[1], (b, 5, cfg.video.text_dim))
+    proprio = jax.random.normal(ks[2], (b, cfg.proprio_dim))
+    a_t = jax.random.normal(ks[3], (b, cfg.horizon, cfg.action_dim))
+    sigma = jax.random.uniform(ks[4], (b,))
+    return z, text, proprio, a_t, sigma
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    cfg = get_config("tiny")
+    return cfg, init_params(cfg, jax.random.key(1))
+
+
+def test_wan_param_count_exact():
+    cfg = get_config("wan2.1-1.3b")
+    shapes = jax.eval_shape(lambda: init_video_dit(cfg.video, jax.random.key(0)))
+    assert count_params(shapes) == 1_418_996_800
+    blocks = shapes["blocks"]
+    assert count_params(blocks) == 30 * 46_440_704
+    assert count_params(blocks["ffn"]) == 30 * 27_535_616
+
+
+def test_paper_shapes():
+    cfg = get_config("wan2.1-1.3b")
+    assert cfg.latent_hw == (28, 56) and cfg.patch_grid == (14, 28)
+    assert cfg.group_sizes == {"C": 392, "D": 16, "F": 784, "A": 32}
+    assert cfg.num_video_tokens == 1192 and cfg.num_latent_frames == 3
+    full = jax.eval_shape(lambda: init_params(cfg, jax.random.key(0)))
+    n_action = count_params(full["action_dit"])
+    assert 0.7e9 < n_action < 0.8e9  # "about 0.76B" (DESIGN.md §2)
+
+
+@pytest.mark.parametrize("routing", sorted(ROUTINGS))
+def test_cache_equivalence(tiny, routing):
+    """prefill + denoise_step == one joint pass over [C, D, F, A] with the structured mask."""
+    cfg, params = tiny
+    cfg = cfg.replace(routing=routing)
+    z, text, proprio, a_t, sigma = _inputs(cfg)
+    ctx = build_context(params, text, proprio, cfg)
+    ref = jax.jit(lambda p, z, c, a, s: joint_forward(p, z, c, a, s, config=cfg))(params, z, ctx, a_t, sigma)
+    kv, regs = jax.jit(lambda p, z, c: prefill(p, z, c, config=cfg))(params, z, ctx)
+    got = jax.jit(lambda p, kv, a, s: denoise_step(p, kv, a, s, config=cfg))(params, kv, a_t, sigma)
+    rel = jnp.max(jnp.abs(got - ref.action_velocity)) / jnp.max(jnp.abs(ref.action_velocity))
+    assert rel < 1e-5, rel
+    # The cache's registers and the video velocity are those of the joint pass too.
+    c, r = cfg.tokens_per_frame, cfg.num_registers
+    np.testing.assert_allclose(regs, ref.video_hidden[:, c:c + r], rtol=1e-5, atol=1e-5)
+    vid = video_forward(params, z, ctx, 1.0, config=cfg)
+    np.testing.assert_allclose(vid.velocity, ref.video_velocity, rtol=1e-5, atol=1e-5)
+    assert kv.k.shape == (cfg.video.num_layers, 2, cfg.num_video_tokens, cfg.video.num_heads, cfg.video.head_dim)
+
+
+def _group_outputs(params, cfg, z, ctx, a_t, sigma):
+    out = joint_forward(params, z, ctx, a_t, sigma, config=cfg)
+    g = cfg.group_sizes
+    c, r = g["C"], g["D"]
+    h = out.video_hidden
+    return {"C": h[:, :c], "D": h[:, c:c + r], "F": h[:, c + r:], "A": out.action_hidden}
+
+
+@pytest.mark.parametrize("routing", sorted(ROUTINGS))
+def test_routing_every_cell(tiny, routing):
+    """Perturbing a key-side group changes a query group's output exactly where the mask allows."""
+    cfg, params = tiny
+    cfg = cfg.replace(routing=routing)
+    z, text, proprio, a_t, sigma = _inputs(cfg, seed=3)
+    ctx = build_context(params, text, proprio, cfg)
+    fn = jax.jit(lambda p, z, a: _group_outputs(p, cfg, z, ctx, a, sigma))
+    base = fn(params, z, a_t)
+    key = jax.random.key(7)
+    perturbed = {
+        "C": (params, z.at[:, 0].add(jax.random.normal(key, z[:, 0].shape)), a_t),
+        "D": ({**params, "registers": params["registers"] + jax.random.normal(key, params["registers"].shape)}, z, a_t),
+        "F": (params, z.at[:, 1:].add(jax.random.normal(key, z[:, 1:].shape)), a_t),
+        "A": (params, z, a_t + jax.random.normal(key, a_t.shape)),
+    }
+    table = ROUTINGS[routing]
+    for k_group, args in perturbed.items():
+        out = fn(*args)
+        for q_group in "CDFA":
+            changed = float(jnp.max(jnp.abs(out[q_group] - base[q_group])))
+            allowed = k_group == q_group or k_group in table[q_group]
+            if allowed:
+                assert changed > 1e-4, (routing, q_group, k_group, changed)
+            else:
+                assert changed == 0.0, (routing, q_group, k_group, changed)
+
+
+def test_actions_never_change_cache(tiny):
+    cfg, params = tiny
+    z, text, proprio, a_t, sigma = _inputs(cfg)
+    ctx = build_context(params, text, proprio, cfg)
+    kv1, _ = prefill(params, z, ctx, config=cfg)
+    # The cache has no action input at all; check that the action velocity does depend on the cache
+    # (i.e. the cache is really read) and that a changed context changes it through ctx K/V.
+    v1 = denoise_step(params, kv1, a_t, sigma, config=cfg)
+    kv2, _ = prefill(params, z.at[:, 1:].set(0.0), ctx, config=cfg)
+    v2 = denoise_step(params, kv2, a_t, sigma, config=cfg)
+    assert float(jnp.max(jnp.abs(v1 - v2))) > 1e-4
+    ctx3 = build_context(params, text, proprio + 1.0, cfg)
+    kv3, _ = prefill(params, z, ctx3, config=cfg)
+    assert float(jnp.max(jnp.abs(kv3.ctx_k - kv1.ctx_k))) > 1e-4
+
+
+def test_base_routing_ignores_future(tiny):
+    cfg, params = tiny
+    cfg = cfg.replace(routing="base")
+    z, text, proprio, a_t, sigma = _inputs(cfg)
+    ctx = build_context(params, text, proprio, cfg)
+    assert len(token_layout(cfg).action_video_keys) == cfg.tokens_per_frame
+    kv1, _ = prefill(params, z, ctx, config=cfg)
+    kv2, _ = prefill(params, z.at[:, 1:].add(1.0), ctx, config=cfg)
+    v1 = denoise_step(params, kv1, a_t, sigma, config=cfg)
+    v2 = denoise_step(params, kv2, a_t, sigma, config=cfg)
+    np.testing.assert_array_equal(v1, v2)
+
+
+def test_rope_split_and_relative_property():
+    assert rope_split(128) == (44, 42, 42)
+    d = 128
+    rng = np.random.default_rng(0)
+    q = jnp.asarray(rng.normal(size=(1, 1, 1, d)), jnp.float32)
+    k = jnp.asarray(rng.normal(size=(1, 1, 1, d)), jnp.float32)
+    p1, p2, shift = np.array([[2.0, 3.0, 5.0]]), np.array([[0.0, 7.0, 1.0]]), np.array([[4.0, -2.0, 9.0]])
+
+    def dot(pq, pk):
+        qq = apply_rope(q, rope_angles(jnp.asarray(pq), d))
+        kk = apply_rope(k, rope_angles(jnp.asarray(pk), d))
+        return float(jnp.sum(qq * kk))
+
+    assert abs(dot(p1, p2) - dot(p1 + shift, p2 + shift)) < 1e-3
+    assert abs(dot(p1, p2) - dot(p1, p1)) > 1e-3  # positions do matter
+    # Each axis only rotates its own channels: frame -> 0..43, row -> 44..85, col -> 86..127.
+    base = apply_rope(q, rope_angles(jnp.zeros((1, 3)), d))
+    for axis, (lo, hi) in enumerate([(0, 44), (44, 86), (86, 128)]):
+        pos = np.zeros((1, 3))
+        pos[0, axis] = 3.0
+        moved = np.abs(np.asarray(apply_rope(q, rope_angles(jnp.asarray(pos), d)) - base))[0, 0, 0]
+        assert moved[lo:hi].max() > 1e-3
+        assert np.delete(moved, np.arange(lo, hi)).max() == 0.0
+    # Interleaved pairs: channel pair (0, 1) rotates by frame position * 1.0 (first inv freq).
+    rot = np.asarray(apply_rope(q, rope_angles(jnp.asarray([[1.0, 0.0, 0.0]]), d)))[0, 0, 0]
+    x0, x1 = np.asarray(q)[0, 0, 0, :2]
+    np.testing.assert_allclose(rot[:2], [x0 * np.cos(1) - x1 * np.sin(1), x0 * np.sin(1) + x1 * np.cos(1)],
+                               rtol=1e-5)
+
+
+def test_flow_schedule():
+    s = flow.inference_sigmas(10, 5.0)
+    assert s.shape == (11,) and s[0] == 1.0 and s[-1] == 0.0 and np.all(np.diff(s) < 0)
+    np.testing.assert_allclose(s[5], 5 * 0.5 / (1 + 4 * 0.5))
+    x0, eps = jnp.ones((2, 3)), jnp.zeros((2, 3))
+    np.testing.assert_allclose(flow.add_noise(x0, eps, jnp.array([0.25, 1.0])), [[0.75] * 3, [0.0] * 3])
+    with pytest.raises(ValueError, match="num_steps"):
+        flow.inference_sigmas(0, 5.0)
+
+
+def test_euler_recovers_point_mass(tiny, monkeypatch):
+    """With the exact velocity of a point mass, the scan lands on it for any step count."""
+    import forewam_jax.model as M
+
+    cfg, params = tiny
+    target = jnp.full((2, cfg.horizon, cfg.action_dim), 0.3)
+    monkeypatch.setattr(M, "denoise_step", lambda p, kv, a, s, config: (a - target) / s)
+    noise = jax.random.normal(jax.random.key(0), target.shape)
+    for n in (1, 2, 10):
+        np.testing.assert_allclose(M.denoise_actions(params, None, noise, config=cfg, num_steps=n), target,
+                                   atol=1e-5)
+
+
+def test_bad_substrate_shape(tiny):
+    cfg, params = tiny
+    z, text, proprio, _, _ = _inputs(cfg)
+    ctx = build_context(params, text, proprio, cfg)
+    with pytest.raises(ValueError, match="z_substrate"):
+        prefill(params, z[:, :2], ctx, config=cfg)
+    with pytest.raises(ValueError, match="text_len"):
+        build_context(params, jnp.zeros((2, cfg.video.text_len + 1, cfg.video.text_dim)), proprio, cfg)
+
+
+def test_config_errors():
+    with pytest.raises(ValueError, match="unknown preset"):
+        get_config("nope")
+    with pytest.raises(ValueError, match="routing"):
+        get_config("tiny", routing="diagonal")
+    with pytest.raises(ValueError, match="image_size"):
+        get_config("tiny", image_size=(30, 32))

@@ -1,0 +1,93 @@
+"""The public policy function: jit once, determinism, shapes, input validation."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import forewam_jax
+from forewam_jax import get_config, init_params, make_policy_fn
+from forewam_jax.policy import images_to_frame, policy_apply
+
+
+@pytest.fixture(scope="module")
+def setup():
+    cfg = get_config("tiny")
+    return cfg, init_params(cfg, jax.random.key(0))
+
+
+def _obs(cfg, seed=0, b=2):
+    rng = np.random.default_rng(seed)
+    h, w = cfg.image_size
+    return {
+        "images": jnp.asarray(rng.integers(0, 256, (b, 2, h, w, 3), dtype=np.uint8)),
+        "proprio": jnp.asarray(rng.normal(size=(b, cfg.proprio_dim)), jnp.float32),
+        "text_context": jnp.asarray(rng.normal(size=(b, 6, cfg.video.text_dim)), jnp.float32),
+    }
+
+
+def test_public_imports():
+    for name in ("make_policy_fn", "ForeWAMConfig", "init_params", "KVCache", "prefill", "denoise_actions"):
+        assert hasattr(forewam_jax, name)
+
+
+def test_policy_jits_once_and_is_deterministic(setup, monkeypatch):
+    cfg, params = setup
+    import forewam_jax.policy as P
+
+    traces = []
+    orig = P.policy_apply
+    monkeypatch.setattr(P, "policy_apply", lambda *a, **k: traces.append(1) or orig(*a, **k))
+    fn = make_policy_fn(cfg, num_steps=3)
+    rng = jax.random.key(3)
+    a1 = fn(params, _obs(cfg, 0), rng)
+    a2 = fn(params, _obs(cfg, 1), rng)  # new data, same shapes: no retrace
+    a3 = fn(params, _obs(cfg, 0), rng)
+    a4 = fn(params, _obs(cfg, 0), jax.random.key(4))
+    assert len(traces) == 1
+    assert a1.shape == (2, cfg.horizon, cfg.action_dim) and a1.dtype == jnp.float32
+    assert bool(jnp.all(jnp.isfinite(a1)))
+    np.testing.assert_array_equal(a1, a3)
+    assert float(jnp.max(jnp.abs(a1 - a4))) > 1e-3
+    assert float(jnp.max(jnp.abs(a1 - a2))) > 1e-6  # the observation matters
+
+
+def test_policy_uses_both_views(setup):
+    cfg, params = setup
+    obs = _obs(cfg)
+    frame = images_to_frame(obs["images"])
+    w = cfg.image_size[1]
+    np.testing.assert_allclose(frame[:, 0, :, :w], obs["images"][:, 0] / 127.5 - 1.0, atol=1e-6)
+    np.testing.assert_allclose(frame[:, 0, :, w:], obs["images"][:, 1] / 127.5 - 1.0, atol=1e-6)
+    fn = make_policy_fn(cfg, num_steps=2)
+    rng = jax.random.key(0)
+    base = fn(params, obs, rng)
+    wrist = dict(obs, images=obs["images"].at[:, 1].set(0))
+    assert float(jnp.max(jnp.abs(fn(params, wrist, rng) - base))) > 1e-6
+
+
+@pytest.mark.parametrize(
+    "mutate, match",
+    [
+        (lambda o, c: {k: v for k, v in o.items() if k != "proprio"}, r"missing key\(s\) \['proprio'\]"),
+        (lambda o, c: dict(o, images=o["images"][:, :, :-8]), r"obs\['images'\].*expected \[B, 2, 32, 32, 3\]"),
+        (lambda o, c: dict(o, images=o["images"].astype(jnp.float32)), r"obs\['images'\] has dtype float32"),
+        (lambda o, c: dict(o, proprio=o["proprio"][:, :7]), r"obs\['proprio'\].*\[2, 8\]"),
+        (lambda o, c: dict(o, text_context=o["text_context"][..., :5]), r"obs\['text_context'\]"),
+    ],
+)
+def test_bad_input_names_key(setup, mutate, match):
+    cfg, params = setup
+    fn = make_policy_fn(cfg, num_steps=1)
+    with pytest.raises(ValueError, match=match):
+        fn(params, mutate(_obs(cfg), cfg), jax.random.key(0))
+
+
+def test_num_steps_changes_result_and_validates(setup):
+    cfg, params = setup
+    obs, rng = _obs(cfg), jax.random.key(0)
+    a10 = policy_apply(params, obs, rng, config=cfg, num_steps=10)
+    a2 = policy_apply(params, obs, rng, config=cfg, num_steps=2)
+    assert float(jnp.max(jnp.abs(a10 - a2))) > 1e-4
+    with pytest.raises(ValueError, match="num_steps"):
+        make_policy_fn(cfg, num_steps=0)
