@@ -288,8 +288,13 @@ def causal_conv3d(x, p: Params, *, dtype=jnp.float32):
     """Wan CausalConv3d with padding ((kT-1)/2, (kH-1)/2, (kW-1)/2): kT-1 zero frames in front,
     none behind, symmetric spatial zero padding. `[B, T, H, W, I]` -> `[B, T, H, W, O]`."""
     kt, kh, kw = p["kernel"].shape[:3]
-    pad = ((kt - 1, 0), ((kh - 1) // 2, (kh - 1) // 2), ((kw - 1) // 2, (kw - 1) // 2))
-    return conv3d(x, p, padding=pad, dtype=dtype)
+    sp = ((kh - 1) // 2, (kh - 1) // 2), ((kw - 1) // 2, (kw - 1) // 2)
+    if x.shape[1] == 1:
+        # Single frame: the kT-1 front taps only see zero padding, so use the last tap as a
+        # Conv2d (same result, 1/kT of the FLOPs; the policy encodes single frames).
+        p2 = {"kernel": p["kernel"][kt - 1], "bias": p["bias"]}
+        return _frames(lambda f: conv2d(f, p2, padding=sp, dtype=dtype), x)
+    return conv3d(x, p, padding=((kt - 1, 0), *sp), dtype=dtype)
 
 
 def rms_norm(x, gamma, *, dtype=jnp.float32):
