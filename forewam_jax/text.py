@@ -114,7 +114,8 @@ class TextEncoder:
     def from_checkpoint(cls, t5_path: str, tokenizer_path: str, dtype: str | None = None) -> "TextEncoder":
         from forewam_jax.weights.t5 import convert_t5
 
-        params, cfg = convert_t5(t5_path, dtype=dtype)
+        params, info = convert_t5(t5_path, dtype=dtype)
+        cfg = info["config"]
         compute = jnp.bfloat16 if params["norm"]["scale"].dtype == jnp.bfloat16 else jnp.float32
         return cls(params, cfg, Tokenizer.from_path(tokenizer_path), f"umt5:{Path(t5_path).name}", compute)
 

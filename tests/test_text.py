@@ -77,7 +77,9 @@ def reference(tmp_path_factory):
 @pytest.mark.parametrize("fname, layout", [("hf.safetensors", "transformers"), ("wan.pth", "wan")])
 def test_umt5_parity_with_transformers(reference, fname, layout):
     d, ids, mask, ref = reference
-    params, cfg = convert_t5(d / fname)
+    params, info = convert_t5(d / fname)
+    cfg = info["config"]
+    assert info["layout"] == layout
     assert cfg.num_layers == 3 and cfg.num_heads == 4 and cfg.d_kv == 8 and cfg.vocab_size == 97
     ours = np.asarray(umt5_encode(jax.tree.map(jnp.asarray, params), jnp.asarray(ids), jnp.asarray(mask), cfg))
     real = mask.astype(bool)
@@ -159,3 +161,18 @@ def test_fallback_encoder_and_cache(tmp_path, capsys):
                  "--out", str(tmp_path / "cli.safetensors")]) == 0
     got, name = load_context_cache(tmp_path / "cli.safetensors")
     assert list(got) == ["turn on the stove", "open the drawer"] and name.startswith("fallback-")
+
+
+def test_convert_cli_t5(reference, tmp_path):
+    from forewam_jax.convert import load_converted, main as convert_main
+
+    d, ids, mask, ref = reference
+    assert convert_main(["--t5", str(d / "wan.pth"), "--out", str(tmp_path / "conv")]) == 0
+    params, manifest = load_converted(str(tmp_path / "conv"))
+    comp = manifest["components"]["t5"]
+    assert comp["layout"] == "wan" and comp["config"]["num_layers"] == 3 and comp["files"][0]["sha256"]
+    info_cfg = convert_t5(d / "wan.pth")[1]["config"]
+    ours = np.asarray(umt5_encode(jax.tree.map(jnp.asarray, params["t5"]), jnp.asarray(ids), jnp.asarray(mask),
+                                  info_cfg))
+    real = mask.astype(bool)
+    assert np.abs(ours[real] - ref[real]).max() / np.abs(ref[real]).max() < 1e-4

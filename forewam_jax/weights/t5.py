@@ -70,9 +70,10 @@ def infer_t5_config(ckpt: Checkpoint, layout: str) -> UMT5Config:
                       d_ff=ff.shape[0], num_layers=max(layers) + 1, num_buckets=rel.shape[0])
 
 
-def convert_t5(path_or_ckpt, *, dtype=None, cfg: UMT5Config | None = None) -> tuple[dict, UMT5Config]:
-    """-> (params as nested np.ndarray, config). Keeps the checkpoint dtype (bf16 stays bf16) unless
-    `dtype` is given. Raises CheckpointError naming the file and every missing/unexpected/bad key."""
+def convert_t5(path_or_ckpt, *, dtype=None, cfg: UMT5Config | None = None) -> tuple[dict, dict]:
+    """-> (params as nested np.ndarray, info {"config": UMT5Config, "layout", "source", "files",
+    "format", "num_params"}). Keeps the checkpoint dtype (bf16 stays bf16) unless `dtype` is given.
+    Raises CheckpointError naming the file and every missing/unexpected/bad key."""
     ckpt = path_or_ckpt if isinstance(path_or_ckpt, Checkpoint) else open_checkpoint(path_or_ckpt)
     layout = detect_t5_layout(ckpt.keys())
     cfg = cfg or infer_t5_config(ckpt, layout)
@@ -108,4 +109,6 @@ def convert_t5(path_or_ckpt, *, dtype=None, cfg: UMT5Config | None = None) -> tu
 
     tree = load_tree(ckpt, assign, expected, {p for p in expected if p[0] == "blocks"}, n,
                      f"umT5 ({layout} layout)", dtype=dtype, shape_of=shape_of)
-    return tree, cfg
+    info = {"config": cfg, "layout": layout, "source": ckpt.path, "files": list(ckpt.files), "format": ckpt.format,
+            "num_params": int(sum(int(np.prod(s)) for s in expected.values()))}
+    return tree, info

@@ -1,0 +1,1174 @@
+"""Compose LIBERO task scenes for MuJoCo / MJX from the real LIBERO sources.
+
+    model, info = build_scene("libero_spatial", 0)
+    data = mujoco.MjData(model)
+    load_init_state(model, data, init_states("libero_spatial", 0)[0], info)
+
+How a scene is made (names, body order and qpos layout follow robosuite/LIBERO's composition):
+
+1. Components are read as MJCF trees: the arena XML of the problem class, robosuite's Panda arm,
+   Panda gripper and mount, and one LIBERO object XML per BDDL object/fixture. Each gets
+   robosuite's treatment: one-level default classes inlined, asset paths made absolute, unnamed
+   robot geoms named ``g<k>_col``/``g<k>_vis``, unnamed object geoms ``g<i>``, the object body
+   renamed ``main`` plus a free joint ``joint0`` (movable objects only) and a ``default_site``,
+   and every name prefixed (``robot0_``, ``gripper0_``, ``mount0_``, ``<instance>_``).
+2. They are merged in LIBERO's order: arena, robot (mount under ``robot0_base``, gripper under
+   ``robot0_right_hand``), objects in BDDL order, then fixtures. Region sites of the workspace
+   become box sites on the table/floor body; cameras get LIBERO's per-arena poses.
+3. Port step (cached): the composed model is compiled once; visual-only meshes are rewritten as
+   OBJ files (vertex-clustered down to ``max_faces``), textures are downscaled to
+   ``texture_px``; collision meshes are copied byte for byte. The result is stored as
+   ``$FOREWAM_CACHE/scenes/<key>/scene.xml`` + ``assets/``.
+4. Loading: ``mujoco.MjSpec.from_file(scene.xml)`` then per-build edits with MjSpec (physics
+   options, default fixture poses, optional pedestal-collision switch, robosuite's reset-time
+   site hiding). ``home_qpos`` gives the post-``reset()`` robot pose.
+
+Compare with the real LIBERO via ``reference_mismatch`` / ``reference_model_diff`` on the dumps of
+``tools/libero_reference.py`` (``tests/fixtures/libero/<suite>/task<k>.json|npz``).
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import math
+import os
+import shutil
+import sys
+import time
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from mjx_envs import sources
+from mjx_envs.arenas import FLOOR_STYLE, WALL_STYLE, ArenaSpec, arena_for
+from mjx_envs.bddl import Problem
+from mjx_envs.objects import FREE_JOINT_DAMPING, NO_FREE_JOINT, object_xml
+from mjx_envs.tasks import get_task
+
+__all__ = [
+    "PortSettings",
+    "SceneInfo",
+    "RegionInfo",
+    "FixturePlacement",
+    "ObjectInfo",
+    "build_scene",
+    "load_scene",
+    "home_qpos",
+    "compose_xml",
+    "load_init_state",
+    "qpos_maps_from_layout",
+    "sample_fixture_poses",
+    "set_fixture_poses",
+    "INIT_QPOS",
+    "POLICY_CAMERAS",
+    "PORT_VERSION",
+    "reference_paths",
+    "reference_mismatch",
+    "format_mismatch",
+    "reference_model_diff",
+    "fixture_placement_arrays",
+]
+
+PORT_VERSION = 5  # bump when the composition or port output changes
+_MESH_VERSION = 3  # bump when the mesh rewrite/decimation changes (shared mesh cache)
+# LIBERO's MountedPanda / OnTheGroundPanda init_qpos (also the OSC nullspace target).
+INIT_QPOS = (0.0, -1.61037389e-01, 0.0, -2.44459747e00, 0.0, 2.22675220e00, math.pi / 4)
+POLICY_CAMERAS = ("agentview", "robot0_eye_in_hand")
+ARM_DAMPING = (0.1, 0.1, 0.1, 0.1, 0.1, 0.01, 0.01)
+
+# robosuite MUJOCO_NAMED_ATTRIBUTES: attributes that hold names and get the prefix.
+_NAMED_ATTRS = (
+    "class", "childclass", "name", "objname", "material", "texture", "joint", "joint1", "joint2",
+    "jointinparent", "geom", "geom1", "geom2", "mesh", "fixed", "actuator", "tendon", "tendon1",
+    "tendon2", "slidesite", "cranksite", "body", "body1", "body2", "hfield", "target", "prefix", "site",
+)
+# robosuite base.xml (world): global compiler/option/size/visual settings of every LIBERO scene.
+_BASE_XML = """<mujoco model="base">
+  <compiler angle="radian" inertiagrouprange="0 0"/>
+  <option timestep="0.002" impratio="20" cone="elliptic" density="1.2" viscosity="0.00002"/>
+  <size njmax="5000" nconmax="5000"/>
+  <asset/>
+  <visual><map znear="0.001"/></visual>
+  <actuator/>
+  <worldbody/>
+  <equality/>
+</mujoco>"""
+
+
+def _log(msg: str) -> None:
+    print(f"[forewam.scene] {msg}", file=sys.stderr, flush=True)
+
+
+# ==============================================================================================
+# Settings and result records
+# ==============================================================================================
+@dataclass(frozen=True)
+class PortSettings:
+    """Port-time settings (part of the cache key except where noted).
+
+    max_faces: visual meshes with more faces are decimated to at most this many (0: keep all).
+    texture_px: textures are downscaled so that their longer side is at most this (0: keep).
+    pedestal_collision: keep MountedPanda's ``mount0_pedestal_col`` cylinder colliding as in
+        LIBERO. MJX ``impl='jax'`` cannot collide cylinders with meshes; set False for it
+        (applied at load time, not cached).
+    cache: use/write the on-disk cache.
+    """
+
+    max_faces: int = 2000
+    texture_px: int = 256
+    pedestal_collision: bool = True
+    cache: bool = True
+
+    def cache_fields(self) -> dict:
+        return {"max_faces": self.max_faces, "texture_px": self.texture_px}
+
+
+@dataclass(frozen=True)
+class RegionInfo:
+    """A BDDL region. kind 'zone': a box site LIBERO adds to the workspace body (half widths of
+    the range, half height 0.007); 'site': a site of an object/fixture XML; 'absent': the BDDL
+    names a target that is not in the scene (LIBERO ignores it; ``site`` is '')."""
+
+    name: str
+    target: str
+    kind: str
+    site: str
+    ranges: tuple[tuple[float, float, float, float], ...]
+    yaw_rotation: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class FixturePlacement:
+    """How LIBERO re-places a fixture at every reset (``MultiRegionRandomSampler``).
+
+    The body ``body`` gets pos ``(x, y, z)`` with ``(x, y)`` uniform in one of ``ranges``
+    (world frame, ``(x_lo, y_lo, x_hi, y_hi)``, one range picked uniformly) and quat
+    ``(cos(a/2), 0, 0, sin(a/2))`` with ``a`` uniform in ``yaw``.
+    """
+
+    fixture: str
+    body: str
+    region: str
+    ranges: tuple[tuple[float, float, float, float], ...]
+    z: float
+    yaw: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class ObjectInfo:
+    name: str  # BDDL instance name
+    category: str
+    body: str  # root body ('<name>_main')
+    free_joint: str | None  # '<name>_joint0' for movable objects
+    joints: tuple[str, ...]  # all joints in the object's subtree
+    contact_geoms: tuple[str, ...]  # group-0 geoms (robosuite contact_geoms)
+    sites: tuple[str, ...]
+    is_fixture: bool
+
+
+@dataclass(frozen=True, eq=False)
+class SceneInfo:
+    """What the env needs to know about a composed scene.
+
+    qpos_from_libero[i] = our qpos index of LIBERO's qpos entry i (len nq); same for qvel (len nv).
+    """
+
+    suite: str
+    task_id: int
+    task_name: str
+    language: str  # policy instruction (from the file name)
+    bddl_language: str
+    problem_name: str
+    robot: str  # 'MountedPanda' | 'OnTheGroundPanda'
+    init_qpos: tuple[float, ...]
+    objects: tuple[ObjectInfo, ...]  # movable objects, BDDL order
+    fixtures: tuple[ObjectInfo, ...]  # fixtures (workspace excluded), BDDL order
+    regions: tuple[RegionInfo, ...]
+    fixture_placements: tuple[FixturePlacement, ...]
+    goal: tuple[tuple[str, ...], ...]
+    init_predicates: tuple[tuple[str, ...], ...]
+    obj_of_interest: tuple[str, ...]
+    cameras: tuple[str, ...]
+    policy_cameras: tuple[str, ...]
+    joint_names: tuple[str, ...]  # model joint order
+    nq: int
+    nv: int
+    qpos_from_libero: np.ndarray
+    qvel_from_libero: np.ndarray
+    scene_xml: str
+    cache_key: str
+    state_sites: tuple[tuple[str, str, str], ...] = ()  # (fixture, predicate, site) e.g. burner shown when 'turnon'
+    port_stats: dict = field(default_factory=dict)
+
+    @property
+    def init_state_len(self) -> int:
+        return 1 + self.nq + self.nv
+
+    def object(self, name: str) -> ObjectInfo:
+        for o in self.objects + self.fixtures:
+            if o.name == name:
+                return o
+        raise KeyError(name)
+
+    def region(self, name: str) -> RegionInfo:
+        for r in self.regions:
+            if r.name == name:
+                return r
+        raise KeyError(name)
+
+
+# ==============================================================================================
+# MJCF tree helpers (robosuite semantics)
+# ==============================================================================================
+def _fmt(v) -> str:
+    return " ".join(repr(float(x)) for x in np.atleast_1d(np.asarray(v, dtype=np.float64)))
+
+
+def _child(root: ET.Element, tag: str) -> ET.Element:
+    el = root.find(tag)
+    if el is None:
+        el = ET.SubElement(root, tag)
+    return el
+
+
+def _load_component(path: Path) -> ET.Element:
+    """Parse an MJCF file: inline one level of default classes (dropping <default>), make asset
+    file paths absolute relative to the file's folder."""
+    root = ET.parse(path).getroot()
+    default = root.find("default")
+    classes: dict[str | None, dict[str, dict[str, str]]] = {}
+    if default is not None:
+        for cls in default:
+            classes[cls.get("class")] = {c.tag: dict(c.attrib) for c in cls}
+    for el in root.iter():
+        name = el.attrib.pop("class", None)
+        if name is not None:
+            for k, v in classes.get(name, {}).get(el.tag, {}).items():
+                el.attrib.setdefault(k, v)
+    if default is not None:
+        root.remove(default)
+    folder = path.parent.resolve()
+    for node in _child(root, "asset").findall("./*[@file]"):
+        node.set("file", str(folder / node.get("file")))
+    for tag in ("worldbody", "actuator", "sensor", "tendon", "equality", "contact"):
+        _child(root, tag)
+    return root
+
+
+def _add_prefix(root: ET.Element, prefix: str) -> None:
+    for el in root.iter():
+        for a in _NAMED_ATTRS:
+            v = el.get(a)
+            if v is not None and not v.startswith(prefix):
+                el.set(a, prefix + v)
+
+
+def _name_model_geoms(root: ET.Element) -> None:
+    """robosuite MujocoXMLModel: unnamed geoms -> g<k>_col (group 0/None) / g<k>_vis (group 1)."""
+    ctr = {"col": 0, "vis": 0}
+    for el in root.iter("geom"):
+        if el.get("name") is None:
+            kind = "vis" if el.get("group") == "1" else "col"
+            el.set("name", f"g{ctr[kind]}_{kind}")
+            ctr[kind] += 1
+
+
+# robosuite collision-geom colours (group 0 geoms get this rgba and lose their material)
+_ROBOT_COL, _GRIPPER_COL, _MOUNT_COL, _ENV_COL = (0, 0.5, 0, 1), (0, 0, 0.5, 1), (0.5, 0.5, 0, 1), (0.5, 0.5, 0, 1)
+
+
+def _recolor_collision(root: ET.Element, rgba, exclude=()) -> None:
+    for g in root.iter("geom"):
+        if g.get("group") in (None, "0") and g.get("name") not in exclude:
+            g.set("rgba", _fmt(rgba))
+            g.attrib.pop("material", None)
+
+
+def _merge(dst: ET.Element, src: ET.Element, into: ET.Element | None) -> None:
+    """robosuite MujocoXML.merge: worldbody children (into ``into``), assets (dedup by tag+name),
+    actuators, sensors, tendons, equalities, contacts."""
+    if into is not None:
+        for el in list(src.find("worldbody")):
+            into.append(el)
+    _merge_assets(dst, src)
+    for tag in ("actuator", "sensor", "tendon", "equality", "contact"):
+        s = src.find(tag)
+        if s is not None:
+            d = _child(dst, tag)
+            for el in list(s):
+                d.append(el)
+
+
+def _merge_assets(dst: ET.Element, src: ET.Element) -> None:
+    d = _child(dst, "asset")
+    have = {(a.tag, a.get("name")) for a in d}
+    for a in list(src.find("asset")):
+        if (a.tag, a.get("name")) not in have:
+            d.append(a)
+            have.add((a.tag, a.get("name")))
+
+
+def _find_body(root: ET.Element, name: str) -> ET.Element:
+    for b in root.iter("body"):
+        if b.get("name") == name:
+            return b
+    raise KeyError(f"body {name!r} not found")
+
+
+def _vec(s: str | None, n: int = 3) -> np.ndarray:
+    if s is None:
+        return np.zeros(n)
+    return np.array([float(x) for x in s.split()])
+
+
+# ==============================================================================================
+# Components
+# ==============================================================================================
+def _robot(arena: ArenaSpec) -> ET.Element:
+    """Panda arm with mount and gripper merged, prefixes applied, base placed (robosuite order)."""
+    rs = sources.robosuite_root()
+    robot = _load_component(rs / "robots/panda/robot.xml")
+    _name_model_geoms(robot)
+    arm_joints = list(robot.find("worldbody").iter("joint"))
+    _add_prefix(robot, "robot0_")
+    _recolor_collision(robot.find("worldbody"), _ROBOT_COL)
+    # RobotModel defaults (force=False), then the Panda classes' damping (force=True).
+    for i, j in enumerate(arm_joints):
+        j.attrib.setdefault("frictionloss", repr(0.1))
+        j.attrib.setdefault("armature", repr(5.0 / (i + 1)))
+        j.set("damping", repr(ARM_DAMPING[i]))
+    base = robot.find("worldbody/body")  # robot0_base
+
+    # Mount: RethinkMount (MountedPanda) or NullMount (OnTheGroundPanda), prefix mount0_.
+    mount = _load_component(rs / ("mounts/rethink_mount.xml" if arena.mounted else "mounts/null_mount.xml"))
+    _name_model_geoms(mount)
+    _add_prefix(mount, "mount0_")
+    _recolor_collision(mount.find("worldbody"), _MOUNT_COL)
+    mount_root = mount.find("worldbody/body")
+    mount_bottom = _vec(mount_root.get("pos"))  # MujocoXMLModel.bottom_offset = root pos
+    mount_top = np.array([0.0, 0.0, -0.01]) if arena.mounted else np.zeros(3)
+    mount_root.set("pos", _fmt(_vec(base.get("pos")) - mount_top))
+    _merge(robot, mount, base)
+
+    gripper = _load_component(rs / "grippers/panda_gripper.xml")
+    _name_model_geoms(gripper)
+    _add_prefix(gripper, "gripper0_")
+    _recolor_collision(gripper.find("worldbody"), _GRIPPER_COL)
+    _merge(robot, gripper, _find_body(robot, "robot0_right_hand"))
+
+    bottom_offset = (mount_bottom - mount_top) + _vec("0 0 0")
+    base.set("pos", _fmt(np.asarray(arena.robot_base) - bottom_offset))
+    return robot
+
+
+def _arena(arena: ArenaSpec, problem: Problem) -> ET.Element:
+    root = _load_component(sources.asset_root() / arena.scene_xml)
+    _recolor_collision(root.find("worldbody"), _ENV_COL, exclude=("floor",))
+    asset = root.find("asset")
+    for tex_name, style, table in (("texplane", arena.floor_style, FLOOR_STYLE), ("tex-wall", arena.wall_style, WALL_STYLE)):
+        tex = asset.find(f"./texture[@name='{tex_name}']")
+        if tex is not None:
+            tex.set("file", str(Path(tex.get("file")).parent / table[style]))
+    wb = root.find("worldbody")
+    if arena.table_full_size is not None:  # TableArena / KitchenTableArena.configure_location
+        half = np.asarray(arena.table_full_size) / 2
+        offset = np.asarray(arena.workspace_offset)
+        floor = wb.find("./geom[@name='floor']")
+        floor.set("pos", _fmt([0, 0, 0]))
+        table = wb.find("./body[@name='table']")
+        table.set("pos", _fmt(np.array([0, 0, -half[2]]) + offset))
+        col = table.find("./geom[@name='table_collision']")
+        col.set("size", _fmt(half))
+        col.set("friction", _fmt(arena.table_friction))
+        table.find("./geom[@name='table_visual']").set("size", _fmt(half))
+        table.find("./site[@name='table_top']").set("pos", _fmt([0, 0, half[2]]))
+        for k, (dx, dy) in enumerate(((0.1, 0.1), (-0.1, 0.1), (-0.1, -0.1), (0.1, -0.1))):
+            leg = table.find(f"./geom[@name='table_leg{k + 1}_visual']")
+            x = math.copysign(1, dx) * half[0] - dx if half[0] > abs(dx * 2.0) else 0.0
+            y = math.copysign(1, dy) * half[1] - dy if half[1] > abs(dy * 2.0) else 0.0
+            z = (offset[2] - half[2]) / 2.0
+            leg.set("pos", _fmt([x, y, -z]))
+            leg.set("size", _fmt([0.025, z]))
+    for name, pos, quat in arena.cameras:  # Arena.set_camera: edit if present else append
+        cam = next((c for c in wb.iter("camera") if c.get("name") == name), None)
+        if cam is None:
+            cam = ET.SubElement(wb, "camera", {"name": name})
+        cam.set("pos", _fmt(pos))
+        cam.set("quat", _fmt(quat))
+    # Table zones: box sites on the workspace body (LIBERO TargetZone).
+    body = _find_body(root, arena.workspace_body)
+    for r in problem.regions:
+        if arena.workspace in r.name:
+            x0, y0, x1, y1 = r.ranges[0]
+            pos = np.array([(x1 + x0) / 2, (y1 + y0) / 2, 0.02]) + np.asarray(arena.zone_offset)
+            ET.SubElement(body, "site", {
+                "name": r.name, "pos": _fmt(pos), "quat": _fmt([1, 0, 0, 0]), "rgba": _fmt(r.rgba),
+                "size": _fmt([(x1 - x0) / 2, (y1 - y0) / 2, 0.007]), "type": "box",
+            })
+    return root
+
+
+@dataclass
+class _Obj:
+    name: str
+    category: str
+    xml: ET.Element
+    body: ET.Element
+    bottom_offset: np.ndarray
+    is_fixture: bool
+
+
+def _object(name: str, category: str, is_fixture: bool) -> _Obj:
+    """robosuite MujocoXMLObject (obj_type='all', no duplicated collision geoms)."""
+    root = _load_component(sources.asset_root() / object_xml(category))
+    obj = copy.deepcopy(root.find("./worldbody/body/body[@name='object']"))
+    if obj is None:
+        raise ValueError(f"{object_xml(category)}: no worldbody/body/body[@name='object']")
+    obj.set("name", "main")
+    for i, g in enumerate(g for g in obj.iter("geom")):
+        if g.get("name") is None:
+            g.set("name", f"g{i}")
+    if not is_fixture and category not in NO_FREE_JOINT:
+        ET.SubElement(obj, "joint", {"type": "free", "damping": repr(FREE_JOINT_DAMPING), "name": "joint0"})
+    ET.SubElement(obj, "site", {"pos": "0 0 0", "size": "0.002 0.002 0.002", "rgba": "1 0 0 0",
+                                "type": "sphere", "group": "0", "name": "default_site"})
+    prefix = f"{name}_"
+    _add_prefix(obj, prefix)
+    _add_prefix(root, prefix)  # assets (+ the original tree)
+    bottom = root.find(f"./worldbody/body/site[@name='{prefix}bottom_site']")
+    return _Obj(name, category, root, obj, _vec(bottom.get("pos")) if bottom is not None else np.zeros(3), is_fixture)
+
+
+def _fixture_placements(problem: Problem, arena: ArenaSpec, objs: dict[str, _Obj]) -> list[FixturePlacement]:
+    regions = {r.name: r for r in problem.regions}
+    out = []
+    for pred in problem.init:
+        if pred[0] != "on" or len(pred) != 3 or pred[2] not in regions:
+            continue
+        name, region = pred[1], regions[pred[2]]
+        if region.target in objs or name not in objs or not objs[name].is_fixture:
+            continue
+        ox, oy, oz = arena.workspace_offset
+        ranges = tuple((x0 + ox, y0 + oy, x1 + ox, y1 + oy) for x0, y0, x1, y1 in region.ranges)
+        z = arena.fixture_z_offset + oz - float(objs[name].bottom_offset[-1])
+        out.append(FixturePlacement(name, f"{name}_main", region.name, ranges, z, tuple(region.yaw_rotation)))
+    return out
+
+
+def compose_xml(problem: Problem) -> tuple[str, dict]:
+    """The full MJCF of a task (absolute asset paths, LIBERO's fixture XML-default poses) and
+    composition facts (objects, fixtures, placements)."""
+    arena = arena_for(problem.problem_name)
+    world = ET.fromstring(_BASE_XML)
+    arena_xml = _arena(arena, problem)
+    robot_xml = _robot(arena)
+    objs: dict[str, _Obj] = {}
+    for name, cat in problem.objects:
+        objs[name] = _object(name, cat, is_fixture=False)
+    for name, cat in problem.fixtures:
+        if cat == arena.workspace or name == arena.workspace:
+            continue
+        objs[name] = _object(name, cat, is_fixture=True)
+    _merge(world, arena_xml, world.find("worldbody"))
+    _merge(world, robot_xml, world.find("worldbody"))
+    ordered = [o for o in objs.values() if not o.is_fixture] + [o for o in objs.values() if o.is_fixture]
+    for o in ordered:
+        _merge_assets(world, o.xml)
+        world.find("worldbody").append(o.body)
+    placements = _fixture_placements(problem, arena, objs)
+    facts = {"arena": arena, "objects": ordered, "placements": placements}
+    return ET.tostring(world, encoding="unicode"), facts
+
+
+# ==============================================================================================
+# Port: decimate visual meshes, downscale textures, write the cache
+# ==============================================================================================
+def _cluster_decimate(v: np.ndarray, f: np.ndarray, uv: np.ndarray | None, ft: np.ndarray | None,
+                      max_faces: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Vertex-clustering decimation.
+
+    v [V,3], f [F,3] vertex indices, uv [T,2] / ft [F,3] texcoord indices (or None).
+    Positions are welded and corners split by (position, UV) (see ``_split_uv``) so UV seams
+    survive; cells of a uniform grid merge corners with similar position (and similar UV, on a
+    UV grid as coarse as the position grid). Returns (verts [V',3], faces [F',3],
+    uvs [V',2] or None), one UV per output vertex, faces <= max_faces.
+    """
+    pos, faces_c, tex = _split_uv(v, f, uv, ft)
+    lo, hi = pos.min(0), pos.max(0)
+    diag = float(np.linalg.norm(hi - lo)) or 1.0
+
+    def attempt(cell: float):
+        k = np.floor((pos - lo) / cell).astype(np.int64).clip(0, 4095)
+        key = k[:, 0] | (k[:, 1] << 12) | (k[:, 2] << 24)
+        if tex is not None:  # UV grid as coarse as the position grid (at most 64 per unit)
+            n_uv = int(min(64, max(2, diag / cell)))
+            t = np.floor(np.mod(tex, 1.0) * n_uv).astype(np.int64).clip(0, 63)
+            key = key | (t[:, 0] << 36) | (t[:, 1] << 42)
+        _, ids = np.unique(key, return_inverse=True)
+        ids = ids.reshape(-1)
+        nf = ids[faces_c]
+        nf = nf[(nf[:, 0] != nf[:, 1]) & (nf[:, 1] != nf[:, 2]) & (nf[:, 0] != nf[:, 2])]
+        s = np.sort(nf, axis=1)
+        _, first = np.unique(s[:, 0] * (n_ids := ids.max() + 1) ** 2 + s[:, 1] * n_ids + s[:, 2], return_index=True)
+        return ids, nf[np.sort(first)]
+
+    # Geometric search for the smallest cell that meets the face budget.
+    lo_c, hi_c = diag / 4096.0, diag / 2.0
+    best = attempt(hi_c)
+    for _ in range(20):
+        mid = math.sqrt(lo_c * hi_c)
+        ids, nf = attempt(mid)
+        if len(nf) <= max_faces:
+            best, hi_c = (ids, nf), mid
+        else:
+            lo_c = mid
+        if hi_c / lo_c < 1.05:
+            break
+    ids, nf = best
+    # Representative per cluster: the member closest to the cluster mean.
+    n = ids.max() + 1
+    cnt = np.bincount(ids, minlength=n).astype(np.float64)
+    mean = np.stack([np.bincount(ids, pos[:, k], minlength=n) for k in range(3)], 1) / np.maximum(cnt, 1)[:, None]
+    d = np.linalg.norm(pos - mean[ids], axis=1)
+    order = np.lexsort((d, ids))
+    first = order[np.r_[0, np.flatnonzero(np.diff(ids[order])) + 1]]
+    rep = np.empty(n, dtype=np.int64)
+    rep[ids[first]] = first
+    used = np.unique(nf)
+    remap = -np.ones(n, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    out_v = pos[rep[used]]
+    out_uv = tex[rep[used]] if tex is not None else None
+    return out_v, remap[nf], out_uv
+
+
+def _decimate(v, f, uv, ft, max_faces):
+    """Visual-mesh decimation used by the port (vertex clustering; a quadric pass via
+    fast_simplification with per-vertex UV transfer was tried and looked worse on the textured
+    scans, see the report)."""
+    return _cluster_decimate(v, f, uv, ft, max_faces)
+
+
+def _write_obj(path: Path, v: np.ndarray, f: np.ndarray, uv: np.ndarray | None) -> None:
+    lines = [f"v {a:.7g} {b:.7g} {c:.7g}" for a, b, c in v]
+    if uv is not None:
+        # MuJoCo flips v when reading OBJ texcoords; write (u, 1 - v) so the result round-trips.
+        lines += [f"vt {a:.7g} {1.0 - b:.7g}" for a, b in uv]
+        lines += [f"f {a + 1}/{a + 1} {b + 1}/{b + 1} {c + 1}/{c + 1}" for a, b, c in f]
+    else:
+        lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in f]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _mesh_arrays(m: mujoco.MjModel, i: int):
+    """Vertices in the asset frame (scale applied), faces, texcoords of compiled mesh i."""
+    va, vn = m.mesh_vertadr[i], m.mesh_vertnum[i]
+    fa, fn = m.mesh_faceadr[i], m.mesh_facenum[i]
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, m.mesh_quat[i])
+    v = m.mesh_vert[va:va + vn].astype(np.float64) @ R.reshape(3, 3).T + m.mesh_pos[i]
+    f = m.mesh_face[fa:fa + fn].astype(np.int64)
+    uv = ft = None
+    tn = m.mesh_texcoordnum[i]
+    if tn > 0:
+        ta = m.mesh_texcoordadr[i]
+        uv = m.mesh_texcoord[ta:ta + tn].astype(np.float64)
+        ft = m.mesh_facetexcoord[fa:fa + fn].astype(np.int64)
+    return v, f, uv, ft
+
+
+def _port(xml: str, out_dir: Path, settings: PortSettings) -> dict:
+    """Compile the composed XML once, write scene.xml + assets/ into out_dir. Returns stats."""
+    import cv2
+
+    t0 = time.time()
+    root = ET.fromstring(xml)
+    m0 = mujoco.MjModel.from_xml_string(xml)
+    _log(f"compiled composed model in {time.time() - t0:.1f}s: {m0.nmesh} meshes, "
+         f"{int(m0.mesh_facenum.sum())} faces, {m0.ntex} textures")
+    assets = out_dir / "assets"
+    assets.mkdir(parents=True, exist_ok=True)
+    colliding = np.zeros(m0.nmesh, dtype=bool)
+    for g in range(m0.ngeom):
+        if m0.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH and (m0.geom_contype[g] or m0.geom_conaffinity[g]):
+            colliding[m0.geom_dataid[g]] = True
+    mesh_nodes = root.find("asset").findall("mesh")
+    stats = {"faces_before": int(m0.mesh_facenum.sum()), "faces_after": 0, "decimated": 0, "copied": 0}
+    written: dict[tuple, str] = {}
+    for node in mesh_nodes:
+        i = mujoco.mj_name2id(m0, mujoco.mjtObj.mjOBJ_MESH, node.get("name"))
+        src = Path(node.get("file"))
+        if colliding[i] or (settings.max_faces <= 0):
+            key = ("copy", str(src))
+            if key not in written:
+                dst = f"{len(written):03d}_{src.name}"
+                shutil.copyfile(src, assets / dst)
+                written[key] = dst
+            node.set("file", f"assets/{written[key]}")
+            stats["copied"] += 1
+            stats["faces_after"] += int(m0.mesh_facenum[i])
+            continue
+        key = ("obj", str(src), node.get("scale", ""))
+        if key not in written:
+            # Shared across scenes: same source file + scale + settings -> same OBJ.
+            h = hashlib.sha256(json.dumps([_MESH_VERSION, str(src), src.stat().st_size, node.get("scale", ""),
+                                           settings.max_faces]).encode()).hexdigest()[:20]
+            shared = sources.cache_dir() / "meshes" / f"{h}.obj"
+            meta = shared.with_suffix(".json")
+            if not (shared.exists() and meta.exists()):
+                v, f, uv, ft = _mesh_arrays(m0, i)
+                nf0 = len(f)
+                if len(f) > settings.max_faces:
+                    v, f, uv = _decimate(v, f, uv, ft, settings.max_faces)
+                elif uv is not None:
+                    v, f, uv = _split_uv(v, f, uv, ft)
+                shared.parent.mkdir(parents=True, exist_ok=True)
+                tmp = shared.with_suffix(f".tmp{os.getpid()}")
+                _write_obj(tmp, v, f, uv)
+                tmp.replace(shared)
+                meta.write_text(json.dumps({"faces": len(f), "faces_before": nf0}))
+            info = json.loads(meta.read_text())
+            dst = f"{len(written):03d}_{src.stem}.obj"
+            shutil.copyfile(shared, assets / dst)
+            written[key] = dst
+            written[key + ("faces",)] = info["faces"]
+            stats["decimated"] += int(info["faces"] < info["faces_before"])
+        node.set("file", f"assets/{written[key]}")
+        node.attrib.pop("scale", None)
+        stats["faces_after"] += int(written[key + ("faces",)])
+    tex_written: dict[str, str] = {}
+    for node in root.find("asset").findall("texture"):
+        if node.get("file") is None:
+            continue
+        src = node.get("file")
+        if src not in tex_written:
+            img = cv2.imread(src, cv2.IMREAD_UNCHANGED)
+            if img is None:
+                raise sources.SourceError(f"cannot read texture {src}")
+            h, w = img.shape[:2]
+            s = settings.texture_px
+            if s > 0 and max(h, w) > s:
+                k = s / max(h, w)
+                img = cv2.resize(img, (max(1, round(w * k)), max(1, round(h * k))), interpolation=cv2.INTER_AREA)
+            dst = f"tex{len(tex_written):03d}_{Path(src).stem}.png"
+            cv2.imwrite(str(assets / dst), img)
+            tex_written[src] = dst
+        node.set("file", f"assets/{tex_written[src]}")
+        # Keep MuJoCo's colour-space decision for the source file (cv2 drops PNG sRGB chunks).
+        t = mujoco.mj_name2id(m0, mujoco.mjtObj.mjOBJ_TEXTURE, node.get("name")) if node.get("name") else -1
+        if t >= 0 and node.get("colorspace") is None:
+            cs = int(m0.tex_colorspace[t])
+            if cs in (int(mujoco.mjtColorSpace.mjCOLORSPACE_LINEAR), int(mujoco.mjtColorSpace.mjCOLORSPACE_SRGB)):
+                node.set("colorspace", "sRGB" if cs == int(mujoco.mjtColorSpace.mjCOLORSPACE_SRGB) else "linear")
+    stats["textures"] = len(tex_written)
+    (out_dir / "scene.xml").write_text(ET.tostring(root, encoding="unicode"))
+    stats["port_seconds"] = round(time.time() - t0, 2)
+    return stats
+
+
+def _split_uv(v, f, uv, ft):
+    """Weld duplicate positions (1e-6 of the extent) and equal UVs (1e-5), then one vertex per
+    (position, UV) pair: returns (verts [C,3], faces [F,3], uvs [C,2] or None). Many LIBERO scans
+    are triangle soups (3 vertices per face); welding makes them decimatable."""
+    scale = float(np.ptp(v, axis=0).max()) or 1.0
+    _, pid = np.unique(np.round(v / (scale * 1e-6)).astype(np.int64), axis=0, return_inverse=True)
+    pid = pid.reshape(-1)
+    if uv is None or ft is None:
+        keys = pid[f.reshape(-1)][:, None]
+    else:
+        t = np.round(uv * 1e5).astype(np.int64)[ft.reshape(-1)]
+        keys = np.concatenate([pid[f.reshape(-1)][:, None], t], axis=1)
+    uk, first, inv = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    corner_v = f.reshape(-1)[first]
+    out_uv = None if (uv is None or ft is None) else uv[ft.reshape(-1)[first]]
+    return v[corner_v], inv.reshape(-1, 3), out_uv
+
+
+# ==============================================================================================
+# Build (with cache) and helpers
+# ==============================================================================================
+def _cache_key(suite: str, task_id: int, bddl_text: str, settings: PortSettings) -> str:
+    blob = json.dumps({
+        "port": PORT_VERSION, "suite": suite, "task": task_id,
+        "bddl": hashlib.sha256(bddl_text.encode()).hexdigest(),
+        "sources": sources.source_fingerprint(), "settings": settings.cache_fields(),
+        "mujoco": mujoco.__version__,
+    }, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:20]
+
+
+def _quat_yaw(a: float) -> np.ndarray:
+    return np.array([math.cos(a / 2), 0.0, 0.0, math.sin(a / 2)])
+
+
+def build_scene(suite: str, task_id: int, *, settings: PortSettings | None = None
+                ) -> tuple[mujoco.MjModel, SceneInfo]:
+    """Compose (or load from cache) task ``task_id`` of ``suite``.
+
+    Returns the compiled model (fixtures at the centre of their regions, mid yaw; use
+    :func:`sample_fixture_poses` + :func:`set_fixture_poses` per reset) and its
+    :class:`SceneInfo`. Needs the LIBERO sources; a cached scene folder alone can be loaded
+    with :func:`load_scene` (e.g. on a machine without the assets).
+    """
+    settings = settings or PortSettings()
+    task = get_task(suite, task_id)
+    problem = task.problem()
+    key = _cache_key(suite, task_id, task.bddl_path().read_text(), settings)
+    out_dir = sources.cache_dir() / "scenes" / key
+    scene_xml, stats_file, info_file = out_dir / "scene.xml", out_dir / "port_stats.json", out_dir / "scene_info.json"
+    if settings.cache and scene_xml.exists() and info_file.exists():
+        return load_scene(out_dir, pedestal_collision=settings.pedestal_collision)
+    xml, facts = compose_xml(problem)
+    if not (settings.cache and scene_xml.exists() and stats_file.exists()):
+        tmp = out_dir.with_name(out_dir.name + f".tmp{os.getpid()}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        _log(f"porting {suite} task {task_id} -> {out_dir}")
+        stats = _port(xml, tmp, settings)
+        (tmp / "port_stats.json").write_text(json.dumps(stats, indent=1))
+        shutil.rmtree(out_dir, ignore_errors=True)
+        tmp.rename(out_dir)
+        _log(f"ported: {stats}")
+    stats = json.loads(stats_file.read_text())
+    prefixes = tuple(f"{o.name}_" for o in facts["objects"])
+    model, xml_frames = _load_model(scene_xml, facts["placements"], facts["arena"].mounted, prefixes, True)
+    info = _scene_info(task, problem, model, facts, str(scene_xml), key, stats)
+    info_file.write_text(json.dumps(_info_to_dict(info, xml_frames), indent=1))
+    if settings.pedestal_collision:
+        return model, info
+    return load_scene(out_dir, pedestal_collision=False)
+
+
+def load_scene(scene_dir: str | Path, *, pedestal_collision: bool = True) -> tuple[mujoco.MjModel, SceneInfo]:
+    """Load a ported scene folder (``scene.xml``, ``assets/``, ``scene_info.json``) without the
+    LIBERO sources: the portable part of the cache (about 5 MB per task)."""
+    scene_dir = Path(scene_dir)
+    d = json.loads((scene_dir / "scene_info.json").read_text())
+    info = _info_from_dict(d, str(scene_dir / "scene.xml"))
+    prefixes = tuple(f"{o.name}_" for o in info.objects + info.fixtures)
+    model, _ = _load_model(scene_dir / "scene.xml", info.fixture_placements, info.robot == "MountedPanda",
+                           prefixes, pedestal_collision, xml_frames=d["xml_frames"])
+    return model, info
+
+
+def _load_model(scene_xml: Path, placements, mounted: bool, object_prefixes: tuple[str, ...],
+                pedestal_collision: bool, xml_frames: dict | None = None):
+    """MjSpec edits applied at every load: LIBERO's options, default fixture poses, robosuite's
+    reset-time site hiding, optional pedestal switch. Returns (model, fixture XML frames)."""
+    spec = mujoco.MjSpec.from_file(str(scene_xml))
+    opt = spec.option
+    opt.timestep = 0.002
+    opt.integrator = mujoco.mjtIntegrator.mjINT_EULER
+    opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    opt.impratio = 20.0
+    opt.solver = mujoco.mjtSolver.mjSOL_NEWTON
+    opt.iterations = 100
+    opt.ls_iterations = 50
+    opt.tolerance = 1e-8
+    opt.density = 1.2
+    opt.viscosity = 2e-5
+    opt.gravity = [0.0, 0.0, -9.81]
+    frames = {}
+    for p in placements:
+        b = spec.body(p.body)
+        frames[p.body] = ([float(x) for x in b.pos], [float(x) for x in b.quat])
+        x0, y0, x1, y1 = p.ranges[0]
+        b.pos = [(x0 + x1) / 2, (y0 + y1) / 2, p.z]
+        b.quat = _quat_yaw(sum(p.yaw) / 2)
+    if xml_frames is not None:
+        frames = xml_frames
+    if mounted and not pedestal_collision:
+        g = spec.geom("mount0_pedestal_col")
+        g.contype = 0
+        g.conaffinity = 0
+    _hide_sites(spec, object_prefixes)
+    model = spec.compile()
+    for body, (pos, quat) in frames.items():
+        # Massless fixture roots: MuJoCo puts ipos/iquat at the body frame of compile time; LIBERO
+        # compiles at the XML default pose and moves the body afterwards. Match that (cosmetic).
+        b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body)
+        if model.body_mass[b] == 0:
+            model.body_ipos[b], model.body_iquat[b] = pos, quat
+    return model, frames
+
+
+def _tuplify(x):
+    return tuple(_tuplify(e) for e in x) if isinstance(x, list) else x
+
+
+def _info_to_dict(info: SceneInfo, xml_frames: dict) -> dict:
+    d = {f: getattr(info, f) for f in info.__dataclass_fields__}
+    for f in ("objects", "fixtures", "regions", "fixture_placements"):
+        d[f] = [{k: getattr(o, k) for k in o.__dataclass_fields__} for o in d[f]]
+    d["qpos_from_libero"] = info.qpos_from_libero.tolist()
+    d["qvel_from_libero"] = info.qvel_from_libero.tolist()
+    d["xml_frames"] = xml_frames
+    d["format"] = PORT_VERSION
+    return d
+
+
+def _info_from_dict(d: dict, scene_xml: str) -> SceneInfo:
+    kinds = {"objects": ObjectInfo, "fixtures": ObjectInfo, "regions": RegionInfo, "fixture_placements": FixturePlacement}
+    kw = {}
+    for f in SceneInfo.__dataclass_fields__:
+        v = d[f]
+        if f in kinds:
+            v = tuple(kinds[f](**{k: _tuplify(x) for k, x in o.items()}) for o in v)
+        elif f in ("qpos_from_libero", "qvel_from_libero"):
+            v = np.asarray(v, dtype=np.int64)
+        elif f != "port_stats":
+            v = _tuplify(v)
+        kw[f] = v
+    kw["scene_xml"] = scene_xml
+    return SceneInfo(**kw)
+
+
+def _hide_sites(spec: mujoco.MjSpec, object_prefixes: tuple[str, ...]) -> None:
+    """robosuite's reset calls ``visualize(False)``: every site of the robot, gripper and task
+    objects with alpha > 0 gets its alpha negated (hidden). LIBERO then shows a stove's
+    ``burner`` site while it is on (``SceneInfo.state_sites``; the env's job)."""
+    prefixes = ("robot0_", "gripper0_", "mount0_") + tuple(object_prefixes)
+    for site in spec.sites:
+        if site.name.startswith(prefixes) and site.rgba[3] > 0:
+            rgba = np.array(site.rgba)
+            rgba[3] = -rgba[3]
+            site.rgba = rgba
+
+
+GRIPPER_INIT_QPOS = (0.020833, -0.020833)
+
+
+def home_qpos(model: mujoco.MjModel) -> np.ndarray:
+    """qpos after LIBERO's ``reset()`` before ``set_init_state``: arm at INIT_QPOS, fingers at
+    the PandaGripper init (±0.020833), everything else at qpos0. [nq]"""
+    q = model.qpos0.copy()
+    for k, v in enumerate(INIT_QPOS):
+        q[model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, f"robot0_joint{k + 1}")]] = v
+    for k, v in enumerate(GRIPPER_INIT_QPOS):
+        q[model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, f"gripper0_finger_joint{k + 1}")]] = v
+    return q
+
+
+def _subtree_bodies(model: mujoco.MjModel, root: int) -> list[int]:
+    out = [root]
+    for b in range(root + 1, model.nbody):
+        p = model.body_parentid[b]
+        if p in out:
+            out.append(b)
+    return out
+
+
+def _scene_info(task, problem: Problem, model, facts, scene_xml: str, key: str, stats: dict) -> SceneInfo:
+    def name(obj, i):
+        return mujoco.mj_id2name(model, obj, i) or ""
+
+    def info_for(o: _Obj) -> ObjectInfo:
+        bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"{o.name}_main")
+        bodies = set(_subtree_bodies(model, bid))
+        joints = tuple(name(mujoco.mjtObj.mjOBJ_JOINT, j) for j in range(model.njnt) if model.jnt_bodyid[j] in bodies)
+        free = f"{o.name}_joint0" if f"{o.name}_joint0" in joints else None
+        geoms = tuple(name(mujoco.mjtObj.mjOBJ_GEOM, g) for g in range(model.ngeom)
+                      if model.geom_bodyid[g] in bodies and model.geom_group[g] == 0)
+        sites = tuple(name(mujoco.mjtObj.mjOBJ_SITE, s) for s in range(model.nsite) if model.site_bodyid[s] in bodies)
+        return ObjectInfo(o.name, o.category, f"{o.name}_main", free, joints, geoms, sites, o.is_fixture)
+
+    objs = [info_for(o) for o in facts["objects"]]
+    arena = facts["arena"]
+    regions = []
+    site_names = {name(mujoco.mjtObj.mjOBJ_SITE, s) for s in range(model.nsite)}
+    for r in problem.regions:
+        kind = "zone" if arena.workspace in r.name else "site"
+        if r.name not in site_names:  # BDDL leftovers (target not in the scene): LIBERO ignores them
+            if any(r.name in atom[1:] for atom in problem.goal):
+                raise ValueError(f"goal region {r.name} has no site in the composed model")
+            kind = "absent"
+        regions.append(RegionInfo(r.name, r.target, kind, r.name if kind != "absent" else "", r.ranges,
+                                  r.yaw_rotation))
+    joint_names = tuple(name(mujoco.mjtObj.mjOBJ_JOINT, j) for j in range(model.njnt))
+    qmap, vmap = qpos_maps_from_layout(model, _own_layout(model))
+    return SceneInfo(
+        suite=task.suite, task_id=task.task_id, task_name=task.name, language=task.language,
+        bddl_language=problem.language, problem_name=problem.problem_name, robot=arena.robot_class,
+        init_qpos=INIT_QPOS, objects=tuple(o for o in objs if not o.is_fixture),
+        fixtures=tuple(o for o in objs if o.is_fixture), regions=tuple(regions),
+        fixture_placements=tuple(facts["placements"]), goal=problem.goal,
+        init_predicates=problem.init, obj_of_interest=problem.obj_of_interest,
+        cameras=tuple(name(mujoco.mjtObj.mjOBJ_CAMERA, c) for c in range(model.ncam)),
+        policy_cameras=POLICY_CAMERAS, joint_names=joint_names, nq=model.nq, nv=model.nv,
+        qpos_from_libero=qmap, qvel_from_libero=vmap, scene_xml=scene_xml, cache_key=key,
+        state_sites=tuple((o.name, "turnon", f"{o.name}_burner") for o in objs
+                          if o.category in ("flat_stove", "yellow_stove") and f"{o.name}_burner" in o.sites),
+        port_stats=stats,
+    )
+
+
+_JNT_NQ = {mujoco.mjtJoint.mjJNT_FREE: 7, mujoco.mjtJoint.mjJNT_BALL: 4,
+           mujoco.mjtJoint.mjJNT_SLIDE: 1, mujoco.mjtJoint.mjJNT_HINGE: 1}
+_JNT_NV = {mujoco.mjtJoint.mjJNT_FREE: 6, mujoco.mjtJoint.mjJNT_BALL: 3,
+           mujoco.mjtJoint.mjJNT_SLIDE: 1, mujoco.mjtJoint.mjJNT_HINGE: 1}
+
+
+def _own_layout(model) -> list[tuple[str, int, int]]:
+    """[(joint name, qposadr, dofadr)] of a model (LIBERO's layout is the same by construction)."""
+    return [(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j), int(model.jnt_qposadr[j]),
+             int(model.jnt_dofadr[j])) for j in range(model.njnt)]
+
+
+def qpos_maps_from_layout(model, libero_layout) -> tuple[np.ndarray, np.ndarray]:
+    """Index maps from a LIBERO joint layout ``[(joint_name, qposadr, dofadr), ...]`` (as the
+    reference dump records it) to ``model``. Returns (qpos_map [nq_libero], qvel_map
+    [nv_libero]) with ``ours[qpos_map[i]] = libero[i]``. Raises if a joint is missing."""
+    qmap, vmap = {}, {}
+    for jname, qadr, dadr in libero_layout:
+        j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, jname)
+        if j < 0:
+            raise KeyError(f"LIBERO joint {jname!r} not in our model")
+        t = mujoco.mjtJoint(model.jnt_type[j])
+        for k in range(_JNT_NQ[t]):
+            qmap[qadr + k] = model.jnt_qposadr[j] + k
+        for k in range(_JNT_NV[t]):
+            vmap[dadr + k] = model.jnt_dofadr[j] + k
+    q = np.array([qmap[i] for i in range(len(qmap))], dtype=np.int64)
+    v = np.array([vmap[i] for i in range(len(vmap))], dtype=np.int64)
+    return q, v
+
+
+def load_init_state(model: mujoco.MjModel, data: mujoco.MjData, row: np.ndarray,
+                    info: SceneInfo | None = None) -> None:
+    """Load one LIBERO init-state row ``[time, qpos(nq), qvel(nv)]`` (by joint name via
+    ``info``'s maps) and run ``mj_forward``. Like robosuite's ``set_state_from_flattened``,
+    act/ctrl/mocap are untouched."""
+    row = np.asarray(row, dtype=np.float64)
+    nq = len(info.qpos_from_libero) if info is not None else model.nq
+    nv = len(info.qvel_from_libero) if info is not None else model.nv
+    if row.shape != (1 + nq + nv,):
+        raise ValueError(f"init-state row has length {row.shape}, expected 1+{nq}+{nv}={1 + nq + nv}")
+    data.time = row[0]
+    if info is None:
+        data.qpos[:] = row[1:1 + nq]
+        data.qvel[:] = row[1 + nq:]
+    else:
+        data.qpos[info.qpos_from_libero] = row[1:1 + nq]
+        data.qvel[info.qvel_from_libero] = row[1 + nq:]
+    mujoco.mj_forward(model, data)
+
+
+def sample_fixture_poses(info: SceneInfo, rng: np.random.Generator) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """One fixture layout as LIBERO samples it per reset: ``{body: (pos[3], quat_wxyz[4])}``.
+    (Same distribution; not LIBERO's random stream.)"""
+    out = {}
+    for p in info.fixture_placements:
+        x0, y0, x1, y1 = p.ranges[int(rng.integers(len(p.ranges)))]
+        x, y = rng.uniform(x0, x1), rng.uniform(y0, y1)
+        a = rng.uniform(min(p.yaw), max(p.yaw))
+        out[p.body] = (np.array([x, y, p.z]), _quat_yaw(a))
+    return out
+
+
+def set_fixture_poses(model: mujoco.MjModel, poses: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
+    """Write fixture body poses into ``model.body_pos/body_quat`` (as LIBERO's reset does)."""
+    for body, (pos, quat) in poses.items():
+        b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body)
+        if b < 0:
+            raise KeyError(body)
+        model.body_pos[b] = pos
+        model.body_quat[b] = quat
+
+
+# ==============================================================================================
+# Comparison with the reference dump of the real LIBERO (tools/libero_reference.py)
+# ==============================================================================================
+def reference_paths(suite: str, task_id: int, root: str | Path | None = None) -> tuple[Path, Path]:
+    """``tests/fixtures/libero/<suite>/task<k>.json`` / ``.npz`` (root defaults to the repo's)."""
+    root = Path(root) if root is not None else Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "libero"
+    return root / suite / f"task{task_id}.json", root / suite / f"task{task_id}.npz"
+
+
+def reference_mismatch(model: mujoco.MjModel, info: SceneInfo, ref: dict, arrays, init_index: int = 0) -> dict:
+    """Compare our scene with the real LIBERO one after init state ``init_index``.
+
+    Uses the reference's fixture poses (``fixture_poses_seed0``) and qpos layout, loads the init
+    state by joint name and compares body world positions / orientations and masses by body name.
+    Returns {'missing_bodies', 'extra_bodies', 'body_pos_err' {name: m}, 'body_rot_err' {name: rad},
+    'mass_err' {name: kg}, 'max_pos_err', 'max_rot_err', 'counts' {field: (ours, theirs)}}.
+    Restores the model's fixture poses afterwards.
+    """
+    mref = ref["model"]
+    ref_bodies = [b["name"] for b in sorted(mref["bodies"], key=lambda b: b["id"])]
+    ours = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) or "world" for b in range(model.nbody)]
+    ref_set = set(ref_bodies)
+    out = {"missing_bodies": [b for b in ref_bodies if b not in set(ours) and b != "world"],
+           "extra_bodies": [b for b in ours if b not in ref_set and b != "world"]}
+    out["counts"] = {k: (int(getattr(model, k)), int(mref[k])) for k in
+                     ("nq", "nv", "nu", "nbody", "njnt", "ngeom", "nsite", "ncam", "nlight", "nmesh") if k in mref}
+    layout = [(n, v["qpos"][0], v["qvel"][0]) for n, v in mref["qpos_layout"].items()]
+    qmap, vmap = qpos_maps_from_layout(model, layout)
+    saved = model.body_pos.copy(), model.body_quat.copy()
+    try:
+        for name, fp in ref.get("fixture_poses_seed0", {}).items():
+            b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, fp["root_body"])
+            model.body_pos[b] = fp["pos"]
+            model.body_quat[b] = fp["quat_wxyz"]
+        d = mujoco.MjData(model)
+        row = np.asarray(arrays[f"init{init_index}_state"])
+        nq = len(qmap)
+        d.qpos[qmap] = row[1:1 + nq]
+        d.qvel[vmap] = row[1 + nq:]
+        mujoco.mj_forward(model, d)
+        xpos, xquat = np.asarray(arrays[f"init{init_index}_xpos"]), np.asarray(arrays[f"init{init_index}_xquat"])
+        pos_err, rot_err, mass_err = {}, {}, {}
+        mass = {b["name"]: b["mass"] for b in mref["bodies"]}
+        for i, name in enumerate(ref_bodies):
+            b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name) if name != "world" else 0
+            if b < 0:
+                continue
+            pos_err[name] = float(np.linalg.norm(d.xpos[b] - xpos[i]))
+            rel = np.zeros(4)
+            neg = np.zeros(4)
+            mujoco.mju_negQuat(neg, xquat[i])
+            mujoco.mju_mulQuat(rel, neg, d.xquat[b])
+            rot_err[name] = float(2 * math.atan2(np.linalg.norm(rel[1:]), abs(rel[0])))
+            mass_err[name] = float(model.body_mass[b] - mass[name])
+        out.update(body_pos_err=pos_err, body_rot_err=rot_err, mass_err=mass_err,
+                   max_pos_err=max(pos_err.values()), max_rot_err=max(rot_err.values()))
+    finally:
+        model.body_pos[:], model.body_quat[:] = saved
+    return out
+
+
+def format_mismatch(res: dict, top: int = 12) -> str:
+    """Human-readable table of :func:`reference_mismatch` output (worst bodies first)."""
+    lines = [f"counts (ours, LIBERO): {res['counts']}",
+             f"missing bodies: {res['missing_bodies']}  extra bodies: {res['extra_bodies']}",
+             f"max body pos err {res['max_pos_err']:.3g} m, max rot err {res['max_rot_err']:.3g} rad",
+             f"{'body':48s} {'pos err [m]':>12s} {'rot err':>10s} {'dmass [kg]':>11s}"]
+    for name in sorted(res["body_pos_err"], key=lambda n: -res["body_pos_err"][n])[:top]:
+        lines.append(f"{name:48s} {res['body_pos_err'][name]:12.3g} {res['body_rot_err'][name]:10.3g} "
+                     f"{res['mass_err'][name]:11.3g}")
+    return "\n".join(lines)
+
+
+def reference_model_diff(model: mujoco.MjModel, ref: dict, arrays, tol: float = 1e-6) -> list[tuple]:
+    """Field-by-field comparison of model constants with the reference dump, by name.
+
+    Returns rows ``(kind, name, field, max_abs_err)`` with error > tol. Visual-only mesh geoms
+    are compared without pos/quat/size (our port decimates them, which moves MuJoCo's mesh
+    frame). Fixture root body poses are taken from the reference's seed-0 placement.
+    """
+    O = mujoco.mjtObj
+    rows: list[tuple] = []
+
+    def cmp(kind, name, fld, ours, theirs):
+        a, b = np.asarray(ours, dtype=np.float64).ravel(), np.asarray(theirs, dtype=np.float64).ravel()
+        err = float(np.abs(a - b).max()) if a.shape == b.shape else float("inf")
+        if err > tol:
+            rows.append((kind, name, fld, err))
+
+    mref = ref["model"]
+    fixture_roots = {fp["root_body"] for fp in ref.get("fixture_poses_seed0", {}).values()}
+    for b in mref["bodies"]:
+        i = mujoco.mj_name2id(model, O.mjOBJ_BODY, b["name"]) if b["name"] != "world" else 0
+        if i < 0:
+            rows.append(("body", b["name"], "missing", float("inf")))
+            continue
+        cmp("body", b["name"], "parent", [model.body_parentid[i] >= 0], [True])
+        for fld in ("mass", "ipos", "iquat", "inertia") + (() if b["name"] in fixture_roots else ("pos", "quat")):
+            cmp("body", b["name"], fld, getattr(model, f"body_{fld}")[i], b[fld])
+    for j in mref["joints"]:
+        i = mujoco.mj_name2id(model, O.mjOBJ_JOINT, j["name"])
+        if i < 0:
+            rows.append(("joint", j["name"], "missing", float("inf")))
+            continue
+        da, nv = model.jnt_dofadr[i], j["nv"]
+        cmp("joint", j["name"], "qposadr", model.jnt_qposadr[i], j["qposadr"])
+        for fld in ("range", "pos", "axis", "stiffness"):
+            cmp("joint", j["name"], fld, getattr(model, f"jnt_{fld}")[i], j[fld])
+        for fld in ("damping", "armature", "frictionloss"):
+            cmp("joint", j["name"], fld, getattr(model, f"dof_{fld}")[da:da + nv], j[fld])
+        cmp("joint", j["name"], "qpos0", model.qpos0[model.jnt_qposadr[i]:model.jnt_qposadr[i] + j["nq"]], j["qpos0"])
+    for a in mref["actuators"]:
+        i = mujoco.mj_name2id(model, O.mjOBJ_ACTUATOR, a["name"])
+        if i < 0:
+            rows.append(("actuator", a["name"], "missing", float("inf")))
+            continue
+        for fld in ("gear", "ctrlrange", "forcerange"):
+            cmp("actuator", a["name"], fld, getattr(model, f"actuator_{fld}")[i], a[fld])
+        cmp("actuator", a["name"], "gainprm", model.actuator_gainprm[i, :3], a["gainprm"])
+        cmp("actuator", a["name"], "biasprm", model.actuator_biasprm[i, :3], a["biasprm"])
+    for c in mref["cameras"]:
+        i = mujoco.mj_name2id(model, O.mjOBJ_CAMERA, c["name"])
+        if i < 0:
+            rows.append(("camera", c["name"], "missing", float("inf")))
+            continue
+        for fld in ("pos", "quat", "fovy"):
+            cmp("camera", c["name"], fld, getattr(model, f"cam_{fld}")[i], c[fld])
+    for k, li in enumerate(mref["lights"]):
+        for fld in ("pos", "dir", "diffuse", "ambient", "specular", "attenuation", "cutoff", "exponent"):
+            cmp("light", li["name"], fld, getattr(model, f"light_{fld}")[k], li[fld])
+    for s in mref["sites"]:
+        i = mujoco.mj_name2id(model, O.mjOBJ_SITE, s["name"])
+        if i < 0:
+            rows.append(("site", s["name"], "missing", float("inf")))
+            continue
+        for fld in ("pos", "quat", "size"):
+            cmp("site", s["name"], fld, getattr(model, f"site_{fld}")[i], s[fld])
+    # geoms, keyed by name or '<body>#<k>'
+    keys = [str(k) for k in arrays["geom_key"]]
+    ours = {}
+    per_body: dict[int, int] = {}
+    for g in range(model.ngeom):
+        b = model.geom_bodyid[g]
+        k = per_body.get(b, 0)
+        per_body[b] = k + 1
+        nm = mujoco.mj_id2name(model, O.mjOBJ_GEOM, g)
+        ours[nm if nm else f"{mujoco.mj_id2name(model, O.mjOBJ_BODY, b) or 'world'}#{k}"] = g
+    for r, key in enumerate(keys):
+        g = ours.get(key)
+        if g is None:
+            rows.append(("geom", key, "missing", float("inf")))
+            continue
+        visual_mesh = arrays["geom_type"][r] == mujoco.mjtGeom.mjGEOM_MESH and not (
+            arrays["geom_contype"][r] or arrays["geom_conaffinity"][r])
+        flds = ("type", "friction", "solref", "solimp", "margin", "gap", "solmix", "rgba", "contype",
+                "conaffinity", "group", "condim", "priority")
+        if not visual_mesh:
+            flds += ("size", "pos", "quat")
+        for fld in flds:
+            cmp("geom", key, fld, getattr(model, f"geom_{fld}")[g], arrays[f"geom_{fld}"][r])
+    return rows
+
+
+def fixture_placement_arrays(model: mujoco.MjModel, info: SceneInfo) -> dict[str, np.ndarray]:
+    """The fixture samplers as arrays, for per-world sampling in JAX.
+
+    Returns body_id [F] int32, ranges [F, R, 4] (x_lo, y_lo, x_hi, y_hi; world frame; rows past a
+    fixture's own count repeat its last range, n_ranges [F] says how many are real), z [F],
+    yaw [F, 2] (lo, hi). Pose: pos = (U(x), U(y), z), quat = (cos(a/2), 0, 0, sin(a/2)).
+    """
+    ps = info.fixture_placements
+    r = max((len(p.ranges) for p in ps), default=1)
+    ranges = np.zeros((len(ps), r, 4))
+    for i, p in enumerate(ps):
+        rr = list(p.ranges) + [p.ranges[-1]] * (r - len(p.ranges))
+        ranges[i] = rr
+    return {
+        "body_id": np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, p.body) for p in ps], np.int32),
+        "ranges": ranges,
+        "n_ranges": np.array([len(p.ranges) for p in ps], np.int32),
+        "z": np.array([p.z for p in ps]),
+        "yaw": np.array([p.yaw for p in ps], dtype=np.float64).reshape(len(ps), 2),
+    }
+
+
+if __name__ == "__main__":  # python -m mjx_envs.scene [suite ...]: port scenes into the cache
+    from mjx_envs.tasks import SUITES as _SUITES
+
+    for _suite in sys.argv[1:] or _SUITES:
+        for _k in range(10):
+            _m, _info = build_scene(_suite, _k)
+            print(f"{_suite} task {_k}: nq={_m.nq} nv={_m.nv} faces={int(_m.mesh_facenum.sum())} -> {_info.scene_xml}")
