@@ -4,6 +4,7 @@ full-size key/shape check, action-DiT interpolation. Torch/diffusers are optiona
 from __future__ import annotations
 
 import os
+from pathlib import Path
 import resource
 import time
 
@@ -18,7 +19,7 @@ from forewam_jax.weights import (CheckpointError, convert_dit, detect_layout, di
                                  interpolate_action_dit, resize_linear)
 from forewam_jax.weights.io import write_safetensors
 
-TSV = "/work/shared/docs/wan_keys/dit_1p3b_keys.tsv"
+TSV = str(Path(__file__).resolve().parents[2] / "shared/docs/wan_keys/dit_1p3b_keys.tsv")
 COMFY = "model.diffusion_model."
 # Small Wan: head_dim 32 -> RoPE split 12/10/10 (all even).
 SMALL = VideoDiTConfig(dim=64, ffn_dim=96, num_heads=2, num_layers=2, in_dim=4, out_dim=4, text_dim=24,

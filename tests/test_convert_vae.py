@@ -6,6 +6,7 @@ Torch and diffusers are needed only for the parity tests (skipped without them).
 from __future__ import annotations
 
 import os
+from pathlib import Path
 import re
 import time
 
@@ -21,7 +22,7 @@ from forewam_jax.weights.io import CheckpointError, open_checkpoint, write_safet
 from forewam_jax.weights.vae import (convert_vae, detect_vae_layout, diffusers_to_wan_vae, expected_vae_shapes,
                                      plan_vae)
 
-TSV = "/work/shared/docs/wan_keys/vae_keys.tsv"
+TSV = str(Path(__file__).resolve().parents[2] / "shared/docs/wan_keys/vae_keys.tsv")
 # Small Wan VAE: 4 stages (spatial x8, temporal x4 as diffusers' 1+4k chunking needs), one residual
 # block per stage (exercises the general up_blocks -> upsamples index b*(R+2)+p, not just j//4),
 # z_dim 16 so the latent mean/std apply.
