@@ -22,6 +22,21 @@ def fmt_list(items: list[str], n: int = 25) -> str:
     return ", ".join(items[:n]) + (f", ... ({len(items) - n} more)" if len(items) > n else "")
 
 
+def mismatch_lines(missing: list[str], unexpected: list[str], mismatched: list[str],
+                   missing_names: str = "", shape_layout: str = "") -> list[str]:
+    """The body of a 'checkpoint does not match' error: one line per non-empty kind."""
+    lines = []
+    if missing:
+        lines.append(f"  missing keys ({len(missing)}{', ' + missing_names if missing_names else ''}): "
+                     f"{fmt_list(missing)}")
+    if unexpected:
+        lines.append(f"  unexpected keys ({len(unexpected)}): {fmt_list(unexpected)}")
+    if mismatched:
+        lines.append(f"  shape mismatches ({len(mismatched)}{', ' + shape_layout if shape_layout else ''}): "
+                     f"{fmt_list(mismatched, 10)}")
+    return lines
+
+
 def load_tree(ckpt: Checkpoint, assign: Assign, expected: dict[Path, tuple[int, ...]], stacked: set[Path],
               num_layers: int, label: str, dtype=None, shape_of: Callable | None = None) -> dict:
     """-> nested dict of np.ndarray with exactly the `expected` leaves.
@@ -53,13 +68,7 @@ def load_tree(ckpt: Checkpoint, assign: Assign, expected: dict[Path, tuple[int, 
                for p in expected for i in (range(num_layers) if p in stacked else [None]) if i not in plan[p]]
     if missing or unexpected or mismatched:
         lines = [f"{ckpt.path}: {label} checkpoint does not match the model"]
-        if missing:
-            lines.append(f"  missing ({len(missing)}): {fmt_list(missing)}")
-        if unexpected:
-            lines.append(f"  unexpected keys ({len(unexpected)}): {fmt_list(unexpected)}")
-        if mismatched:
-            lines.append(f"  shape mismatches ({len(mismatched)}): {fmt_list(mismatched, 10)}")
-        raise CheckpointError("\n".join(lines))
+        raise CheckpointError("\n".join(lines + mismatch_lines(missing, unexpected, mismatched)))
     out = {p: np.empty(s, np.dtype(dtype) if dtype is not None else np.result_type(*dts[p]))
            for p, s in expected.items()}
     where = {src: (p, layer, fn) for p, d in plan.items() for layer, (src, fn) in d.items()}

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from forewam_jax.weights.common import mismatch_lines
 from forewam_jax.weights.io import Checkpoint, CheckpointError, open_checkpoint
 
 COMFY_PREFIXES = ("model.diffusion_model.",)
@@ -194,10 +195,6 @@ def _rename(ckpt: Checkpoint, layout: str, prefix: str) -> dict[str, str | None]
     return out
 
 
-def _fmt(items: list[str], n: int = 25) -> str:
-    return ", ".join(items[:n]) + (f", ... ({len(items) - n} more)" if len(items) > n else "")
-
-
 def convert_dit(path_or_ckpt, cfg=None, *, dtype=None) -> tuple[dict, dict]:
     """Wan2.1 DiT checkpoint -> (params, info).
 
@@ -253,12 +250,7 @@ def convert_dit(path_or_ckpt, cfg=None, *, dtype=None) -> tuple[dict, dict]:
                 f"layers={cfg.num_layers}, text_dim={cfg.text_dim}") if inferred is not None and inferred != cfg else ""
         lines = [f"{name}: DiT checkpoint ({layout} layout{', prefix ' + prefix if prefix else ''}) does not "
                  f"match the model. {size}"]
-        if missing:
-            lines.append(f"  missing keys ({len(missing)}, Wan names): {_fmt(missing)}")
-        if unexpected:
-            lines.append(f"  unexpected keys ({len(unexpected)}): {_fmt(unexpected)}")
-        if mismatched:
-            lines.append(f"  shape mismatches ({len(mismatched)}): {_fmt(mismatched, 10)}")
+        lines += mismatch_lines(missing, unexpected, mismatched, missing_names="Wan names")
         raise CheckpointError("\n".join(lines))
 
     # ---- stream: preallocate stacked leaves, fill tensor by tensor in file order

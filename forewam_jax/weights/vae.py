@@ -38,6 +38,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from forewam_jax.config import VAEConfig
+from forewam_jax.weights.common import mismatch_lines
 from forewam_jax.weights.io import Checkpoint, CheckpointError, open_checkpoint
 
 LAYOUTS = ("wan", "diffusers")
@@ -230,10 +231,6 @@ def _as_source(src) -> tuple[Mapping[str, Any], str, list[str], str]:
     raise TypeError(f"convert_vae: expected a path, a Checkpoint or a Mapping, got {type(src).__name__}")
 
 
-def _fmt(items: list[str], n: int = 25) -> str:
-    return ", ".join(items[:n]) + (f", ... ({len(items) - n} more)" if len(items) > n else "")
-
-
 def _cfg_str(c: VAEConfig) -> str:
     return (f"dim={c.dim}, z_dim={c.z_dim}, dim_mult={tuple(c.dim_mult)}, num_res_blocks={c.num_res_blocks}, "
             f"temporal_downsample={tuple(c.temporal_downsample)}")
@@ -316,12 +313,8 @@ def plan_vae(src, cfg: VAEConfig | None = None) -> dict:
             lines.append(f"  the checkpoint looks like {_cfg_str(inferred)}")
         elif cfg is not None and inferred is None:
             lines.append(f"  ({why})")
-        if missing:
-            lines.append(f"  missing keys ({len(missing)}, original Wan names): {_fmt(missing)}")
-        if unexpected:
-            lines.append(f"  unexpected keys ({len(unexpected)}): {_fmt(unexpected)}")
-        if mismatched:
-            lines.append(f"  shape mismatches ({len(mismatched)}, torch layout): {_fmt(mismatched, 10)}")
+        lines += mismatch_lines(missing, unexpected, mismatched, missing_names="original Wan names",
+                                shape_layout="torch layout")
         raise CheckpointError("\n".join(lines))
     return {"source": name, "files": files, "format": fmt, "layout": layout, "prefix": prefix,
             "config": use, "plan": plan, "tensors": tensors}

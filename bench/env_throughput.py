@@ -1,0 +1,134 @@
+"""Batched LIBERO-MJX throughput: control steps/s (physics + OSC) and observations/s (two cameras).
+
+    python bench/env_throughput.py --worlds 1 2 --steps 2 --image-size 64            # CPU smoke run
+    python bench/env_throughput.py --worlds 256 1024 4096 --steps 20 --image-size 224   # GPU
+    python bench/env_throughput.py export-bundle .gpu/scenes   # portable scenes for a machine
+                                                                # without the LIBERO sources
+    python bench/env_throughput.py --bundle .gpu/scenes ...     # use them
+
+Task 0 of each suite (--suites), init states cycled over the worlds, smooth random actions in
+[-1, 1]. Each row: one env of N worlds; `physics` = env.step with render=False, `render` = env.step
+with both 224x224 (or --image-size) cameras. Times are medians over --steps jitted steps after one
+warm-up step, each ended with block_until_ready. Prints a table and writes JSON with the device.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import shutil
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
+
+
+def export_bundle(out: Path, suites=SUITES, task: int = 0) -> None:
+    """Copy each task's ported scene folder and its init states into `out/<suite>_task<k>/`."""
+    from mjx_envs.scene import build_scene
+    from mjx_envs.tasks import get_task
+
+    for suite in suites:
+        _, info = build_scene(suite, task)
+        src = Path(info.scene_xml).parent
+        dst = out / f"{suite}_task{task}"
+        shutil.rmtree(dst, ignore_errors=True)
+        shutil.copytree(src, dst / "scene")
+        np.save(dst / "init_states.npy", np.asarray(get_task(suite, task).init_states()))
+        print(f"bundled {suite} task {task}: {sum(f.stat().st_size for f in dst.rglob('*') if f.is_file()) / 1e6:.1f} MB")
+
+
+def make_env(suite, task, n, image_size, render, bundle: Path | None):
+    import mjx_envs
+
+    if bundle is None:
+        return mjx_envs.make(suite, task, num_worlds=n, image_size=image_size, render=render)
+    from mjx_envs.scene import load_scene
+
+    d = bundle / f"{suite}_task{task}"
+    return mjx_envs.make(suite, task, num_worlds=n, image_size=image_size, render=render,
+                         scene=load_scene(d / "scene"), init_states=np.load(d / "init_states.npy"))
+
+
+def smooth_actions(n: int, steps: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    a = np.cumsum(rng.normal(0, 0.3, (steps + 1, n, 7)), axis=0)
+    return np.clip(np.tanh(a), -1, 1).astype(np.float32)
+
+
+def bench(env, steps: int) -> dict:
+    n = env.num_worlds
+    state, obs = env.reset(jax.random.PRNGKey(0), np.arange(n) % env.n_init)
+    step = jax.jit(env.step_fn)
+    acts = jnp.asarray(smooth_actions(n, steps))
+    t0 = time.perf_counter()
+    state, obs = step(env.params, state, acts[0])
+    jax.block_until_ready(obs)
+    first = time.perf_counter() - t0
+    times = []
+    for i in range(steps):
+        t0 = time.perf_counter()
+        state, obs = step(env.params, state, acts[i + 1])
+        jax.block_until_ready(obs)
+        times.append(time.perf_counter() - t0)
+    med = statistics.median(times)
+    return {"step_s": med, "first_step_s": first, "control_steps_per_s": n / med,
+            "failed_worlds": int(np.asarray(state.failed).sum()),
+            "nonfinite_eef": int((~np.isfinite(np.asarray(obs["robot0_eef_pos"]))).any(-1).sum())}
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] == "export-bundle":
+        export_bundle(Path(argv[1] if len(argv) > 1 else ".gpu/scenes"))
+        return
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--suites", nargs="+", default=list(SUITES), choices=SUITES)
+    ap.add_argument("--task", type=int, default=0)
+    ap.add_argument("--worlds", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--steps", type=int, default=3)
+    ap.add_argument("--image-size", type=int, default=224)
+    ap.add_argument("--no-render", action="store_true", help="physics rows only")
+    ap.add_argument("--bundle", type=Path, help="folder written by `export-bundle` (no LIBERO sources needed)")
+    ap.add_argument("--out", default="bench/results/env_throughput.json")
+    args = ap.parse_args(argv)
+
+    dev = jax.devices()[0]
+    device = f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
+    print(f"device {device}  jax {jax.__version__}", flush=True)
+    cols = ["suite", "worlds", "mode", "step_ms", "control_steps/s", "obs/s", "frames/s", "failed", "first_s"]
+    print(" | ".join(f"{c:>15}" for c in cols), flush=True)
+    rows = []
+    modes = ["physics"] + ([] if args.no_render else ["render"])
+    for suite in args.suites:
+        for n in args.worlds:
+            for mode in modes:
+                env = make_env(suite, args.task, n, args.image_size, mode == "render", args.bundle)
+                r = bench(env, args.steps)
+                r.update(suite=suite, worlds=n, mode=mode, image_size=args.image_size if mode == "render" else None)
+                if mode == "render":
+                    r["obs_per_s"] = r["control_steps_per_s"]
+                    r["frames_per_s"] = 2 * r["control_steps_per_s"]
+                rows.append(r)
+                vals = [suite, n, mode, f"{r['step_s'] * 1e3:.1f}", f"{r['control_steps_per_s']:.1f}",
+                        f"{r.get('obs_per_s', 0):.1f}", f"{r.get('frames_per_s', 0):.1f}", r["failed_worlds"],
+                        f"{r['first_step_s']:.1f}"]
+                print(" | ".join(f"{v:>15}" for v in vals), flush=True)
+                del env
+    out = {"device": device, "host": platform.node(), "jax": jax.__version__, "steps": args.steps, "rows": rows}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(out, indent=2))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
