@@ -97,6 +97,7 @@ def main(argv=None):
     ap.add_argument("--worlds", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--steps", type=int, default=3)
     ap.add_argument("--image-size", type=int, default=224)
+    ap.add_argument("--render-worlds", type=int, nargs="*", help="world counts of the render rows (default: --worlds)")
     ap.add_argument("--no-render", action="store_true", help="physics rows only")
     ap.add_argument("--bundle", type=Path, help="folder written by `export-bundle` (no LIBERO sources needed)")
     ap.add_argument("--out", default="bench/results/env_throughput.json")
@@ -108,22 +109,22 @@ def main(argv=None):
     cols = ["suite", "worlds", "mode", "step_ms", "control_steps/s", "obs/s", "frames/s", "failed", "first_s"]
     print(" | ".join(f"{c:>15}" for c in cols), flush=True)
     rows = []
-    modes = ["physics"] + ([] if args.no_render else ["render"])
+    render_worlds = [] if args.no_render else (args.worlds if args.render_worlds is None else args.render_worlds)
+    plan = [(n, "physics") for n in args.worlds] + [(n, "render") for n in render_worlds]
     for suite in args.suites:
-        for n in args.worlds:
-            for mode in modes:
-                env = make_env(suite, args.task, n, args.image_size, mode == "render", args.bundle)
-                r = bench(env, args.steps)
-                r.update(suite=suite, worlds=n, mode=mode, image_size=args.image_size if mode == "render" else None)
-                if mode == "render":
-                    r["obs_per_s"] = r["control_steps_per_s"]
-                    r["frames_per_s"] = 2 * r["control_steps_per_s"]
-                rows.append(r)
-                vals = [suite, n, mode, f"{r['step_s'] * 1e3:.1f}", f"{r['control_steps_per_s']:.1f}",
-                        f"{r.get('obs_per_s', 0):.1f}", f"{r.get('frames_per_s', 0):.1f}", r["failed_worlds"],
-                        f"{r['first_step_s']:.1f}"]
-                print(" | ".join(f"{v:>15}" for v in vals), flush=True)
-                del env
+        for n, mode in plan:
+            env = make_env(suite, args.task, n, args.image_size, mode == "render", args.bundle)
+            r = bench(env, args.steps)
+            r.update(suite=suite, worlds=n, mode=mode, image_size=args.image_size if mode == "render" else None)
+            if mode == "render":
+                r["obs_per_s"] = r["control_steps_per_s"]
+                r["frames_per_s"] = 2 * r["control_steps_per_s"]
+            rows.append(r)
+            vals = [suite, n, mode, f"{r['step_s'] * 1e3:.1f}", f"{r['control_steps_per_s']:.1f}",
+                    f"{r.get('obs_per_s', 0):.1f}", f"{r.get('frames_per_s', 0):.1f}", r["failed_worlds"],
+                    f"{r['first_step_s']:.1f}"]
+            print(" | ".join(f"{v:>15}" for v in vals), flush=True)
+            del env
     out = {"device": device, "host": platform.node(), "jax": jax.__version__, "steps": args.steps, "rows": rows}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2))

@@ -1,0 +1,221 @@
+"""The training loop and a synthetic data iterator.
+
+    state, history = train(cfg, data_iter, steps, ckpt_dir, train_config=train_preset("forewam"))
+
+A data iterator yields batch dicts (see losses.forewam_loss) and has `state() -> dict` (JSON-able
+position) and `restore(state)`; the position is checkpointed with the model, so `resume=True` replays
+exactly the batches an uninterrupted run would have seen. The step's RNG is fold_in(seed key, step),
+hence also a function of the checkpointed state only.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from forewam_jax.config import ForeWAMConfig
+from forewam_jax.model import init_params
+from forewam_jax.train.checkpoint import Checkpointer, abstract_state, check_compatible, read_meta, restore
+from forewam_jax.train.losses import TrainConfig, train_preset
+from forewam_jax.train.optim import TrainState, init_state, make_train_step
+
+
+class SyntheticData:
+    """Deterministic synthetic ForeWAM batches with learnable structure (for tests and smoke runs).
+
+    Batch i is drawn from numpy's generator seeded by (seed, i % num_batches): `num_batches` bounds the
+    pool (None: every batch new). Each example has a hidden "action" vector u [action_dim]: the future
+    latents drift from the current one along a fixed projection of u, the action chunk is u plus a
+    linear trend, and la_code is u quantised to the FSQ grid {-1, -1/2, 0, 1/2, 1}. `z_t32` (a single
+    latent frame after 32 steps: here the last future frame) is included for the teacher.
+    """
+
+    def __init__(self, config: ForeWAMConfig, batch_size: int, seed: int = 0, num_batches: int | None = None):
+        self.cfg, self.b, self.seed, self.n = config, batch_size, seed, num_batches
+        self.index = 0
+        lh, lw = config.latent_hw
+        proj_rng = np.random.default_rng([seed, 2**31 - 1])
+        self._proj = proj_rng.normal(size=(config.action_dim, lh, lw, config.video.in_dim)).astype(np.float32) * 0.3
+        self._la = proj_rng.normal(size=(config.action_dim, config.la_dim)).astype(np.float32)
+
+    def state(self) -> dict:
+        return {"index": self.index, "seed": self.seed}
+
+    def restore(self, state: dict) -> None:
+        if state.get("seed", self.seed) != self.seed:
+            raise ValueError(f"data state is for seed {state['seed']}, this iterator has seed {self.seed}")
+        self.index = int(state["index"])
+
+    def __iter__(self):
+        return self
+
+    def batch(self, i: int) -> dict:
+        cfg, b = self.cfg, self.b
+        j = i if self.n is None else i % self.n
+        r = np.random.default_rng([self.seed, j])
+        lh, lw = cfg.latent_hw
+        u = r.uniform(-1, 1, size=(b, cfg.action_dim)).astype(np.float32)
+        z0 = r.normal(size=(b, 1, lh, lw, cfg.video.in_dim)).astype(np.float32)
+        drift = np.einsum("ba,ahwc->bhwc", u, self._proj)[:, None]
+        steps = np.arange(1, cfg.num_future_frames + 1, dtype=np.float32)[None, :, None, None, None]
+        z = np.concatenate([z0, z0 + steps * drift], axis=1)
+        trend = np.linspace(0, 1, cfg.horizon, dtype=np.float32)[None, :, None]
+        actions = np.clip(u[:, None] * (0.5 + 0.5 * trend), -1, 1)
+        code = np.round(np.tanh(u @ self._la) * 2) / 2
+        return {
+            "z": z,
+            "text_context": r.normal(size=(b, 5, cfg.video.text_dim)).astype(np.float32),
+            "proprio": r.normal(size=(b, cfg.proprio_dim)).astype(np.float32),
+            "actions": actions.astype(np.float32),
+            "la_code": code.astype(np.float32),
+            "z_t32": z[:, -1],
+        }
+
+    def __next__(self) -> dict:
+        out = self.batch(self.index)
+        self.index += 1
+        return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Initialisation of the action DiT from the video DiT (DESIGN.md §6, "linearly interpolated Wan2.1")
+
+
+def _resize(x: jax.Array, shape: tuple[int, ...], chunks: int = 1) -> jax.Array:
+    """Linear interpolation (half-pixel centres, no antialiasing) of x to `shape`. With chunks > 1 the
+    last axis is `chunks` stacked vectors (e.g. the 6 modulation vectors), each resized separately."""
+    x = jnp.asarray(x, jnp.float32)
+    if chunks > 1:
+        y = x.reshape(*x.shape[:-1], chunks, x.shape[-1] // chunks)
+        y = _resize(y, tuple(shape[:-1]) + (chunks, shape[-1] // chunks))
+        return y.reshape(shape)
+    if tuple(x.shape) == tuple(shape):
+        return x
+    return jax.image.resize(x, shape, method="linear", antialias=False)
+
+
+def action_dit_from_video(params: dict, config: ForeWAMConfig) -> dict:
+    """params with params["action_dit"] initialised from params["video_dit"]: every matrix resized
+    along its hidden axes (d -> d_a, ffn -> ffn_a) by linear interpolation; the attention inner axes
+    (heads x head_dim) are equal in both branches and copied. Leaves without a video counterpart
+    (action_in [7, d_a], head.head [d_a, 7]) keep their initialisation. No rescaling of fan-in is done
+    (choice: "linearly interpolated" taken literally)."""
+    v, a = params["video_dit"], params["action_dit"]
+
+    def walk(a_node, v_node, path):
+        if isinstance(a_node, dict):
+            return {k: (walk(a_node[k], v_node[k], path + (k,)) if v_node is not None and k in v_node
+                        else a_node[k]) for k in a_node}
+        if path in (("action_in",), ("head", "head")):
+            return a_node
+        chunks = 6 if path == ("time_projection", "1", "kernel") or path == ("time_projection", "1", "bias") else 1
+        if a_node.ndim != v_node.ndim:
+            raise ValueError(f"action_dit/{'/'.join(path)}: rank {a_node.ndim} vs video {v_node.ndim}")
+        return _resize(v_node, a_node.shape, chunks).astype(a_node.dtype)
+
+    return {**params, "action_dit": walk(a, v, ())}
+
+
+def _fmt(m: dict) -> str:
+    keys = [k for k in ("loss", "loss_video", "loss_action", "loss_la", "grad_norm", "lr") if k in m]
+    return " ".join(f"{k.replace('loss_', '')} {m[k]:.4g}" for k in keys)
+
+
+def train(config: ForeWAMConfig, data_iter, steps: int, ckpt_dir: str | None = None, *,
+          train_config: TrainConfig | None = None, params: dict | None = None, resume: bool = False,
+          teacher=None, log_every: int | None = None, ckpt_every: int | None = None, print_fn=print,
+          callback=None, batch_keys: tuple[str, ...] = ("z", "text_context", "proprio", "actions", "la_code")):
+    """Train for `steps` optimizer updates in total (a resumed run continues to the same total).
+
+    teacher: optional (teacher_params, TeacherConfig); batches without 'la_code' but with 'z_t32' get
+      la_code = teacher_code(z[:, 0], z_t32).
+    callback(step, metrics): called after every step (tests use it to simulate a kill).
+    Returns (final TrainState, history: list of per-step metric dicts of the steps run here).
+    Non-finite loss or gradients stop the run: the last good state is checkpointed, then
+    FloatingPointError is raised.
+    """
+    tc = train_preset("forewam") if train_config is None else train_config
+    log_every = tc.log_every if log_every is None else log_every
+    ckpt_every = tc.ckpt_every if ckpt_every is None else ckpt_every
+    step_fn, optimizer = make_train_step(config, tc, steps)
+    ckpt = Checkpointer(ckpt_dir, tc.max_to_keep) if ckpt_dir else None
+
+    state = None
+    if not resume and ckpt is not None and ckpt.latest_step() is not None:
+        raise ValueError(f"{ckpt_dir} already holds checkpoints (latest step {ckpt.latest_step()}): pass "
+                         "resume=True to continue that run, or use a fresh directory")
+    if resume and ckpt is not None and ckpt.latest_step() is not None:
+        meta = read_meta(ckpt_dir)
+        check_compatible(meta, config, tc, steps)
+        state, meta = restore(ckpt_dir, meta["step"], abstract_state(config, tc, steps))
+        data_iter.restore(meta["data"])
+        print_fn(f"resumed from {ckpt_dir} at step {meta['step']}")
+    if state is None:
+        params = init_params(config, jax.random.key(tc.seed)) if params is None else params
+        state = init_state(params, optimizer, tc.seed)
+
+    # One placement for fresh, restored and stepped states: otherwise jit sees different argument
+    # shardings/commitment and compiles the step again after a restore.
+    state = jax.device_put(state, jax.sharding.SingleDeviceSharding(jax.devices()[0]))
+
+    code_fn = None
+    if teacher is not None:
+        from forewam_jax.train.teacher import teacher_code
+
+        t_params, t_cfg = teacher
+        code_fn = jax.jit(lambda zt, z32: teacher_code(t_params, zt, z32, t_cfg))
+
+    def save(s):
+        if ckpt is not None:
+            ckpt.save(s, data_state=data_iter.state(), config=config, train=tc, total_steps=steps)
+
+    log_f = open(os.path.join(ckpt_dir, "metrics.jsonl"), "a") if ckpt_dir else None
+    history, t0, n0 = [], None, 0
+    b = None
+    start = int(state.step)
+    t_start = time.perf_counter()
+    try:
+        for step in range(start, steps):
+            raw = next(data_iter)
+            if code_fn is not None and "la_code" not in raw:
+                raw = {**raw, "la_code": code_fn(raw["z"][:, 0], raw["z_t32"])}
+            batch = {k: raw[k] for k in batch_keys if k in raw}
+            b = batch["z"].shape[0]
+            new_state, m = step_fn(state, batch)
+            m = {k: float(v) for k, v in jax.device_get(m).items()}
+            if not all(math.isfinite(m[k]) for k in ("loss", "grad_norm")):
+                # The last good state; its data position is after the bad batch (a resume skips it).
+                save(state)
+                raise FloatingPointError(
+                    f"non-finite loss or gradient at step {step + 1} ({_fmt(m)}); last good state "
+                    f"(step {int(state.step)}) saved to {ckpt_dir}")
+            state = new_state
+            m["step"] = step + 1
+            history.append(m)
+            if log_f is not None:
+                log_f.write(json.dumps(m) + "\n")
+            if t0 is None:  # the first step includes compilation: rates are measured after it
+                t0, n0 = time.perf_counter(), step + 1
+                if log_every:
+                    print_fn(f"step {step + 1}/{steps} {_fmt(m)} | first step (incl. compile) "
+                             f"{t0 - t_start:.1f} s")
+            elif log_every and ((step + 1) % log_every == 0 or step + 1 == steps):
+                rate = (step + 1 - n0) / max(time.perf_counter() - t0, 1e-9)
+                print_fn(f"step {step + 1}/{steps} {_fmt(m)} | {rate:.2f} steps/s {rate * b:.1f} ex/s")
+            if ckpt_every and (step + 1) % ckpt_every == 0:
+                save(state)
+            if callback is not None:
+                callback(step + 1, m)
+        save(state)
+    finally:
+        if log_f is not None:
+            log_f.close()
+        if ckpt is not None:
+            ckpt.close()
+    return state, history
