@@ -1,16 +1,8 @@
-"""`python train.py`: ForeWAM training (teacher, forewam and flash stages).
-
-Training lands with the training issue; until then this entry point says so instead of pretending.
-"""
+"""`python train.py`: ForeWAM training. Flags are parsed and the run is driven by forewam_jax.train.cli."""
 
 import sys
 
-
-def main(argv=None) -> int:
-    print("train.py: training is not yet available in this version of forewam-jax "
-          "(the model core is: see README.md, `from forewam_jax import make_policy_fn`).", file=sys.stderr)
-    return 2
-
+from forewam_jax.train.cli import main
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -1,0 +1,534 @@
+"""Batched, pure LIBERO environments on MJX (``impl="warp"``).
+
+    env = mjx_envs.make("libero_object", task=0, num_worlds=N, image_size=224, render=True)
+    state, obs = env.reset(jax.random.PRNGKey(0), init_ids)      # init_ids: [N] ints in [0, 50)
+    state, obs = env.step(state, actions)                         # actions: [N, 7] in [-1, 1]
+
+``env.reset`` / ``env.step`` are thin Python wrappers (argument checks, then one jitted call).
+The pure cores ``env.reset_fn(params, rng, init_ids)`` and ``env.step_fn(params, state, actions)``
+(``params = env.params``) are jittable; ``jax.jit(env.step_fn)`` is what ``env.step`` runs.
+
+Physics as in LIBERO (docs/LIBERO.md §2): dt 0.002 s, 25 ``mjx.step`` substeps per 20 Hz control
+step, robosuite's OSC_POSE + Panda gripper ramp (``mjx_envs.control``), elliptic cones, Newton.
+
+Worlds and MJX-warp buffers
+    One MJX ``Data`` holds all N worlds. It is created by ``jax.vmap`` over ``Data.replace`` on a
+    single-world template from ``mjx.put_data`` (stacking Data with ``jax.tree.map`` is wrong: the
+    contact buffer ``_impl.contact__*`` and a few counters are shared by all worlds and are not
+    vmapped; see ``mujoco.mjx.warp.types.DATA_NON_VMAP``). Merging worlds uses ``Data.where``.
+    Contact buffer: ``naconmax = num_worlds * naconmax_per_world`` (MJX-warp's ``naconmax`` counts
+    all worlds); constraint rows ``njmax`` are per world. Defaults 512 contacts and 2048 rows per
+    world cover LIBERO's C peaks (228 contacts / 693 rows in 500 substeps, LIBERO.md §7; 260
+    contacts in the interpenetrating reference states) with 2x / 3x headroom; LIBERO.md §7 verified
+    that warp matches C to 5e-7 in qpos with 512/2048.
+
+Fixture placement per world
+    MJX-warp supports per-world model fields: ``body_pos`` / ``body_quat`` are passed batched
+    through ``jax.vmap`` (``mx.replace(body_pos=bp, body_quat=bq)`` inside the vmapped function).
+    Caveat handled here: MJX-warp computes the poses of world-welded ("static") geoms once in
+    ``put_data`` and its kinematics never updates them (``smooth._geom_local_to_global``), so a
+    moved fixture's body frame follows ``body_pos`` but its geoms would stay at the default pose
+    (and the drawers, which do move, would collide with the stale cabinet: 60-72 spurious contacts
+    in libero_spatial). ``reset`` therefore writes those geoms' ``geom_xpos/geom_xmat`` from the
+    fresh body poses and runs ``mjx.forward`` again; they then persist in the Data.
+    ``reset`` samples every fixture's pose from its LIBERO region (uniform range, uniform xy, uniform
+    yaw; same distribution as LIBERO's ``MultiRegionRandomSampler``, not its random stream) with
+    the world's key, and keeps them in ``State.body_pos/body_quat`` [N, nbody, 3/4]. Pass
+    ``fixture_poses`` to ``reset`` to use given poses instead (e.g. LIBERO's seed-0 placement).
+
+Observations (dict of arrays, leading axis N), as LIBERO/robosuite gives them
+    ``agentview_image``, ``robot0_eye_in_hand_image``: uint8 [N, H, W, 3], rendered in batch with
+        ``mjx.render`` (geom groups 1 and 2, i.e. robosuite's visual geoms; BVH refit first).
+        **Orientation is robosuite's** (``IMAGE_CONVENTION="opengl"``): row 0 is the BOTTOM of the
+        picture, i.e. vertically flipped with respect to ``mujoco.Renderer``; ``img[:, ::-1]`` is
+        upright. (openpi additionally rotates by 180 degrees: ``img[:, ::-1, ::-1]``.)
+    ``robot0_eef_pos`` [N, 3]: world position of site ``gripper0_grip_site``.
+    ``robot0_eef_quat`` [N, 4]: **xyzw** orientation of body ``robot0_right_hand``.
+    ``robot0_gripper_qpos`` [N, 2], ``robot0_joint_pos`` [N, 7].
+    ``proprio`` [N, 8]: eef pos + axis-angle(eef quat) + gripper qpos (openpi's LIBERO state).
+    After ``step`` all of them are sampled after substep 24 of 25 (``control_step``'s obs data),
+    like robosuite; after ``reset`` they are those of the freshly loaded init state.
+    ``render=False`` leaves the two image keys out.
+
+Episode bookkeeping in :class:`State` (all [N])
+    ``goal``: the goal predicate holds after this step (evaluated on the data after substep 25,
+    i.e. body poses and contacts of the qpos after substep 24, as robosuite's ``_check_success``).
+    ``success``: the goal held at some step of the episode (sticky).
+    ``failed``: qpos/qvel went non-finite, or MJX-warp flagged a buffer overflow (contacts,
+    constraint rows, CCD; ``d._impl.overflow`` bits, sticky within a Data); the failing step is
+    discarded (the world keeps its last good state and observations come from it).
+    The contact buffer is shared by all worlds, so a contact overflow flags every world.
+    ``done``: success or failed or ``step >= horizon`` (default horizon: the suite's max steps +
+    10 wait steps, LIBERO.md §3/§12). Worlds that are done are frozen (``freeze_done=True``): their
+    data, controller and step count stop changing, as if the episode had ended; their
+    observations then come from the frozen end-of-step data (2 substeps later than the last
+    regular observation, then constant).
+
+Rendering: the MJX-warp ray tracer, one context for all N worlds (``nworld`` is fixed at
+``make``), on a model copy whose sRGB textures are pre-decoded to linear, as MuJoCo's OpenGL
+renderer effectively shows them (:func:`srgb_textures_to_linear`). No anti-aliasing, no shadows
+(LIBERO's lights cast none), Phong shading per pixel.
+
+Verified against the real LIBERO (tests/test_env.py, tests/test_predicates.py; CPU, 2026-12-13):
+predicates 309/309 recorded states of all 40 tasks; libero_object task 0 replay of the recorded
+random rollout (70 steps): eef error max 0.23 mm, scripted grasp (90 steps): 0.015 mm with the
+same lift; images after the 10 waits at 128x128: PSNR 23.0 (agentview) / 21.6 (eye in hand) dB.
+Other suites' task 0 (random rollout, LIBERO's seed-0 fixture poses via ``fixture_poses``):
+libero_goal 0.024 mm, 20.7 / 22.5 dB; libero_10 4.9 mm, 21.6 / 18.5 dB; libero_spatial 16.5 mm
+(the finger strikes the ramekin at step 47; MJX-warp's mesh contacts differ from C's there and the
+runs diverge), 21.4 / 22.2 dB.
+
+Limitations: the stove burner's visibility toggle (render only) is not reproduced; the images
+differ from LIBERO's OpenGL ones by shading and texture filtering (PSNR in tests/test_env.py).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from typing import Any, Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+from mujoco.mjx._src import math as mjx_math
+
+from mjx_envs.control import ControllerState, OSCConfig, OSCController, validate_action
+from mjx_envs.predicates import GoalPredicates, compile_goal
+from mjx_envs.scene import POLICY_CAMERAS, PortSettings, build_scene, fixture_placement_arrays
+from mjx_envs.tasks import MAX_STEPS, get_task
+
+__all__ = ["LiberoEnv", "State", "EnvParams", "make", "EpisodeProtocol", "run_episode", "quat2axisangle",
+           "NACONMAX_PER_WORLD", "NJMAX_PER_WORLD", "NUM_WAIT_STEPS", "WAIT_ACTION", "srgb_textures_to_linear"]
+
+NACONMAX_PER_WORLD = 512
+NJMAX_PER_WORLD = 2048
+NUM_WAIT_STEPS = 10
+WAIT_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)
+EEF_BODY = "robot0_right_hand"
+# MuJoCo-warp OverflowType bits that mean dropped contacts / constraint rows: NEFC, NJMAX_NNZ,
+# BROADPHASE, NARROWPHASE, CCD, HFIELD. Not failures: solver ITERATIONS / LS_ITERATIONS limits and
+# EPA_HORIZON (a less precise contact, not a lost one).
+_OVERFLOW_MASK = (1 << 0) | (1 << 1) | (1 << 2) | (1 << 3) | (1 << 4) | (1 << 5)
+
+
+@struct.dataclass
+class State:
+    """Batched env state (a pytree; leading axis N = num_worlds on every leaf except the MJX
+    Data's shared contact buffer).
+
+    data: mjx.Data of all worlds (after the last substep).  ctrl: ControllerState [N, ...].
+    body_pos [N, nbody, 3], body_quat [N, nbody, 4]: per-world model poses (fixture placement).
+    step [N] int32: env steps taken.  goal, success, done, failed [N] bool (module docstring).
+    init_id [N] int32: the LIBERO init-state row.  rng [N, 2] uint32: per-world PRNG keys.
+    """
+
+    data: Any
+    ctrl: ControllerState
+    body_pos: jax.Array
+    body_quat: jax.Array
+    step: jax.Array
+    goal: jax.Array
+    success: jax.Array
+    done: jax.Array
+    failed: jax.Array
+    init_id: jax.Array
+    rng: jax.Array
+
+
+@struct.dataclass
+class EnvParams:
+    """Device arrays the pure cores need (passed as jit arguments, not baked in as constants).
+
+    mx: MJX model.  template: single-world mjx.Data (buffers sized for all worlds).
+    init_qpos [n_init, nq], init_qvel [n_init, nv], init_time [n_init]: LIBERO init states.
+    """
+
+    mx: Any
+    template: Any
+    init_qpos: jax.Array
+    init_qvel: jax.Array
+    init_time: jax.Array
+
+
+def quat2axisangle(q: jax.Array) -> jax.Array:
+    """xyzw quaternion [..., 4] -> axis-angle [..., 3] (robosuite/openpi ``quat2axisangle``:
+    w clipped to [-1, 1]; zero vector when sin(angle/2) ~ 0)."""
+    w = jnp.clip(q[..., 3], -1.0, 1.0)
+    den = jnp.sqrt(jnp.maximum(1.0 - w * w, 0.0))
+    small = den < 1e-6  # openpi: math.isclose(den, 0.0) (abs_tol 0): zeros
+    scale = jnp.where(small, 0.0, 2.0 * jnp.arccos(w) / jnp.where(small, 1.0, den))
+    return q[..., :3] * scale[..., None]
+
+
+def srgb_textures_to_linear(m: mujoco.MjModel) -> mujoco.MjModel:
+    """Copy of ``m`` whose sRGB-tagged textures (``tex_colorspace == mjCOLORSPACE_SRGB``) hold
+    linear values (IEC 61966-2-1 decode), for the MJX-warp render context only.
+
+    MuJoCo's OpenGL renderer (what robosuite/LIBERO images come from) uploads such textures as
+    GL_SRGB8 (decoded to linear when sampled) and writes a non-sRGB framebuffer, so they appear
+    darker; the warp ray tracer samples the stored bytes as they are. Decoding them here matches
+    the reference: agentview PSNR 15.2 -> 23.0 dB (libero_object task 0, 128x128).
+    Physics is unaffected (the env's MJX model is not this copy)."""
+    out = copy.deepcopy(m)
+    srgb = int(mujoco.mjtColorSpace.mjCOLORSPACE_SRGB)
+    for i in range(out.ntex):
+        if int(out.tex_colorspace[i]) != srgb:
+            continue
+        a = int(out.tex_adr[i])
+        n = int(out.tex_width[i]) * int(out.tex_height[i]) * int(out.tex_nchannel[i])
+        x = out.tex_data[a:a + n].astype(np.float64) / 255.0
+        if int(out.tex_nchannel[i]) == 4:  # keep alpha linear
+            rgb = x.reshape(-1, 4)[:, :3]
+        else:
+            rgb = x
+        lin = np.where(rgb <= 0.04045, rgb / 12.92, ((rgb + 0.055) / 1.055) ** 2.4)
+        if int(out.tex_nchannel[i]) == 4:
+            x = x.reshape(-1, 4)
+            x[:, :3] = lin
+            x = x.reshape(-1)
+        else:
+            x = lin
+        out.tex_data[a:a + n] = np.round(x * 255.0).astype(np.uint8)
+    return out
+
+
+def _static_fixture_geoms(m: mujoco.MjModel, roots) -> np.ndarray:
+    """Ids of world-welded (static, non-mocap) geoms in the subtrees of the fixture root bodies."""
+    roots = set(int(r) for r in roots)
+    inside = np.zeros(m.nbody, bool)
+    for b in range(1, m.nbody):
+        inside[b] = b in roots or inside[m.body_parentid[b]]
+    static = (m.body_weldid == 0) & (m.body_mocapid[m.body_rootid] == -1)
+    return np.nonzero(inside[m.geom_bodyid] & static[m.geom_bodyid])[0].astype(np.int32)
+
+
+def _quat_yaw(a: jax.Array) -> jax.Array:
+    return jnp.stack([jnp.cos(a / 2), jnp.zeros_like(a), jnp.zeros_like(a), jnp.sin(a / 2)], -1)
+
+
+class LiberoEnv:
+    """One LIBERO task with ``num_worlds`` parallel worlds on MJX-warp. Build with :func:`make`."""
+
+    def __init__(self, suite: str, task: int = 0, num_worlds: int = 1, image_size: int | Sequence[int] = 224,
+                 render: bool = True, *, naconmax_per_world: int = NACONMAX_PER_WORLD,
+                 njmax: int = NJMAX_PER_WORLD, randomize_fixtures: bool = True, horizon: int | None = None,
+                 freeze_done: bool = True, cameras: Sequence[str] = POLICY_CAMERAS,
+                 settings: PortSettings | None = None, osc_config: OSCConfig = OSCConfig(),
+                 scene: tuple | None = None, init_states: np.ndarray | None = None):
+        self.task = get_task(suite, task)  # ValueError for unknown suite / task id
+        if not isinstance(num_worlds, (int, np.integer)) or num_worlds < 1:
+            raise ValueError(f"num_worlds must be a positive int, got {num_worlds!r}")
+        self.suite, self.task_id, self.num_worlds = suite, task, int(num_worlds)
+        if isinstance(image_size, (int, np.integer)):
+            self.image_hw = (int(image_size), int(image_size))
+        else:
+            self.image_hw = tuple(int(x) for x in image_size)
+        if len(self.image_hw) != 2 or min(self.image_hw) < 1:
+            raise ValueError(f"image_size must be an int or (H, W), got {image_size!r}")
+        self.render_images = bool(render)
+        self.cameras = tuple(cameras)
+        self.randomize_fixtures = bool(randomize_fixtures)
+        self.freeze_done = bool(freeze_done)
+        self.language = self.task.language
+        self.max_steps = self.task.max_steps
+        self.horizon = int(horizon) if horizon is not None else self.max_steps + NUM_WAIT_STEPS
+        self.naconmax = self.num_worlds * int(naconmax_per_world)
+        self.njmax = int(njmax)
+
+        # scene / init_states: a ported scene (scene.load_scene) and its LIBERO init states, for machines
+        # without the LIBERO sources (e.g. a GPU host); by default both come from the sources.
+        m, info = build_scene(suite, task, settings=settings) if scene is None else scene
+        self.mj_model, self.info = m, info
+        self.ctl = OSCController(m, osc_config)
+        self.preds: GoalPredicates = compile_goal(m, info)
+        self._site = self.ctl.idx.site
+        self._hand = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, EEF_BODY)
+        if self._hand < 0:
+            raise ValueError(f"model has no body {EEF_BODY!r}")
+        self._fix = {k: np.asarray(v) for k, v in fixture_placement_arrays(m, info).items()}
+        self._static_geoms = _static_fixture_geoms(m, self._fix["body_id"])
+
+        rows = np.asarray(self.task.init_states() if init_states is None else init_states, np.float64)
+        if rows.ndim != 2 or rows.shape[1] != info.init_state_len:
+            raise ValueError(f"init states have shape {rows.shape}, expected [n, {info.init_state_len}]")
+        self.n_init = rows.shape[0]
+        nq_l, nv_l = len(info.qpos_from_libero), len(info.qvel_from_libero)
+        qpos = np.tile(m.qpos0, (self.n_init, 1))
+        qvel = np.zeros((self.n_init, m.nv))
+        qpos[:, info.qpos_from_libero] = rows[:, 1:1 + nq_l]
+        qvel[:, info.qvel_from_libero] = rows[:, 1 + nq_l:1 + nq_l + nv_l]
+
+        # single-world template at init state 0 (a known-good, finite state; buffers for all worlds)
+        d = mujoco.MjData(m)
+        d.qpos[:], d.qvel[:], d.time = qpos[0], qvel[0], rows[0, 0]
+        mujoco.mj_forward(m, d)
+        template = mjx.put_data(m, d, impl="warp", naconmax=max(self.naconmax, d.ncon), njmax=self.njmax)
+        mx = mjx.put_model(m, impl="warp")
+        dt = template.qpos.dtype
+        self.params = EnvParams(mx=mx, template=template, init_qpos=jnp.asarray(qpos, dt),
+                                init_qvel=jnp.asarray(qvel, dt), init_time=jnp.asarray(rows[:, 0], dt))
+
+        self._rc = None
+        self._ctx = None
+        if self.render_images:
+            h, w = self.image_hw
+            self._rc = mjx.create_render_context(srgb_textures_to_linear(m), nworld=self.num_worlds, cam_res=(w, h),
+                                                 cam_active=list(self.cameras), render_depth=False,
+                                                 enabled_geom_groups=[1, 2])
+            self._ctx = self._rc.pytree()
+        self._reset_jit = jax.jit(self.reset_fn)
+        self._step_jit = jax.jit(self.step_fn)
+        self._obs_jit = jax.jit(self.observe)
+
+    # ------------------------------------------------------------------------------------------
+    # pure cores
+    # ------------------------------------------------------------------------------------------
+    def _model(self, params: EnvParams, bp, bq):
+        return params.mx.replace(body_pos=bp, body_quat=bq)
+
+    def sample_fixture_poses(self, params: EnvParams, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """One world's model body poses with every fixture re-placed: ([nbody, 3], [nbody, 4])."""
+        bp, bq = params.mx.body_pos, params.mx.body_quat
+        f = self._fix
+        if len(f["body_id"]) == 0 or not self.randomize_fixtures:
+            return bp, bq
+        nf = len(f["body_id"])
+        kr, kx, ky, ka = jax.random.split(key, 4)
+        r = jax.random.randint(kr, (nf,), 0, jnp.asarray(f["n_ranges"]))
+        rng = jnp.asarray(f["ranges"], bp.dtype)[jnp.arange(nf), r]  # [F, 4] x_lo, y_lo, x_hi, y_hi
+        x = jax.random.uniform(kx, (nf,), bp.dtype, rng[:, 0], rng[:, 2])
+        y = jax.random.uniform(ky, (nf,), bp.dtype, rng[:, 1], rng[:, 3])
+        yaw = jnp.asarray(np.sort(f["yaw"], axis=1), bp.dtype)
+        a = jax.random.uniform(ka, (nf,), bp.dtype, yaw[:, 0], yaw[:, 1])
+        pos = jnp.stack([x, y, jnp.asarray(f["z"], bp.dtype)], -1)
+        ids = jnp.asarray(f["body_id"])
+        return bp.at[ids].set(pos), bq.at[ids].set(_quat_yaw(a).astype(bq.dtype))
+
+    def _place_static_geoms(self, params: EnvParams, d):
+        """geom_xpos/geom_xmat of the fixtures' world-welded geoms from their bodies' (fresh)
+        xpos/xquat: what MuJoCo's mj_kinematics does and MJX-warp skips for static geoms."""
+        g = self._static_geoms
+        b = np.asarray(self.mj_model.geom_bodyid[g], np.int32)
+        xq = d.xquat[b]
+        pos = d.xpos[b] + jax.vmap(mjx_math.rotate)(params.mx.geom_pos[g], xq)
+        mat = jax.vmap(lambda a, c: mjx_math.quat_to_mat(mjx_math.quat_mul(a, c)))(xq, params.mx.geom_quat[g])
+        return d.replace(geom_xpos=d.geom_xpos.at[g].set(pos.astype(d.geom_xpos.dtype)),
+                         geom_xmat=d.geom_xmat.at[g].set(mat.reshape(d.geom_xmat[g].shape).astype(d.geom_xmat.dtype)))
+
+    def reset_fn(self, params: EnvParams, rng: jax.Array, init_ids: jax.Array,
+                 body_pos: jax.Array | None = None, body_quat: jax.Array | None = None):
+        """Pure reset. rng: PRNG key; init_ids [N] int32 (not range-checked here).
+        body_pos/body_quat [N, nbody, 3/4]: optional fixed model poses (else sampled).
+        Returns (State, obs)."""
+        n = self.num_worlds
+        keys = jax.random.split(rng, n)
+        init_ids = jnp.asarray(init_ids, jnp.int32)
+
+        def world(key, iid, bp, bq):
+            kf, kw = jax.random.split(key)
+            if bp is None:
+                bp, bq = self.sample_fixture_poses(params, kf)
+            t = params.template
+            d = t.replace(qpos=params.init_qpos[iid], qvel=params.init_qvel[iid], time=params.init_time[iid],
+                          ctrl=jnp.zeros_like(t.ctrl), act=jnp.zeros_like(t.act),
+                          qacc_warmstart=jnp.zeros_like(t.qacc_warmstart))
+            mw = self._model(params, bp, bq)
+            d = mjx.forward(mw, d)
+            if len(self._static_geoms):
+                # MJX-warp computes the poses of world-welded geoms once, in make/put_data, and its
+                # kinematics skips them: place the moved fixtures' geoms here, then collide again.
+                d = self._place_static_geoms(params, d)
+                d = mjx.forward(mw, d)
+            cs = self.ctl.libero_reset(mw, d)
+            return d, cs, bp, bq, kw
+
+        if body_pos is None:
+            d, cs, bp, bq, kw = jax.vmap(lambda k, i: world(k, i, None, None))(keys, init_ids)
+        else:
+            d, cs, bp, bq, kw = jax.vmap(world)(keys, init_ids, body_pos, body_quat)
+        z = jnp.zeros(n, bool)
+        state = State(data=d, ctrl=cs, body_pos=bp, body_quat=bq, step=jnp.zeros(n, jnp.int32), goal=z,
+                      success=z, done=z, failed=z, init_id=init_ids, rng=kw)
+        return state, self.observe(params, bp, bq, d)
+
+    def step_fn(self, params: EnvParams, state: State, actions: jax.Array):
+        """Pure step. actions [N, 7] (finite, already validated). Returns (State, obs)."""
+        n = self.num_worlds
+        actions = jnp.asarray(actions, state.data.qpos.dtype)
+
+        def world(bp, bq, d, cs, a):
+            return self.ctl.control_step(self._model(params, bp, bq), d, cs, a)
+
+        d, cs, od = jax.vmap(world)(state.body_pos, state.body_quat, state.data, state.ctrl, actions)
+        goal, _ = jax.vmap(self.preds.evaluate)(d, jnp.arange(n, dtype=jnp.int32))
+        finite = (jnp.all(jnp.isfinite(d.qpos), axis=1) & jnp.all(jnp.isfinite(d.qvel), axis=1)
+                  & jnp.all(jnp.isfinite(od.qpos), axis=1))
+        overflow = (jnp.reshape(d._impl.overflow, (n,)) & _OVERFLOW_MASK) != 0
+        was_frozen = state.done if self.freeze_done else state.failed
+        failed = state.failed | (~was_frozen & (~finite | overflow))
+        keep_old = was_frozen | failed  # discard this step for these worlds
+
+        def merge(new, old):
+            return jax.vmap(lambda f, a, b: a.where(f, b))(keep_old, new, old)
+
+        d = merge(d, state.data)
+        od = merge(od, state.data)
+        cs = jax.tree.map(lambda a, b: jnp.where(keep_old.reshape((n,) + (1,) * (a.ndim - 1)), b, a),
+                          cs, state.ctrl)
+        goal = goal & ~keep_old
+        success = state.success | goal
+        step = state.step + (~keep_old).astype(jnp.int32)
+        done = state.done | success | failed | (step >= self.horizon)
+        new = state.replace(data=d, ctrl=cs, step=step, goal=goal, success=success, done=done, failed=failed)
+        return new, self.observe(params, state.body_pos, state.body_quat, od)
+
+    def observe(self, params: EnvParams, body_pos: jax.Array, body_quat: jax.Array, data) -> dict:
+        """LIBERO observations of batched data (module docstring). Returns dict of [N, ...] arrays."""
+        eef_pos = data.site_xpos[:, self._site]
+        wxyz = data.xquat[:, self._hand]
+        xyzw = jnp.concatenate([wxyz[:, 1:], wxyz[:, :1]], axis=-1)
+        grip = data.qpos[:, self.ctl.idx.grip_qpos]
+        obs = {
+            "robot0_eef_pos": eef_pos,
+            "robot0_eef_quat": xyzw,
+            "robot0_gripper_qpos": grip,
+            "robot0_joint_pos": data.qpos[:, self.ctl.idx.arm_qpos],
+            "proprio": jnp.concatenate([eef_pos, quat2axisangle(xyzw), grip], axis=-1),
+        }
+        if self.render_images:
+            obs.update(self.render(params, body_pos, body_quat, data))
+        return obs
+
+    def render(self, params: EnvParams, body_pos, body_quat, data) -> dict:
+        """{'<camera>_image': uint8 [N, H, W, 3]} in robosuite's orientation (row 0 = bottom)."""
+        if self._ctx is None:
+            raise ValueError("env was made with render=False")
+        ctx = self._ctx
+
+        def world(bp, bq, d):
+            mw = self._model(params, bp, bq)
+            d = mjx.refit_bvh(mw, d, ctx)
+            rgb, _, _ = mjx.render(mw, d, ctx)
+            return rgb
+
+        rgb = jax.vmap(world)(body_pos, body_quat, data)
+        out = {}
+        for i, cam in enumerate(self.cameras):
+            img = mjx.get_rgb(ctx, i, rgb)  # [N, H, W, 3] float in [0, 1], row 0 = top
+            img = jnp.round(jnp.clip(img, 0.0, 1.0) * 255.0).astype(jnp.uint8)
+            out[f"{cam}_image"] = img[:, ::-1]  # robosuite / OpenGL convention: row 0 = bottom
+        return out
+
+    # ------------------------------------------------------------------------------------------
+    # checked Python API
+    # ------------------------------------------------------------------------------------------
+    def check_init_ids(self, init_ids) -> np.ndarray:
+        a = np.asarray(init_ids)
+        if a.shape != (self.num_worlds,):
+            raise ValueError(f"init_ids must have shape ({self.num_worlds},), got {a.shape}")
+        if a.size and not np.issubdtype(a.dtype, np.integer):
+            if not np.all(np.equal(np.mod(a, 1), 0)):
+                raise ValueError(f"init_ids must be integers, got {a}")
+        a = a.astype(np.int64)
+        if np.any(a < 0) or np.any(a >= self.n_init):
+            raise ValueError(f"init_ids must be in [0, {self.n_init}), got {a.tolist()}")
+        return a.astype(np.int32)
+
+    def reset(self, rng, init_ids, fixture_poses: dict | None = None):
+        """rng: PRNG key or int seed; init_ids: [N] ints in [0, 50).
+        fixture_poses: optional {body_name: (pos[3], quat_wxyz[4])} applied to every world instead
+        of sampling (e.g. LIBERO's seed-0 placement). Returns (State, obs)."""
+        if isinstance(rng, (int, np.integer)):
+            rng = jax.random.PRNGKey(int(rng))
+        ids = jnp.asarray(self.check_init_ids(init_ids))
+        if fixture_poses is None:
+            return self._reset_jit(self.params, rng, ids)
+        bp = np.array(self.mj_model.body_pos, np.float64)
+        bq = np.array(self.mj_model.body_quat, np.float64)
+        for name, (pos, quat) in fixture_poses.items():
+            b = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, name)
+            if b < 0:
+                raise ValueError(f"unknown body {name!r} in fixture_poses")
+            bp[b], bq[b] = pos, quat
+        dt = self.params.mx.body_pos.dtype
+        n = self.num_worlds
+        bp = jnp.broadcast_to(jnp.asarray(bp, dt), (n,) + bp.shape)
+        bq = jnp.broadcast_to(jnp.asarray(bq, dt), (n,) + bq.shape)
+        if not hasattr(self, "_reset_fixed_jit"):
+            self._reset_fixed_jit = jax.jit(self.reset_fn)
+        return self._reset_fixed_jit(self.params, rng, ids, bp, bq)
+
+    def step(self, state: State, actions):
+        """actions [N, 7] (ValueError for a wrong shape or NaN/inf). Returns (State, obs)."""
+        if not isinstance(state, State):
+            raise ValueError(f"state must be a State, got {type(state).__name__}")
+        a = validate_action(actions, batch_shape=(self.num_worlds,))
+        return self._step_jit(self.params, state, jnp.asarray(a))
+
+    def __repr__(self):
+        return (f"LiberoEnv({self.suite!r}, task={self.task_id}, num_worlds={self.num_worlds}, "
+                f"image_hw={self.image_hw}, render={self.render_images})")
+
+
+def make(suite: str, task: int = 0, num_worlds: int = 1, image_size: int | Sequence[int] = 224,
+         render: bool = True, **kwargs) -> LiberoEnv:
+    """Build a batched LIBERO env (see :class:`LiberoEnv` and the module docstring).
+    ValueError for an unknown suite or task id."""
+    return LiberoEnv(suite, task, num_worlds, image_size, render, **kwargs)
+
+
+# ----------------------------------------------------------------------------------------------
+# evaluation protocol (openpi's LIBERO example; LIBERO.md §3 / §12)
+# ----------------------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class EpisodeProtocol:
+    """num_wait dummy steps with ``wait_action`` first (done is ignored during them), then up to
+    ``max_steps`` policy steps (per suite: 220 / 280 / 300 / 520); success = the goal held after
+    any policy step."""
+
+    num_wait: int = NUM_WAIT_STEPS
+    wait_action: tuple[float, ...] = WAIT_ACTION
+    max_steps: dict = dataclasses.field(default_factory=lambda: dict(MAX_STEPS))
+
+    def steps_for(self, suite: str) -> int:
+        return int(self.max_steps[suite])
+
+
+def run_episode(env: LiberoEnv, policy: Callable[[dict, int], Any], rng=0, init_ids=None,
+                protocol: EpisodeProtocol | None = None, callback: Callable | None = None,
+                fixture_poses: dict | None = None) -> dict:
+    """Run one batched episode with the evaluation protocol.
+
+    policy(obs, t) -> actions [N, 7] (numpy or jax), t = policy step index from 0.
+    init_ids: [N] (default arange(N) % 50). callback(t, state, obs), optional, after every step.
+    Returns {'success' [N] bool, 'failed' [N] bool, 'steps' [N] int (policy steps until done or the
+    limit), 'state', 'obs'}.
+    """
+    protocol = protocol or EpisodeProtocol()
+    n = env.num_worlds
+    if init_ids is None:
+        init_ids = np.arange(n) % env.n_init
+    state, obs = env.reset(rng, init_ids, fixture_poses=fixture_poses)
+    wait = np.tile(np.asarray(protocol.wait_action, np.float32), (n, 1))
+    for t in range(protocol.num_wait):
+        state, obs = env.step(state, wait)
+        if callback is not None:
+            callback(-protocol.num_wait + t, state, obs)
+    # openpi ignores done during the waits; start the policy phase with clean flags
+    state = state.replace(success=jnp.zeros(n, bool), done=state.failed, goal=jnp.zeros(n, bool))
+    success = np.zeros(n, bool)
+    steps = np.zeros(n, np.int64)
+    for t in range(protocol.steps_for(env.suite)):
+        active = ~np.asarray(state.done)
+        if not active.any():
+            break
+        state, obs = env.step(state, policy(obs, t))
+        steps += active
+        success |= np.asarray(state.goal) & active
+        if callback is not None:
+            callback(t, state, obs)
+    return {"success": success, "failed": np.asarray(state.failed), "steps": steps, "state": state, "obs": obs}
