@@ -756,23 +756,24 @@ def load_scene(scene_dir: str | Path, *, pedestal_collision: bool = True) -> tup
     return model, info
 
 
-def _load_model(scene_xml: Path, placements, mounted: bool, object_prefixes: tuple[str, ...],
-                pedestal_collision: bool, xml_frames: dict | None = None):
-    """MjSpec edits applied at every load: LIBERO's options, default fixture poses, robosuite's
-    reset-time site hiding, optional pedestal switch. Returns (model, fixture XML frames)."""
-    spec = mujoco.MjSpec.from_file(str(scene_xml))
-    opt = spec.option
+def apply_libero_options(opt) -> None:
+    """LIBERO's MuJoCo options (LIBERO.md §2) on an MjSpec option struct."""
     opt.timestep = 0.002
     opt.integrator = mujoco.mjtIntegrator.mjINT_EULER
     opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     opt.impratio = 20.0
     opt.solver = mujoco.mjtSolver.mjSOL_NEWTON
-    opt.iterations = 100
-    opt.ls_iterations = 50
-    opt.tolerance = 1e-8
-    opt.density = 1.2
-    opt.viscosity = 2e-5
+    opt.iterations, opt.ls_iterations, opt.tolerance = 100, 50, 1e-8
+    opt.density, opt.viscosity = 1.2, 2e-5
     opt.gravity = [0.0, 0.0, -9.81]
+
+
+def _load_model(scene_xml: Path, placements, mounted: bool, object_prefixes: tuple[str, ...],
+                pedestal_collision: bool, xml_frames: dict | None = None):
+    """MjSpec edits applied at every load: LIBERO's options, default fixture poses, robosuite's
+    reset-time site hiding, optional pedestal switch. Returns (model, fixture XML frames)."""
+    spec = mujoco.MjSpec.from_file(str(scene_xml))
+    apply_libero_options(spec.option)
     frames = {}
     for p in placements:
         b = spec.body(p.body)

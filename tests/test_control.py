@@ -20,6 +20,7 @@ from mujoco import mjx  # noqa: E402
 
 from mjx_envs import control  # noqa: E402
 from mjx_envs.control import OSCConfig, OSCController, validate_action  # noqa: E402
+from mjx_envs.scene import apply_libero_options  # noqa: E402
 
 CFG = OSCConfig()
 GRIPPER_INIT = CFG.gripper_init_qpos  # PandaGripper.init_qpos
@@ -76,14 +77,7 @@ def build_panda() -> mujoco.MjModel:
     w = mujoco.MjSpec()
     w.compiler.degree = False
     w.compiler.autolimits = True
-    o = w.option
-    o.timestep = 0.002
-    o.integrator = mujoco.mjtIntegrator.mjINT_EULER
-    o.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
-    o.impratio = 20.0
-    o.solver = mujoco.mjtSolver.mjSOL_NEWTON
-    o.iterations, o.ls_iterations, o.tolerance = 100, 50, 1e-8
-    o.density, o.viscosity = 1.2, 2e-5
+    apply_libero_options(w.option)
     w.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3, 3, 0.125])
     w.attach(robot, prefix="robot0_", frame=w.worldbody.add_frame(pos=list(BASE_POS)))
     w.attach(grip, prefix="gripper0_", frame=w.body("robot0_right_hand").add_frame())
