@@ -25,8 +25,8 @@ from forewam_jax.action_dit import action_dit_spec
 from forewam_jax.config import ROUTINGS, ForeWAMConfig
 from forewam_jax.layers import attention, dense, dense_spec, materialize, rope_angles
 from forewam_jax.video_dit import (block_modulation, block_post, cross_kv, grid_positions, head,
-                                   patchify, video_dit_spec, self_qkv, text_embed, time_embed,
-                                   unpatchify)
+                                   patchify, run_blocks, self_qkv, text_embed, time_embed, unpatchify,
+                                   video_dit_spec)
 
 
 @flax.struct.dataclass
@@ -226,16 +226,8 @@ def video_forward(params: dict, z_substrate: jax.Array, context: jax.Array, sigm
     lay = token_layout(config)
     x, temb, e0, ctx = _embed_video(params, z_substrate, context, sigma_future, config)
     angles = rope_angles(jnp.asarray(lay.video_positions), cfg.head_dim, cfg.rope_theta)
-    mask = jnp.asarray(lay.video_mask)
-
-    def layer(x, bp):
-        mod = block_modulation(bp, e0)
-        q, k, v = self_qkv(bp, x, mod, lay.video_segments, angles, cfg.num_heads, cfg.eps, dtype)
-        out = attention(q, k, v, mask)
-        ck, cv = cross_kv(bp["cross_attn"], ctx, cfg.num_heads, cfg.eps, dtype)
-        return block_post(bp, x, out, mod, lay.video_segments, ck, cv, cfg.num_heads, cfg.eps, dtype), (k, v)
-
-    x, (k, v) = jax.lax.scan(layer, x, params["video_dit"]["blocks"])
+    x, (k, v) = run_blocks(params["video_dit"]["blocks"], x, e0, lay.video_segments, angles, lay.video_mask,
+                           ctx, cfg, dtype)
     c, r = config.tokens_per_frame, config.num_registers
     vel = _video_head(params, x, temb, config) if with_head else None
     return VideoOutput(k=k, v=v, registers=x[:, c:c + r], velocity=vel)
