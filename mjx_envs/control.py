@@ -86,12 +86,16 @@ class ControllerState(NamedTuple):
     gripper: [2] PandaGripper ``current_action`` (in [-1, 1]).
     stale: [] bool, True until the first control step after a LIBERO-style reset (robosuite's
     controller then still holds the robot state cached at reset; see ``libero_reset``).
+    q0: [7] the robot's init_qpos (reset configuration and null-space posture target), or None
+    for ``OSCConfig.init_qpos``. Per world so that LIBERO-Plus's robot-init perturbation (robot
+    classes with other init_qpos) runs in one batch.
     """
 
     goal_pos: jax.Array
     goal_ori: jax.Array
     gripper: jax.Array
     stale: jax.Array
+    q0: jax.Array | None = None
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -249,25 +253,30 @@ class OSCController:
             return mjx.forward(model, data)
         return mjx.com_pos(model, mjx.kinematics(model, data))
 
-    def controller_reset(self, data, goal_ori: jax.Array | None = None) -> ControllerState:
-        """Goal = current eef pose (data must be fresh), gripper current_action = 0, not stale."""
+    def controller_reset(self, data, goal_ori: jax.Array | None = None, q0: jax.Array | None = None
+                         ) -> ControllerState:
+        """Goal = current eef pose (data must be fresh), gripper current_action = 0, not stale.
+        q0: [7] per-world init_qpos (None: config.init_qpos)."""
         pos, rot = self.eef_pose(data)
         if goal_ori is not None:
             rot = jnp.asarray(goal_ori, rot.dtype)
+        if q0 is not None:
+            q0 = jnp.asarray(q0, pos.dtype)
         return ControllerState(goal_pos=pos, goal_ori=rot, gripper=jnp.zeros(2, pos.dtype),
-                               stale=jnp.array(False))
+                               stale=jnp.array(False), q0=q0)
 
-    def reset_config_data(self, model, data):
+    def reset_config_data(self, model, data, q0: jax.Array | None = None):
         """Refreshed copy of ``data`` with the robot as robosuite's ``reset()`` leaves it: arm at
-        config.init_qpos, fingers at gripper_init_qpos, robot velocities 0 (other bodies untouched;
-        they do not enter the controller)."""
+        q0 (default config.init_qpos), fingers at gripper_init_qpos, robot velocities 0 (other
+        bodies untouched; they do not enter the controller)."""
         dt = data.qpos.dtype
-        qpos = data.qpos.at[self.idx.arm_qpos].set(jnp.asarray(self._q0, dt))
+        q0 = jnp.asarray(self._q0 if q0 is None else q0, dt)
+        qpos = data.qpos.at[self.idx.arm_qpos].set(q0)
         qpos = qpos.at[self.idx.grip_qpos].set(jnp.asarray(self.config.gripper_init_qpos, dt))
         qvel = data.qvel.at[self.idx.arm_dof].set(0.0).at[self.idx.grip_dof].set(0.0)
         return self.refresh(model, data.replace(qpos=qpos, qvel=qvel))
 
-    def libero_reset(self, model, data) -> ControllerState:
+    def libero_reset(self, model, data, q0: jax.Array | None = None) -> ControllerState:
         """Controller state as LIBERO has it after ``env.reset(); env.set_init_state(s)``.
 
         robosuite builds the controller at reset (robot at init_qpos, zero velocity) and caches
@@ -277,9 +286,10 @@ class OSCController:
         * in the FIRST control step, the goal position is set from the cached eef position at
           init_qpos (+ delta), and the first substep's torques use the cached J, M, bias, q, qd.
           (``controller.update()`` only refreshes after a ``run_controller``.) Afterwards all fresh.
-        ``data`` is the state after set_init_state; only its robot-independent parts are used."""
-        ds = self.reset_config_data(model, data)
-        st = self.controller_reset(ds)
+        ``data`` is the state after set_init_state; only its robot-independent parts are used.
+        q0: [7] the robot class's init_qpos (None: config.init_qpos)."""
+        ds = self.reset_config_data(model, data, q0)
+        st = self.controller_reset(ds, q0=q0)
         return st._replace(stale=jnp.array(bool(self.config.first_step_quirk)))
 
     def init_goal_ori(self, model, data) -> jax.Array:
@@ -326,7 +336,7 @@ class OSCController:
         null = jnp.eye(7, dtype=mm.dtype) - jbar @ jfull
 
         tau = jp.T @ (lam_pos @ force) + jr.T @ (lam_ori @ torque) + bias
-        q0 = jnp.asarray(self._q0, q.dtype)
+        q0 = jnp.asarray(self._q0 if state.q0 is None else state.q0, q.dtype)
         pose = mm @ (c.nullspace_kp * (q0 - q) - c.nullspace_kd * qd)
         tau = tau + null.T @ pose
         if c.clip_torques:
@@ -370,7 +380,7 @@ class OSCController:
         tau0 = jnp.zeros(7, data.qpos.dtype)
         stale = jnp.asarray(prev.stale)
         if self.config.first_step_quirk:
-            ds = self.reset_config_data(model, data)
+            ds = self.reset_config_data(model, data, prev.q0)
             goal_s = self.set_goal(prev, ds, action)
             cstate = jax.tree.map(lambda a, b: jnp.where(stale, a, b), goal_s, cstate)
             tau0 = self.arm_torques(model, ds, cstate)

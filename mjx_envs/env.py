@@ -96,6 +96,7 @@ from flax import struct
 from mujoco import mjx
 from mujoco.mjx._src import math as mjx_math
 
+from mjx_envs import perturb as _perturb
 from mjx_envs.control import ControllerState, OSCConfig, OSCController, validate_action
 from mjx_envs.predicates import GoalPredicates, compile_goal
 from mjx_envs.scene import POLICY_CAMERAS, PortSettings, build_scene, fixture_placement_arrays
@@ -124,6 +125,7 @@ class State:
     body_pos [N, nbody, 3], body_quat [N, nbody, 4]: per-world model poses (fixture placement).
     step [N] int32: env steps taken.  goal, success, done, failed [N] bool (module docstring).
     init_id [N] int32: the LIBERO init-state row.  rng [N, 2] uint32: per-world PRNG keys.
+    perturb: the worlds' :class:`mjx_envs.perturb.Perturbation` (nominal unless given to reset).
     """
 
     data: Any
@@ -137,6 +139,7 @@ class State:
     failed: jax.Array
     init_id: jax.Array
     rng: jax.Array
+    perturb: _perturb.Perturbation
 
 
 @struct.dataclass
@@ -218,7 +221,8 @@ class LiberoEnv:
                  njmax: int = NJMAX_PER_WORLD, randomize_fixtures: bool = True, horizon: int | None = None,
                  freeze_done: bool = True, cameras: Sequence[str] = POLICY_CAMERAS,
                  settings: PortSettings | None = None, osc_config: OSCConfig = OSCConfig(),
-                 scene: tuple | None = None, init_states: np.ndarray | None = None):
+                 scene: tuple | None = None, init_states: np.ndarray | None = None,
+                 robot_init_joints: bool = False):
         self.task = get_task(suite, task)  # ValueError for unknown suite / task id
         if not isinstance(num_worlds, (int, np.integer)) or num_worlds < 1:
             raise ValueError(f"num_worlds must be a positive int, got {num_worlds!r}")
@@ -233,6 +237,9 @@ class LiberoEnv:
         self.cameras = tuple(cameras)
         self.randomize_fixtures = bool(randomize_fixtures)
         self.freeze_done = bool(freeze_done)
+        # robot-init perturbation: False = LIBERO-Plus (joints from the init state, dq acts through
+        # the controller's reset pose and null-space target); True = also start the joints at +dq.
+        self.robot_init_joints = bool(robot_init_joints)
         self.language = self.task.language
         self.max_steps = self.task.max_steps
         self.horizon = int(horizon) if horizon is not None else self.max_steps + NUM_WAIT_STEPS
@@ -250,6 +257,7 @@ class LiberoEnv:
         if self._hand < 0:
             raise ValueError(f"model has no body {EEF_BODY!r}")
         self._fix = {k: np.asarray(v) for k, v in fixture_placement_arrays(m, info).items()}
+        self.targets = _perturb.Targets.from_model(m, info)
         self._static_geoms = _static_fixture_geoms(m, self._fix["body_id"])
 
         rows = np.asarray(self.task.init_states() if init_states is None else init_states, np.float64)
@@ -319,21 +327,50 @@ class LiberoEnv:
         return d.replace(geom_xpos=d.geom_xpos.at[g].set(pos.astype(d.geom_xpos.dtype)),
                          geom_xmat=d.geom_xmat.at[g].set(mat.reshape(d.geom_xmat[g].shape).astype(d.geom_xmat.dtype)))
 
+    def nominal_perturbation(self) -> _perturb.Perturbation:
+        """The unperturbed :class:`~mjx_envs.perturb.Perturbation` of all worlds."""
+        return _perturb.nominal(self.targets, self.num_worlds, self.params.mx.body_pos.dtype)
+
+    def _apply_layout(self, bp, qpos, shift, fixture_shift):
+        """Move each placement group by its xy shift [G, 2]: fixture body pose and the free-joint
+        positions of the objects that start on / in it (or the lone object); fixture_shift [G, 2]
+        moves the fixture body only."""
+        t = self.targets
+        for g, (body, qadr) in enumerate(zip(t.group_body, t.group_qadr)):
+            dxy = shift[g].astype(qpos.dtype)
+            if body >= 0:
+                bp = bp.at[int(body), :2].add((dxy + fixture_shift[g].astype(qpos.dtype)).astype(bp.dtype))
+            for a in qadr:
+                qpos = qpos.at[a:a + 2].add(dxy)
+        return bp, qpos
+
     def reset_fn(self, params: EnvParams, rng: jax.Array, init_ids: jax.Array,
-                 body_pos: jax.Array | None = None, body_quat: jax.Array | None = None):
+                 body_pos: jax.Array | None = None, body_quat: jax.Array | None = None,
+                 perturb: _perturb.Perturbation | None = None):
         """Pure reset. rng: PRNG key; init_ids [N] int32 (not range-checked here).
         body_pos/body_quat [N, nbody, 3/4]: optional fixed model poses (else sampled).
+        perturb: per-world :class:`~mjx_envs.perturb.Perturbation` (default nominal): the robot
+        offsets and layout shifts act here; camera, light, background and noise in ``observe``.
         Returns (State, obs)."""
         n = self.num_worlds
         keys = jax.random.split(rng, n)
         init_ids = jnp.asarray(init_ids, jnp.int32)
+        if perturb is None:
+            perturb = self.nominal_perturbation()
+        q_nom = jnp.asarray(self.ctl._q0, params.template.qpos.dtype)
+        arm = jnp.asarray(self.ctl.idx.arm_qpos)
 
-        def world(key, iid, bp, bq):
+        def world(key, iid, bp, bq, pt):
             kf, kw = jax.random.split(key)
             if bp is None:
                 bp, bq = self.sample_fixture_poses(params, kf)
             t = params.template
-            d = t.replace(qpos=params.init_qpos[iid], qvel=params.init_qvel[iid], time=params.init_time[iid],
+            qpos = params.init_qpos[iid]
+            dq = pt.robot_dq.astype(qpos.dtype)
+            if self.robot_init_joints:
+                qpos = qpos.at[arm].add(dq)
+            bp, qpos = self._apply_layout(bp, qpos, pt.shift, pt.fixture_shift)
+            d = t.replace(qpos=qpos, qvel=params.init_qvel[iid], time=params.init_time[iid],
                           ctrl=jnp.zeros_like(t.ctrl), act=jnp.zeros_like(t.act),
                           qacc_warmstart=jnp.zeros_like(t.qacc_warmstart))
             mw = self._model(params, bp, bq)
@@ -343,17 +380,17 @@ class LiberoEnv:
                 # kinematics skips them: place the moved fixtures' geoms here, then collide again.
                 d = self._place_static_geoms(params, d)
                 d = mjx.forward(mw, d)
-            cs = self.ctl.libero_reset(mw, d)
+            cs = self.ctl.libero_reset(mw, d, q_nom + dq)
             return d, cs, bp, bq, kw
 
         if body_pos is None:
-            d, cs, bp, bq, kw = jax.vmap(lambda k, i: world(k, i, None, None))(keys, init_ids)
+            d, cs, bp, bq, kw = jax.vmap(lambda k, i, pt: world(k, i, None, None, pt))(keys, init_ids, perturb)
         else:
-            d, cs, bp, bq, kw = jax.vmap(world)(keys, init_ids, body_pos, body_quat)
+            d, cs, bp, bq, kw = jax.vmap(world)(keys, init_ids, body_pos, body_quat, perturb)
         z = jnp.zeros(n, bool)
         state = State(data=d, ctrl=cs, body_pos=bp, body_quat=bq, step=jnp.zeros(n, jnp.int32), goal=z,
-                      success=z, done=z, failed=z, init_id=init_ids, rng=kw)
-        return state, self.observe(params, bp, bq, d)
+                      success=z, done=z, failed=z, init_id=init_ids, rng=kw, perturb=perturb)
+        return state, self.observe(params, bp, bq, d, perturb, self._noise_keys(state))
 
     def step_fn(self, params: EnvParams, state: State, actions: jax.Array):
         """Pure step. actions [N, 7] (finite, already validated). Returns (State, obs)."""
@@ -384,10 +421,17 @@ class LiberoEnv:
         step = state.step + (~keep_old).astype(jnp.int32)
         done = state.done | success | failed | (step >= self.horizon)
         new = state.replace(data=d, ctrl=cs, step=step, goal=goal, success=success, done=done, failed=failed)
-        return new, self.observe(params, state.body_pos, state.body_quat, od)
+        return new, self.observe(params, state.body_pos, state.body_quat, od, state.perturb, self._noise_keys(new))
 
-    def observe(self, params: EnvParams, body_pos: jax.Array, body_quat: jax.Array, data) -> dict:
-        """LIBERO observations of batched data (module docstring). Returns dict of [N, ...] arrays."""
+    @staticmethod
+    def _noise_keys(state: State) -> jax.Array:
+        """Per-world, per-step keys of the sensor-noise axis: [N, 2]."""
+        return jax.vmap(jax.random.fold_in)(state.rng, state.step)
+
+    def observe(self, params: EnvParams, body_pos: jax.Array, body_quat: jax.Array, data,
+                perturb: _perturb.Perturbation | None = None, noise_keys: jax.Array | None = None) -> dict:
+        """LIBERO observations of batched data (module docstring). Returns dict of [N, ...] arrays.
+        perturb: camera / light / background act on the render, noise on the agentview image."""
         eef_pos = data.site_xpos[:, self._site]
         wxyz = data.xquat[:, self._hand]
         xyzw = jnp.concatenate([wxyz[:, 1:], wxyz[:, :1]], axis=-1)
@@ -400,22 +444,50 @@ class LiberoEnv:
             "proprio": jnp.concatenate([eef_pos, quat2axisangle(xyzw), grip], axis=-1),
         }
         if self.render_images:
-            obs.update(self.render(params, body_pos, body_quat, data))
+            if perturb is None:
+                perturb = self.nominal_perturbation()
+            obs.update(self.render(params, body_pos, body_quat, data, perturb))
+            if noise_keys is not None and "agentview" in self.cameras:
+                from mjx_envs.corruptions import corrupt_batch
+
+                img = obs["agentview_image"]
+                noisy = corrupt_batch(img, perturb.noise_id, noise_keys)
+                # skip the corruption kernels entirely when no world has noise
+                obs["agentview_image"] = jax.lax.cond(jnp.any(perturb.noise_id > 0), lambda: noisy, lambda: img)
         return obs
 
-    def render(self, params: EnvParams, body_pos, body_quat, data) -> dict:
-        """{'<camera>_image': uint8 [N, H, W, 3]} in robosuite's orientation (row 0 = bottom)."""
+    def render(self, params: EnvParams, body_pos, body_quat, data,
+               perturb: _perturb.Perturbation | None = None) -> dict:
+        """{'<camera>_image': uint8 [N, H, W, 3]} in robosuite's orientation (row 0 = bottom).
+        perturb: per-world agentview pose, lights and background materials (default nominal)."""
         if self._ctx is None:
             raise ValueError("env was made with render=False")
         ctx = self._ctx
+        if perturb is None:
+            perturb = self.nominal_perturbation()
+        t = self.targets
+        mats, cols = jnp.asarray(t.mats), jnp.asarray(t.mat_col)
 
-        def world(bp, bq, d):
+        def world(bp, bq, d, pt):
             mw = self._model(params, bp, bq)
+            mw = mw.replace(
+                light_diffuse=pt.light_diffuse.astype(mw.light_diffuse.dtype),
+                light_ambient=pt.light_ambient.astype(mw.light_ambient.dtype),
+                light_specular=pt.light_specular.astype(mw.light_specular.dtype),
+                light_castshadow=pt.light_castshadow.astype(mw.light_castshadow.dtype),
+                mat_texid=mw.mat_texid.at[mats, cols].set(pt.mat_texid.astype(mw.mat_texid.dtype)),
+                mat_rgba=mw.mat_rgba.at[mats].set(pt.mat_rgba.astype(mw.mat_rgba.dtype)))
+            c = t.camera
+            cam_mat = mjx_math.quat_to_mat(pt.cam_quat.astype(d.cam_xmat.dtype))
+            impl = d._impl.replace(light_xpos=pt.light_pos.astype(d._impl.light_xpos.dtype),
+                                   light_xdir=pt.light_dir.astype(d._impl.light_xdir.dtype))
+            d = d.replace(cam_xpos=d.cam_xpos.at[c].set(pt.cam_pos.astype(d.cam_xpos.dtype)),
+                          cam_xmat=d.cam_xmat.at[c].set(cam_mat.reshape(d.cam_xmat[c].shape)), _impl=impl)
             d = mjx.refit_bvh(mw, d, ctx)
             rgb, _, _ = mjx.render(mw, d, ctx)
             return rgb
 
-        rgb = jax.vmap(world)(body_pos, body_quat, data)
+        rgb = jax.vmap(world)(body_pos, body_quat, data, perturb)
         out = {}
         for i, cam in enumerate(self.cameras):
             img = mjx.get_rgb(ctx, i, rgb)  # [N, H, W, 3] float in [0, 1], row 0 = top
@@ -438,15 +510,32 @@ class LiberoEnv:
             raise ValueError(f"init_ids must be in [0, {self.n_init}), got {a.tolist()}")
         return a.astype(np.int32)
 
-    def reset(self, rng, init_ids, fixture_poses: dict | None = None):
+    def check_perturbation(self, perturb) -> _perturb.Perturbation:
+        """ValueError unless ``perturb`` is a Perturbation with this env's shapes."""
+        if not isinstance(perturb, _perturb.Perturbation):
+            raise ValueError(f"perturb must be a mjx_envs.perturb.Perturbation, got {type(perturb).__name__}")
+        ref = self.nominal_perturbation()
+        for f in dataclasses.fields(ref):
+            a, b = getattr(perturb, f.name), getattr(ref, f.name)
+            if tuple(np.shape(a)) != tuple(b.shape):
+                raise ValueError(f"perturb.{f.name} has shape {tuple(np.shape(a))}, expected {tuple(b.shape)} "
+                                 f"for {self.num_worlds} worlds of {self.suite} task {self.task_id}")
+        return perturb
+
+    def reset(self, rng, init_ids, fixture_poses: dict | None = None,
+              perturb: _perturb.Perturbation | None = None):
         """rng: PRNG key or int seed; init_ids: [N] ints in [0, 50).
         fixture_poses: optional {body_name: (pos[3], quat_wxyz[4])} applied to every world instead
-        of sampling (e.g. LIBERO's seed-0 placement). Returns (State, obs)."""
+        of sampling (e.g. LIBERO's seed-0 placement).
+        perturb: optional per-world Perturbation (``mjx_envs.perturb``). Returns (State, obs)."""
         if isinstance(rng, (int, np.integer)):
             rng = jax.random.PRNGKey(int(rng))
         ids = jnp.asarray(self.check_init_ids(init_ids))
+        if perturb is None:
+            perturb = self.nominal_perturbation()
+        perturb = self.check_perturbation(perturb)
         if fixture_poses is None:
-            return self._reset_jit(self.params, rng, ids)
+            return self._reset_jit(self.params, rng, ids, None, None, perturb)
         bp = np.array(self.mj_model.body_pos, np.float64)
         bq = np.array(self.mj_model.body_quat, np.float64)
         for name, (pos, quat) in fixture_poses.items():
@@ -460,7 +549,7 @@ class LiberoEnv:
         bq = jnp.broadcast_to(jnp.asarray(bq, dt), (n,) + bq.shape)
         if not hasattr(self, "_reset_fixed_jit"):
             self._reset_fixed_jit = jax.jit(self.reset_fn)
-        return self._reset_fixed_jit(self.params, rng, ids, bp, bq)
+        return self._reset_fixed_jit(self.params, rng, ids, bp, bq, perturb)
 
     def step(self, state: State, actions):
         """actions [N, 7] (ValueError for a wrong shape or NaN/inf). Returns (State, obs)."""
@@ -500,8 +589,9 @@ class EpisodeProtocol:
 
 def run_episode(env: LiberoEnv, policy: Callable[[dict, int], Any], rng=0, init_ids=None,
                 protocol: EpisodeProtocol | None = None, callback: Callable | None = None,
-                fixture_poses: dict | None = None) -> dict:
-    """Run one batched episode with the evaluation protocol.
+                fixture_poses: dict | None = None, perturb=None) -> dict:
+    """Run one batched episode with the evaluation protocol (``perturb``: optional per-world
+    :class:`mjx_envs.perturb.Perturbation`).
 
     policy(obs, t) -> actions [N, 7] (numpy or jax), t = policy step index from 0.
     init_ids: [N] (default arange(N) % 50). callback(t, state, obs), optional, after every step.
@@ -512,7 +602,7 @@ def run_episode(env: LiberoEnv, policy: Callable[[dict, int], Any], rng=0, init_
     n = env.num_worlds
     if init_ids is None:
         init_ids = np.arange(n) % env.n_init
-    state, obs = env.reset(rng, init_ids, fixture_poses=fixture_poses)
+    state, obs = env.reset(rng, init_ids, fixture_poses=fixture_poses, perturb=perturb)
     wait = np.tile(np.asarray(protocol.wait_action, np.float32), (n, 1))
     for t in range(protocol.num_wait):
         state, obs = env.step(state, wait)

@@ -123,9 +123,16 @@ class PortSettings:
     texture_px: int = 256
     pedestal_collision: bool = True
     cache: bool = True
+    # The background bank: every texture of LIBERO's ``assets/textures`` added as an (unused) 2-D
+    # texture + material named ``bg_<stem>``, downscaled to ``background_px``, so that the
+    # background perturbation can swap floor / wall / table textures per world
+    # (``mjx_envs.perturb``) without rebuilding the model. Render-only; physics unchanged.
+    background_bank: bool = True
+    background_px: int = 128
 
     def cache_fields(self) -> dict:
-        return {"max_faces": self.max_faces, "texture_px": self.texture_px}
+        return {"max_faces": self.max_faces, "texture_px": self.texture_px,
+                "background_bank": self.background_bank, "background_px": self.background_px}
 
 
 @dataclass(frozen=True)
@@ -485,6 +492,25 @@ def compose_xml(problem: Problem) -> tuple[str, dict]:
     return ET.tostring(world, encoding="unicode"), facts
 
 
+BACKGROUND_PREFIX = "bg_"
+
+
+def background_textures() -> list[Path]:
+    """LIBERO's scene texture set (``assets/textures/*.png``), sorted by name."""
+    return sorted((sources.asset_root() / "textures").glob("*.png"))
+
+
+def _add_background_bank(xml: str) -> str:
+    """Append the background bank (see ``PortSettings.background_bank``) to a composed MJCF."""
+    root = ET.fromstring(xml)
+    asset = root.find("asset")
+    for f in background_textures():
+        name = BACKGROUND_PREFIX + f.stem
+        ET.SubElement(asset, "texture", {"name": name, "type": "2d", "file": str(f)})
+        ET.SubElement(asset, "material", {"name": name, "texture": name})
+    return ET.tostring(root, encoding="unicode")
+
+
 # ==============================================================================================
 # Port: decimate visual meshes, downscale textures, write the cache
 # ==============================================================================================
@@ -652,6 +678,8 @@ def _port(xml: str, out_dir: Path, settings: PortSettings) -> dict:
                 raise sources.SourceError(f"cannot read texture {src}")
             h, w = img.shape[:2]
             s = settings.texture_px
+            if (node.get("name") or "").startswith(BACKGROUND_PREFIX):
+                s = settings.background_px
             if s > 0 and max(h, w) > s:
                 k = s / max(h, w)
                 img = cv2.resize(img, (max(1, round(w * k)), max(1, round(h * k))), interpolation=cv2.INTER_AREA)
@@ -724,6 +752,8 @@ def build_scene(suite: str, task_id: int, *, settings: PortSettings | None = Non
     if settings.cache and scene_xml.exists() and info_file.exists():
         return load_scene(out_dir, pedestal_collision=settings.pedestal_collision)
     xml, facts = compose_xml(problem)
+    if settings.background_bank:
+        xml = _add_background_bank(xml)
     if not (settings.cache and scene_xml.exists() and stats_file.exists()):
         tmp = out_dir.with_name(out_dir.name + f".tmp{os.getpid()}")
         shutil.rmtree(tmp, ignore_errors=True)
