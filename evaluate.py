@@ -1,16 +1,12 @@
 """`python evaluate.py --perturb camera`: vectorised LIBERO / LIBERO-Plus evaluation in MJX.
 
-Evaluation lands with the evaluation issue; until then this entry point says so instead of pretending.
+Flags are parsed here; everything else is in :mod:`mjx_envs.evaluation`. Run
+``python evaluate.py --help`` for the list.
 """
 
 import sys
 
-
-def main(argv=None) -> int:
-    print("evaluate.py: LIBERO evaluation is not yet available in this version of forewam-jax.",
-          file=sys.stderr)
-    return 2
-
+from mjx_envs.cli import main
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -87,3 +87,87 @@ def make_policy_fn(config: ForeWAMConfig, num_steps: int = 10, *, jit: bool = Tr
         return policy_apply(params, obs, rng, config=config, num_steps=num_steps)
 
     return jax.jit(policy_fn) if jit else policy_fn
+
+
+class CheckpointPolicy:
+    """A trained ForeWAM checkpoint as an evaluation policy (``evaluate.py --policy forewam:CKPT``).
+
+    Called as ``policy(obs, ctx) -> actions [N, horizon, 7]`` with the env's observation dict
+    (``agentview_image``, ``robot0_eye_in_hand_image`` uint8 [N, H, W, 3] in robosuite's orientation,
+    as LIBERO datasets store them; ``proprio`` [N, 8]) and ``ctx.instructions`` / ``ctx.rng``. All
+    worlds go through one jitted call. Instructions are embedded once each: from ``text_cache`` (a
+    ``python -m forewam_jax.text embed`` file) when given, else with the labelled fallback encoder
+    (NOT a language model; a warning says so). If the checkpoint's meta holds ``action_stats``
+    (mean/std of the training actions), actions are un-normalised with them.
+    """
+
+    def __init__(self, ckpt_dir: str, num_steps: int = 10, seed: int = 0, text_cache: str | None = None):
+        import os
+        import sys
+
+        import numpy as np
+
+        from forewam_jax.train.checkpoint import model_config_from_dict, restore_latest
+
+        if not os.path.isdir(ckpt_dir):
+            raise ValueError(f"checkpoint folder {ckpt_dir!r} does not exist")
+        restored = restore_latest(ckpt_dir)
+        if restored is None:
+            raise ValueError(f"{ckpt_dir!r} holds no finished checkpoint")
+        state, meta = restored
+        self.config = model_config_from_dict(meta["model_config"])
+        h, w = self.config.image_size
+        if h != w:
+            raise ValueError(f"checkpoint {ckpt_dir} expects {h}x{w} views; the env renders square images")
+        self.image_size = h
+        self.params = state.params
+        self.num_steps = int(num_steps)
+        self.fn = make_policy_fn(self.config, self.num_steps)
+        self.name = f"forewam:{os.path.basename(os.path.normpath(ckpt_dir))}@{meta['step']}:{self.num_steps}steps"
+        stats = meta.get("action_stats")
+        self._mean = None if not stats else np.asarray(stats["mean"], np.float32)
+        self._std = None if not stats else np.asarray(stats["std"], np.float32)
+        self._contexts: dict[str, np.ndarray] = {}
+        self._encoder = None
+        if text_cache:
+            from forewam_jax.text import load_context_cache
+
+            self._contexts, _ = load_context_cache(text_cache)
+        else:
+            print("[forewam] no --text-cache: instructions are embedded with the labelled fallback encoder "
+                  "(random, NOT umT5)", file=sys.stderr)
+        self._seed = seed
+
+    def _context(self, texts) -> "np.ndarray":
+        import numpy as np
+
+        from forewam_jax.text import TextEncoder
+
+        missing = sorted({t for t in texts if t not in self._contexts})
+        if missing:
+            if self._encoder is None:
+                self._encoder = TextEncoder.fallback(self.config.video.text_dim, seed=self._seed)
+            for t, c in zip(missing, self._encoder.encode(missing)):
+                self._contexts[t] = c
+        rows = [self._contexts[t][: self.config.video.text_len] for t in texts]
+        out = np.zeros((len(rows), max(len(r) for r in rows), rows[0].shape[-1]), np.float32)
+        for i, r in enumerate(rows):
+            out[i, : len(r)] = r
+        return out
+
+    def __call__(self, obs, ctx):
+        import numpy as np
+
+        images = jnp.stack([jnp.asarray(obs["agentview_image"]), jnp.asarray(obs["robot0_eye_in_hand_image"])], 1)
+        batch = {"images": images, "proprio": jnp.asarray(obs["proprio"], jnp.float32),
+                 "text_context": jnp.asarray(self._context(ctx.instructions))}
+        a = np.asarray(self.fn(self.params, batch, ctx.rng))
+        if self._mean is not None:
+            a = a * self._std + self._mean
+        return a
+
+
+def load_checkpoint_policy(ckpt_dir: str, num_steps: int = 10, seed: int = 0, text_cache: str | None = None
+                           ) -> CheckpointPolicy:
+    """``forewam:CKPT`` of evaluate.py (see :class:`CheckpointPolicy`)."""
+    return CheckpointPolicy(ckpt_dir, num_steps=num_steps, seed=seed, text_cache=text_cache)

@@ -1,0 +1,84 @@
+"""Evaluation throughput: episodes per hour of the batched LIBERO harness (zero/random/scripted policy).
+
+    python bench/eval_throughput.py --bundle .gpu/scenes --suites libero_object --tasks 0 --worlds 10 25 50
+
+Runs `mjx_envs.evaluation.run_evaluation` per worlds-per-batch setting (fresh output folders) and
+reports wall time, the part spent building envs and compiling (first batch of each task), episodes
+per hour, and the projection to the full LIBERO (2,000 episodes: 4 suites x 10 tasks x 50) from the
+measured per-task cost. Prints a table and writes JSON (`--json`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+import jax  # noqa: E402
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--suites", nargs="+", default=["libero_object"])
+    ap.add_argument("--tasks", type=int, nargs="+", default=[0])
+    ap.add_argument("--worlds", type=int, nargs="+", default=[50])
+    ap.add_argument("--episodes-per-task", type=int, default=50)
+    ap.add_argument("--policy", default="zero")
+    ap.add_argument("--perturb", default="none")
+    ap.add_argument("--image-size", type=int, default=224)
+    ap.add_argument("--max-steps", type=int, default=None)
+    ap.add_argument("--bundle", default=None)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+
+    from mjx_envs.evaluation import EvalConfig, run_evaluation
+
+    rows = []
+    for n in args.worlds:
+        for suite in args.suites:
+            out = tempfile.mkdtemp(prefix="evalbench_")
+            cfg = EvalConfig(suite=suite, tasks=tuple(args.tasks), episodes_per_task=args.episodes_per_task,
+                             num_worlds=n, policy=args.policy, perturb=args.perturb, image_size=args.image_size,
+                             max_steps=args.max_steps, out=out, bundle=args.bundle, progress=False)
+            t0 = time.time()
+            s = run_evaluation(cfg)
+            wall = time.time() - t0
+            tim = s["timings"]
+            first = sum(t["env_build_s"] + t["batch_s"][0] for t in tim)
+            steady_batches = [b for t in tim for b in t["batch_s"][1:]]
+            eps = s["overall"]["episodes"]
+            env_steps = sum(t.get("env_steps", 0) for t in tim)
+            per_task = wall / max(len(tim), 1)
+            rows.append({"suite": suite, "tasks": len(tim), "worlds": n, "episodes": eps, "wall_s": round(wall, 1),
+                         "build_and_first_batch_s": round(first, 1),
+                         "steady_batch_s": round(sum(steady_batches) / len(steady_batches), 2) if steady_batches else None,
+                         "episodes_per_hour": round(3600 * eps / wall), "env_steps_per_s": round(env_steps / wall, 1),
+                         "success_rate": s["overall"]["success_rate"],
+                         "projected_full_libero_min": round(40 * per_task * (50 / args.episodes_per_task) / 60, 1),
+                         "timings": tim})
+            shutil.rmtree(out, ignore_errors=True)
+    dev = jax.devices()[0]
+    print(f"device: {dev.platform}:{getattr(dev, 'device_kind', '?')}  policy {args.policy}  image {args.image_size}")
+    print("| suite | tasks | worlds/batch | episodes | wall (s) | env build + first batch (s) | episodes/h | "
+          "env steps/s | full LIBERO projected (min) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['suite']} | {r['tasks']} | {r['worlds']} | {r['episodes']} | {r['wall_s']} | "
+              f"{r['build_and_first_batch_s']} | {r['episodes_per_hour']:,} | {r['env_steps_per_s']:,} | "
+              f"{r['projected_full_libero_min']} |")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"device": f"{dev.platform}:{getattr(dev, 'device_kind', '?')}", "jax": jax.__version__,
+                       "args": vars(args), "rows": rows}, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

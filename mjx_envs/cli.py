@@ -1,0 +1,62 @@
+"""Command line of ``python evaluate.py`` (flags -> :class:`mjx_envs.evaluation.EvalConfig`)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from mjx_envs import evaluation as E
+from mjx_envs.perturb import AXES, LEVELS
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="python evaluate.py",
+        description="Batched LIBERO / LIBERO-Plus evaluation on MJX: every world of a batch is one episode.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--suite", default="libero_object", choices=E.SUITE_CHOICES)
+    ap.add_argument("--perturb", default="none", choices=E.PERTURB_CHOICES,
+                    help="perturbation axis sampled per episode ('all': every axis in turn)")
+    ap.add_argument("--level", type=int, default=3, choices=LEVELS, help="perturbation difficulty")
+    ap.add_argument("--episodes-per-task", type=int, default=50)
+    ap.add_argument("--num-worlds", type=int, default=50, help="episodes simulated together (one batch)")
+    ap.add_argument("--policy", default="zero",
+                    help="zero | random | scripted | replay:FILE (.hdf5 LIBERO layout, .npy) | forewam:CKPT[:STEPS]")
+    ap.add_argument("--replan-steps", type=int, default=5, help="actions executed from each predicted chunk")
+    ap.add_argument("--max-steps", type=int, default=None,
+                    help="policy steps per episode (default per suite: 220/280/300/520)")
+    ap.add_argument("--wait-steps", type=int, default=E.NUM_WAIT_STEPS)
+    ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--out", default="runs/eval", help="output folder (episodes.jsonl, results.json, success.png)")
+    ap.add_argument("--video", type=int, default=0, help="write mp4s of the first N episodes")
+    ap.add_argument("--resume", action="store_true", help="skip episodes already in OUT/episodes.jsonl")
+    ap.add_argument("--image-size", type=int, default=224, help="camera resolution (a ForeWAM policy sets its own)")
+    ap.add_argument("--tasks", type=int, nargs="+", default=None, help="task ids 0..9 (default all)")
+    ap.add_argument("--plus-categories", nargs="+", default=None, choices=AXES,
+                    help="--suite libero_plus: only these LIBERO-Plus categories")
+    ap.add_argument("--bundle", default=None, help="ported-scene folder (bench/env_throughput.py export-bundle)")
+    ap.add_argument("--text-cache", default=None,
+                    help="forewam policies: instruction embeddings from `python -m forewam_jax.text embed`")
+    ap.add_argument("--no-progress", action="store_true")
+    return ap
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    cfg = E.EvalConfig(
+        suite=args.suite, perturb=args.perturb, level=args.level, episodes_per_task=args.episodes_per_task,
+        num_worlds=args.num_worlds, policy=args.policy, replan_steps=args.replan_steps, max_steps=args.max_steps,
+        num_wait=args.wait_steps, seed=args.seed, out=args.out, video=args.video, resume=args.resume,
+        image_size=args.image_size, tasks=tuple(args.tasks) if args.tasks else None,
+        plus_categories=tuple(args.plus_categories) if args.plus_categories else None, bundle=args.bundle,
+        text_cache=args.text_cache, progress=not args.no_progress)
+    try:
+        E.run_evaluation(cfg)
+    except ValueError as e:
+        print(f"evaluate.py: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

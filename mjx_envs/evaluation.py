@@ -1,0 +1,613 @@
+"""Vectorized LIBERO / LIBERO-Plus evaluation: every world of a batch is one episode.
+
+    python evaluate.py --suite libero_object --perturb camera --level 3 --policy zero --out runs/eval
+
+Episodes: ``--episodes-per-task`` per task (init state = episode index mod 50) and axis
+(``--perturb all`` runs every axis); ``--suite libero_plus`` runs LIBERO-Plus's own task list (one
+episode each, parameters from the task names, ``mjx_envs.perturb.from_plus_task``). Episodes of
+one task run together, ``--num-worlds`` at a time, in one env whose worlds carry per-episode
+:class:`~mjx_envs.perturb.Perturbation` parameters; the policy sees all worlds in one call per
+replanning step. Protocol (LIBERO.md §12): 10 wait steps with [0,0,0,0,0,0,-1], then up to the
+suite's max steps (220/280/300/520); success = the goal held after some policy step.
+
+Output under ``--out``: ``episodes.jsonl`` (one line per finished episode, appended and fsynced
+after every batch, so a crash loses at most the batch in flight; ``--resume`` skips the episodes
+already there), ``results.json`` (summary + all episodes, written atomically at the end),
+``success.png`` (success per axis and level) and ``videos/*.mp4``.
+
+Policies (``--policy``): ``zero``, ``random``, ``replay:FILE`` (actions from a LIBERO-layout HDF5
+``data/demo_i/actions`` for init state i, or an .npy/.npz ``actions`` [T, 7] for all), ``scripted``
+(the privileged-state expert, ``mjx_envs.expert``) and ``forewam:CKPT[:STEPS]`` (a training
+checkpoint; ``forewam_jax.policy.load_checkpoint_policy``). A policy is called as
+``policy(obs, ctx) -> actions [N, H, 7]`` (H >= 1), ``ctx`` holding the env state (privileged),
+the per-world instructions and a PRNG key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from mjx_envs import perturb as P
+from mjx_envs.env import NUM_WAIT_STEPS, WAIT_ACTION  # noqa: F401 (re-exported for the CLI)
+from mjx_envs.tasks import MAX_STEPS, get_suite
+
+__all__ = ["EvalConfig", "EpisodeSpec", "plan_episodes", "run_evaluation", "make_policy", "summarize",
+           "SUITE_CHOICES", "PERTURB_CHOICES"]
+
+SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
+SUITE_CHOICES = SUITES + ("all", "libero_plus")
+PERTURB_CHOICES = ("none",) + P.AXES + ("all",)
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    suite: str = "libero_object"
+    perturb: str = "none"
+    level: int = 3
+    episodes_per_task: int = 50
+    num_worlds: int = 50
+    policy: str = "zero"
+    replan_steps: int = 5
+    max_steps: int | None = None  # None: the suite's (220/280/300/520)
+    num_wait: int = NUM_WAIT_STEPS
+    seed: int = 7
+    out: str = "runs/eval"
+    video: int = 0
+    resume: bool = False
+    image_size: int = 224
+    tasks: tuple[int, ...] | None = None  # subset of task ids (default all 10)
+    plus_categories: tuple[str, ...] | None = None  # libero_plus: subset of categories
+    bundle: str | None = None  # folder of ported scenes (bench/env_throughput.py export-bundle)
+    text_cache: str | None = None  # forewam policies: instruction embeddings (python -m forewam_jax.text embed)
+    progress: bool = True
+
+    def validate(self) -> None:
+        if self.suite not in SUITE_CHOICES:
+            raise ValueError(f"--suite must be one of {SUITE_CHOICES}, got {self.suite!r}")
+        if self.perturb not in PERTURB_CHOICES:
+            raise ValueError(f"--perturb must be one of {PERTURB_CHOICES}, got {self.perturb!r}")
+        if self.level not in P.LEVELS:
+            raise ValueError(f"--level must be one of {P.LEVELS}, got {self.level}")
+        for name in ("episodes_per_task", "num_worlds", "replan_steps", "image_size"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"--max-steps must be >= 1, got {self.max_steps}")
+        if self.video < 0:
+            raise ValueError(f"--video must be >= 0, got {self.video}")
+        if self.tasks is not None:
+            bad = [t for t in self.tasks if not 0 <= t < 10]
+            if bad:
+                raise ValueError(f"--tasks must be task ids in 0..9, got {bad}")
+        if self.suite == "libero_plus" and self.perturb not in ("none", "all"):
+            raise ValueError("--suite libero_plus takes its perturbations from LIBERO-Plus's task list; "
+                             "use --plus-categories to select axes, not --perturb")
+
+
+@dataclasses.dataclass
+class EpisodeSpec:
+    key: str
+    suite: str
+    task: int
+    episode: int
+    init_id: int
+    axis: str  # 'none' or one of perturb.AXES
+    level: int | None
+    params: dict  # {"arrays", "values"} (perturb.sample / from_plus_task), {} = nominal
+    instruction: str
+    init_row: np.ndarray | None = None  # LIBERO-Plus layout tasks: their own init state
+    skip_reason: str = ""
+
+
+# ----------------------------------------------------------------------------------------------
+# planning
+# ----------------------------------------------------------------------------------------------
+def _suites(cfg: EvalConfig) -> tuple[str, ...]:
+    if cfg.suite in ("all", "libero_plus"):
+        return SUITES
+    return (cfg.suite,)
+
+
+def plan_episodes(cfg: EvalConfig, targets_for: Callable[[str, int], P.Targets]) -> list[EpisodeSpec]:
+    """All episodes of the run, in execution order (grouped by suite and task)."""
+    out: list[EpisodeSpec] = []
+    task_ids = cfg.tasks if cfg.tasks is not None else tuple(range(10))
+    if cfg.suite == "libero_plus":
+        from mjx_envs import libero_plus
+
+        cats = cfg.plus_categories or P.AXES
+        for c in cats:
+            if c not in P.AXES:
+                raise ValueError(f"--plus-categories must be in {P.AXES}, got {c!r}")
+        for suite in SUITES:
+            for t in task_ids:
+                plus = [p for p in libero_plus.load_tasks(suite) if p.base_task == t and p.category in cats]
+                if not plus:
+                    continue
+                tg = targets_for(suite, t)
+                for p in plus:
+                    ok, why = P.supported_plus(p)
+                    rng = P.episode_rng(cfg.seed, p.category, suite, t, p.task_id)
+                    params = P.from_plus_task(tg, p, rng) if ok else {}
+                    row = None
+                    if ok and p.category == "layout" and p.own_init:
+                        row = libero_plus.plus_init_states(p)[0]
+                    out.append(EpisodeSpec(key=f"libero_plus/{p.name}", suite=suite, task=t, episode=p.task_id,
+                                           init_id=0, axis=p.category, level=P.plus_level(p), params=params,
+                                           instruction=p.instruction, init_row=row, skip_reason=why))
+        return out
+    axes = ("none",) if cfg.perturb == "none" else (P.AXES if cfg.perturb == "all" else (cfg.perturb,))
+    for suite in _suites(cfg):
+        tasks = get_suite(suite)
+        for t in task_ids:
+            tg = targets_for(suite, t) if axes != ("none",) else None
+            for axis in axes:
+                for e in range(cfg.episodes_per_task):
+                    params, level, instr = {}, None, tasks[t].language
+                    if axis != "none":
+                        level = cfg.level
+                        params = P.sample(tg, axis, level, P.episode_rng(cfg.seed, axis, suite, t, e),
+                                          suite=suite, task=t)
+                        instr = params["values"].get("instruction", instr)
+                    key = f"{suite}/{t}/{axis}" + (f"/L{level}" if level else "") + f"/{e}"
+                    out.append(EpisodeSpec(key=key, suite=suite, task=t, episode=e, init_id=e % 50, axis=axis,
+                                           level=level, params=params, instruction=instr))
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# policies
+# ----------------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class PolicyContext:
+    state: Any  # env State (privileged; for the scripted expert)
+    instructions: list[str]
+    rng: Any
+    env: Any
+    init_ids: np.ndarray
+    t: int  # policy step index (from 0) of the first action of the chunk
+
+
+class ZeroPolicy:
+    name = "zero"
+
+    def __call__(self, obs, ctx):
+        return np.zeros((len(ctx.instructions), 1, 7), np.float32)
+
+
+class RandomPolicy:
+    name = "random"
+
+    def __init__(self, seed: int = 0):
+        self.r = np.random.default_rng(seed)
+
+    def __call__(self, obs, ctx):
+        return self.r.uniform(-1, 1, size=(len(ctx.instructions), 1, 7)).astype(np.float32)
+
+
+class ReplayPolicy:
+    """Open-loop replay: init state i replays ``data/demo_i/actions`` of a LIBERO-layout HDF5
+    (worlds without a demo get zeros after their demo ends), or one [T, 7] array for all worlds."""
+
+    def __init__(self, path: str):
+        p = Path(path)
+        if not p.exists():
+            raise ValueError(f"replay file {path!r} does not exist")
+        self.by_init: dict[int, np.ndarray] = {}
+        self.common: np.ndarray | None = None
+        if p.suffix in (".h5", ".hdf5"):
+            import h5py
+
+            try:
+                with h5py.File(p, "r") as f:
+                    if "data" not in f:
+                        raise ValueError(f"{path}: no 'data' group (LIBERO layout: data/demo_i/actions)")
+                    for k in f["data"]:
+                        if k.startswith("demo_") and "actions" in f["data"][k]:
+                            self.by_init[int(k.split("_")[1])] = np.asarray(f["data"][k]["actions"], np.float32)
+            except OSError as e:
+                raise ValueError(f"cannot read replay file {path}: {e}") from e
+            if not self.by_init:
+                raise ValueError(f"{path}: no data/demo_i/actions datasets")
+        else:
+            arr = np.load(p)
+            arr = arr["actions"] if hasattr(arr, "files") else arr
+            if arr.ndim != 2 or arr.shape[1] != 7:
+                raise ValueError(f"{path}: actions must have shape [T, 7], got {arr.shape}")
+            self.common = arr.astype(np.float32)
+        self.name = f"replay:{p.name}"
+
+    def __call__(self, obs, ctx):
+        out = np.zeros((len(ctx.instructions), 1, 7), np.float32)
+        for i, iid in enumerate(ctx.init_ids):
+            a = self.common if self.common is not None else self.by_init.get(int(iid))
+            if a is not None and ctx.t < len(a):
+                out[i, 0] = a[ctx.t]
+        return out
+
+
+class ScriptedPolicy:
+    """The privileged-state expert (``mjx_envs.expert``), one expert state per env batch."""
+
+    name = "scripted"
+
+    def __init__(self, seed: int = 0):
+        self.seed = seed
+        self._env = None
+
+    def __call__(self, obs, ctx):
+        import jax
+
+        from mjx_envs import expert
+
+        if ctx.env is not self._env:
+            self._env = ctx.env
+            self._expert = expert.ScriptedExpert(ctx.env)
+            self._act = jax.jit(self._expert.act)
+            self._es = None
+        if ctx.t == 0 or self._es is None:
+            self._es = self._expert.init(ctx.state, jax.random.PRNGKey(self.seed + int(ctx.init_ids[0])))
+        a, self._es = self._act(self._es, ctx.state)
+        return np.asarray(a)[:, None]
+
+
+def make_policy(spec: str, seed: int = 0, text_cache: str | None = None):
+    """``--policy`` string -> policy object (module docstring)."""
+    if spec == "zero":
+        return ZeroPolicy()
+    if spec == "random":
+        return RandomPolicy(seed)
+    if spec == "scripted":
+        return ScriptedPolicy(seed)
+    if spec.startswith("replay:"):
+        return ReplayPolicy(spec.split(":", 1)[1])
+    if spec.startswith("forewam:"):
+        from forewam_jax.policy import load_checkpoint_policy
+
+        rest = spec.split(":", 1)[1]
+        steps = 10
+        if ":" in rest and rest.rsplit(":", 1)[1].isdigit():
+            rest, s = rest.rsplit(":", 1)
+            steps = int(s)
+        return load_checkpoint_policy(rest, num_steps=steps, seed=seed, text_cache=text_cache)
+    raise ValueError(f"--policy must be zero, random, scripted, replay:FILE or forewam:CKPT[:STEPS]; got {spec!r}")
+
+
+# ----------------------------------------------------------------------------------------------
+# running
+# ----------------------------------------------------------------------------------------------
+def _make_env(cfg: EvalConfig, suite: str, task: int, n: int, extra_rows: list[np.ndarray], image_size: int):
+    import mjx_envs
+    from mjx_envs.tasks import get_task
+
+    kw = {}
+    if cfg.bundle:
+        from mjx_envs.scene import load_scene
+
+        d = Path(cfg.bundle) / f"{suite}_task{task}"
+        if not d.exists():
+            raise ValueError(f"--bundle {cfg.bundle}: no {d.name}/ (export it with bench/env_throughput.py export-bundle)")
+        kw["scene"] = load_scene(d / "scene")
+        rows = np.load(d / "init_states.npy")
+    else:
+        rows = np.asarray(get_task(suite, task).init_states())
+    if extra_rows:
+        rows = np.concatenate([rows, np.stack(extra_rows)], axis=0)
+    kw["init_states"] = rows
+    horizon = (cfg.max_steps or MAX_STEPS[suite]) + cfg.num_wait
+    return mjx_envs.make(suite, task, num_worlds=n, image_size=image_size, render=True, horizon=horizon, **kw)
+
+
+def _read_done(path: Path) -> dict[str, dict]:
+    done: dict[str, dict] = {}
+    if not path.exists():
+        return done
+    with open(path) as f:
+        for i, line in enumerate(f):
+            line = line.strip()
+            if not line:
+                continue
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                # a torn last line from a crash: everything before it is kept
+                print(f"[evaluate] ignoring unreadable line {i + 1} of {path}", file=sys.stderr)
+                continue
+            done[rec["key"]] = rec
+    return done
+
+
+def _upright(img: np.ndarray) -> np.ndarray:
+    return img[::-1]  # robosuite convention (row 0 = bottom) -> upright
+
+
+class _Video:
+    def __init__(self, path: Path, fps: int = 20):
+        self.path, self.fps, self.frames = path, fps, []
+
+    def add(self, agent: np.ndarray, wrist: np.ndarray):
+        self.frames.append(np.concatenate([_upright(agent), _upright(wrist)], axis=1))
+
+    def close(self):
+        import cv2
+
+        if not self.frames:
+            return
+        h, w = self.frames[0].shape[:2]
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_suffix(".tmp.mp4")
+        vw = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
+        for fr in self.frames:
+            vw.write(np.ascontiguousarray(fr[..., ::-1]))
+        vw.release()
+        os.replace(tmp, self.path)
+
+
+def _run_batch(env, specs: list[EpisodeSpec], policy, cfg: EvalConfig, videos: dict[int, _Video], batch_seed: int):
+    """Run len(specs) <= env.num_worlds episodes (padded with copies of the last). Returns records."""
+    import jax
+    import jax.numpy as jnp
+
+    n = env.num_worlds
+    pad = specs + [specs[-1]] * (n - len(specs))
+    items = [s.params if s.params else {} for s in pad]
+    pert = P.stack(items, env.targets, env.params.mx.body_pos.dtype)
+    init_ids = np.array([s.init_id for s in pad], np.int64)
+    state, obs = env.reset(jax.random.PRNGKey(batch_seed), init_ids, perturb=pert)
+    wait = np.tile(np.asarray(WAIT_ACTION, np.float32), (n, 1))
+    for _ in range(cfg.num_wait):
+        state, obs = env.step(state, wait)
+    state = state.replace(success=jnp.zeros(n, bool), done=state.failed, goal=jnp.zeros(n, bool))
+    instructions = [s.instruction for s in pad]
+    max_steps = cfg.max_steps or MAX_STEPS[specs[0].suite]
+    success = np.zeros(n, bool)
+    steps = np.zeros(n, np.int64)
+    key = jax.random.PRNGKey(batch_seed + 1)
+    chunk, j = None, 0
+    for t in range(max_steps):
+        done = np.asarray(state.done)
+        if done.all():
+            break
+        if chunk is None or j >= min(cfg.replan_steps, chunk.shape[1]):
+            key, sub = jax.random.split(key)
+            ctx = PolicyContext(state=state, instructions=instructions, rng=sub, env=env, init_ids=init_ids, t=t)
+            chunk = np.asarray(policy(obs, ctx), np.float32)
+            if chunk.ndim != 3 or chunk.shape[0] != n or chunk.shape[2] != 7:
+                raise ValueError(f"policy {getattr(policy, 'name', policy)} returned actions of shape {chunk.shape}, "
+                                 f"expected [{n}, H, 7]")
+            if not np.all(np.isfinite(chunk)):
+                raise ValueError(f"policy {getattr(policy, 'name', policy)} returned non-finite actions")
+            j = 0
+        act = np.clip(chunk[:, j], -1.0, 1.0)
+        j += 1
+        state, obs = env.step(state, act)
+        steps += ~done
+        success |= np.asarray(state.goal) & ~done
+        if videos:
+            a, w = np.asarray(obs["agentview_image"]), np.asarray(obs["robot0_eye_in_hand_image"])
+            for i, v in videos.items():
+                if not done[i]:
+                    v.add(a[i], w[i])
+    failed = np.asarray(state.failed)
+    recs = []
+    for i, s in enumerate(specs):
+        recs.append({"key": s.key, "suite": s.suite, "task": s.task, "task_name": env.task.name,
+                     "episode": s.episode, "init_id": int(s.init_id), "axis": s.axis, "level": s.level,
+                     "params": s.params.get("values", {}) if s.params else {}, "instruction": s.instruction,
+                     "success": bool(success[i]), "steps": int(steps[i]), "failed": bool(failed[i]),
+                     "reason": ("unstable: non-finite state or simulator buffer overflow" if failed[i]
+                                else ("success" if success[i] else "max steps reached"))})
+    return recs
+
+
+def summarize(records: Sequence[dict]) -> dict:
+    """Success rates per suite/task, per axis/level, and overall (skipped episodes excluded)."""
+    def rate(rs):
+        rs = [r for r in rs if not r.get("skipped")]
+        return {"episodes": len(rs), "successes": int(sum(r["success"] for r in rs)),
+                "success_rate": (sum(r["success"] for r in rs) / len(rs)) if rs else None}
+
+    out: dict[str, Any] = {"overall": rate(records), "suites": {}, "axes": {}}
+    for suite in sorted({r["suite"] for r in records}):
+        rs = [r for r in records if r["suite"] == suite]
+        out["suites"][suite] = rate(rs)
+        out["suites"][suite]["tasks"] = {str(t): rate([r for r in rs if r["task"] == t])
+                                         for t in sorted({r["task"] for r in rs})}
+    for axis in sorted({r["axis"] for r in records}):
+        rs = [r for r in records if r["axis"] == axis]
+        out["axes"][axis] = rate(rs)
+        out["axes"][axis]["levels"] = {str(l): rate([r for r in rs if r["level"] == l])
+                                       for l in sorted({r["level"] for r in rs if r["level"] is not None})}
+    out["skipped"] = int(sum(bool(r.get("skipped")) for r in records))
+    return out
+
+
+def format_table(summary: dict) -> str:
+    def pct(x):
+        return "  -  " if x["success_rate"] is None else f"{100 * x['success_rate']:5.1f}"
+
+    lines = ["suite            " + " ".join(f"{t:>6}" for t in range(10)) + "   mean   (episodes)"]
+    for suite, s in summary["suites"].items():
+        cells = [pct(s["tasks"][str(t)]) if str(t) in s["tasks"] else "   . " for t in range(10)]
+        lines.append(f"{suite:<16} " + " ".join(f"{c:>6}" for c in cells) + f"  {pct(s):>5}   ({s['episodes']})")
+    if len(summary["axes"]) > 1 or "none" not in summary["axes"]:
+        lines.append("")
+        lines.append("axis          " + " ".join(f"  L{l}  " for l in P.LEVELS) + "   all")
+        for axis, a in summary["axes"].items():
+            cells = [pct(a["levels"][str(l)]) if str(l) in a["levels"] else "  .  " for l in P.LEVELS]
+            lines.append(f"{axis:<12} " + " ".join(f"{c:>6}" for c in cells) + f"  {pct(a):>5}")
+    o = summary["overall"]
+    lines.append(f"overall success {pct(o).strip()}% over {o['episodes']} episodes"
+                 + (f" ({summary['skipped']} skipped)" if summary["skipped"] else ""))
+    return "\n".join(lines)
+
+
+def _plot(summary: dict, path: Path) -> bool:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("[evaluate] matplotlib is not installed: no success.png", file=sys.stderr)
+        return False
+    axes = [a for a in summary["axes"]]
+    fig, ax = plt.subplots(figsize=(max(4, 1.6 * len(axes)), 3.2))
+    width = 0.8 / 6
+    for k, lvl in enumerate(("all",) + tuple(str(l) for l in P.LEVELS)):
+        xs, ys = [], []
+        for i, a in enumerate(axes):
+            d = summary["axes"][a] if lvl == "all" else summary["axes"][a]["levels"].get(lvl)
+            if d and d["success_rate"] is not None:
+                xs.append(i + (k - 2.5) * width)
+                ys.append(100 * d["success_rate"])
+        if xs:
+            ax.bar(xs, ys, width, label="all levels" if lvl == "all" else f"level {lvl}")
+    ax.set_xticks(range(len(axes)), axes)
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 100)
+    ax.legend(fontsize=7, ncol=3)
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return True
+
+
+def _batch_seed(seed: int, suite: str, task: int, first: int) -> int:
+    """Env reset key of a batch: stable across processes (no Python hash randomisation)."""
+    return (int(seed) * 1_000_003 + P.SUITE_INDEX.get(suite, 9) * 100_000 + int(task) * 10_000 + int(first)) % (2**31)
+
+
+def _write_json_atomic(path: Path, obj) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
+
+
+def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
+    """Run (or resume) an evaluation; returns the summary (also in ``out/results.json``)."""
+    cfg.validate()
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    jsonl = out / "episodes.jsonl"
+    if jsonl.exists() and not cfg.resume and jsonl.stat().st_size > 0:
+        raise ValueError(f"{jsonl} already holds episodes; pass --resume to continue that run or choose another --out")
+    done = _read_done(jsonl) if cfg.resume else {}
+    if done or (cfg.resume and jsonl.exists()):
+        # drop a torn last line (crash mid-write) so that appended records start on a fresh line
+        tmp = jsonl.with_suffix(".jsonl.tmp")
+        tmp.write_text("".join(json.dumps(r) + "\n" for r in done.values()))
+        os.replace(tmp, jsonl)
+    policy = policy if policy is not None else make_policy(cfg.policy, cfg.seed, cfg.text_cache)
+    image_size = getattr(policy, "image_size", None) or cfg.image_size
+
+    targets_cache: dict[tuple[str, int], P.Targets] = {}
+
+    def targets_for(suite, task):
+        if (suite, task) not in targets_cache:
+            from mjx_envs.scene import build_scene, load_scene
+
+            if cfg.bundle:
+                m, info = load_scene(Path(cfg.bundle) / f"{suite}_task{task}" / "scene")
+            else:
+                m, info = build_scene(suite, task)
+            targets_cache[(suite, task)] = P.Targets.from_model(m, info)
+        return targets_cache[(suite, task)]
+
+    specs = plan_episodes(cfg, targets_for)
+    todo = [s for s in specs if s.key not in done]
+    meta = {"config": dataclasses.asdict(cfg), "policy": getattr(policy, "name", str(cfg.policy)),
+            "episodes_planned": len(specs)}
+    _write_json_atomic(out / "run.json", meta)
+    print(f"[evaluate] {len(specs)} episodes planned, {len(specs) - len(todo)} already done, {len(todo)} to run "
+          f"({cfg.num_worlds} worlds per batch, policy {meta['policy']})", file=sys.stderr)
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(specs), initial=len(specs) - len(todo), disable=not cfg.progress, unit="ep",
+               dynamic_ncols=True)
+    n_succ = sum(r["success"] for r in done.values() if not r.get("skipped"))
+    n_run = sum(1 for r in done.values() if not r.get("skipped"))
+    t0 = time.time()
+    videos_left = max(0, cfg.video - sum(1 for _ in (out / "videos").glob("*.mp4"))) if (out / "videos").exists() \
+        else cfg.video
+    timings: list[dict] = []
+    with open(jsonl, "a") as fout:
+        def write(recs):
+            for r in recs:
+                fout.write(json.dumps(r) + "\n")
+            fout.flush()
+            os.fsync(fout.fileno())
+
+        groups: dict[tuple[str, int], list[EpisodeSpec]] = {}
+        for s in todo:
+            groups.setdefault((s.suite, s.task), []).append(s)
+        for (suite, task), group in groups.items():
+            skipped = [s for s in group if s.skip_reason]
+            if skipped:
+                write([{"key": s.key, "suite": s.suite, "task": s.task, "episode": s.episode, "axis": s.axis,
+                        "level": s.level, "skipped": True, "reason": s.skip_reason, "success": False,
+                        "steps": 0, "failed": False, "init_id": s.init_id, "params": {},
+                        "instruction": s.instruction} for s in skipped])
+                bar.update(len(skipped))
+            group = [s for s in group if not s.skip_reason]
+            if not group:
+                continue
+            extra = [s.init_row for s in group if s.init_row is not None]
+            n = min(cfg.num_worlds, len(group))
+            tb = time.time()
+            env = _make_env(cfg, suite, task, n, extra, image_size)
+            timing = {"suite": suite, "task": task, "worlds": n, "episodes": len(group),
+                      "env_build_s": round(time.time() - tb, 2), "batch_s": []}
+            timings.append(timing)
+            k = 0
+            for s in group:  # LIBERO-Plus layout tasks load their own init state (appended rows)
+                if s.init_row is not None:
+                    s.init_id = env.n_init - len(extra) + k
+                    k += 1
+            for b in range(0, len(group), n):
+                batch = group[b:b + n]
+                videos = {}
+                for i in range(len(batch)):
+                    if videos_left > 0:
+                        name = batch[i].key.replace("/", "_")
+                        videos[i] = _Video(out / "videos" / f"{name}.mp4")
+                        videos_left -= 1
+                tb = time.time()
+                recs = _run_batch(env, batch, policy, cfg, videos,
+                                  batch_seed=_batch_seed(cfg.seed, suite, task, b))
+                timing["batch_s"].append(round(time.time() - tb, 2))
+                timing.setdefault("env_steps", 0)
+                timing["env_steps"] += int(sum(r["steps"] for r in recs)) + cfg.num_wait * len(recs)
+                for v in videos.values():
+                    v.close()
+                write(recs)
+                n_succ += sum(r["success"] for r in recs)
+                n_run += len(recs)
+                bar.update(len(recs))
+                el = time.time() - t0
+                bar.set_postfix(success=f"{100 * n_succ / max(n_run, 1):.1f}%",
+                                eps_per_s=f"{(n_run - len([r for r in done.values() if not r.get('skipped')])) / max(el, 1e-9):.2f}")
+            del env
+    bar.close()
+    records = list(_read_done(jsonl).values())
+    keys = {s.key for s in specs}
+    records = [r for r in records if r["key"] in keys]
+    summary = summarize(records)
+    summary["wall_seconds"] = round(time.time() - t0, 1)
+    summary["timings"] = timings
+    _write_json_atomic(out / "results.json", {"run": meta, "summary": summary, "episodes": records})
+    _plot(summary, out / "success.png")
+    print(format_table(summary))
+    return summary

@@ -1,0 +1,146 @@
+"""evaluate.py end to end on the CPU (2 worlds, 32x32, a few steps), resume, flags, planning."""
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+
+from mjx_envs import sources  # noqa: E402
+
+needs_sources = pytest.mark.skipif(not (sources.sources_available() and sources.libero_plus_available()),
+                                   reason="LIBERO sources not fetched (python -m mjx_envs.sources)")
+
+from mjx_envs import evaluation as E  # noqa: E402
+from mjx_envs.cli import main  # noqa: E402
+
+ARGS = ["--suite", "libero_object", "--tasks", "0", "--episodes-per-task", "3", "--num-worlds", "2",
+        "--max-steps", "3", "--wait-steps", "1", "--image-size", "32", "--no-progress"]
+
+
+@needs_sources
+def test_evaluate_end_to_end_and_resume(tmp_path, capsys):
+    out = tmp_path / "run"
+    rc = main(ARGS + ["--perturb", "camera", "--level", "2", "--policy", "zero", "--out", str(out), "--video", "1"])
+    assert rc == 0
+    res = json.loads((out / "results.json").read_text())
+    eps = res["episodes"]
+    assert len(eps) == 3 and {e["init_id"] for e in eps} == {0, 1, 2}
+    for e in eps:
+        assert e["axis"] == "camera" and e["level"] == 2 and e["success"] is False and e["steps"] == 3
+        assert {"azimuth_deg", "distance_scale", "plus_task"} <= set(e["params"])
+    assert res["summary"]["overall"]["episodes"] == 3
+    assert res["summary"]["axes"]["camera"]["levels"]["2"]["success_rate"] == 0.0
+    assert (out / "success.png").stat().st_size > 0
+    assert len(list((out / "videos").glob("*.mp4"))) == 1
+    assert "libero_object" in capsys.readouterr().out  # the table
+
+    lines = (out / "episodes.jsonl").read_text().splitlines()
+    # a run with the same folder but without --resume refuses instead of mixing two runs
+    assert main(ARGS + ["--perturb", "camera", "--level", "2", "--out", str(out)]) == 2
+    assert "--resume" in capsys.readouterr().err
+    # --resume after a "crash" that lost the last episode redoes only that one
+    (out / "episodes.jsonl").write_text("\n".join(lines[:2]) + "\n" + '{"key": "torn')
+    assert main(ARGS + ["--perturb", "camera", "--level", "2", "--out", str(out), "--resume"]) == 0
+    err = capsys.readouterr().err
+    assert "2 already done, 1 to run" in err
+    res2 = json.loads((out / "results.json").read_text())
+    assert sorted(e["key"] for e in res2["episodes"]) == sorted(e["key"] for e in eps)
+    assert [e["params"] for e in sorted(res2["episodes"], key=lambda e: e["key"])] == \
+        [e["params"] for e in sorted(eps, key=lambda e: e["key"])]  # same sampled perturbations
+
+
+@pytest.mark.parametrize("flags,msg", [
+    (["--level", "7"], "invalid choice"),
+    (["--suite", "libero_100"], "invalid choice"),
+    (["--num-worlds", "0"], "--num-worlds must be >= 1"),
+    (["--tasks", "12"], "task ids in 0..9"),
+    (["--policy", "banana"], "--policy must be"),
+    (["--policy", "replay:/nonexistent.hdf5"], "does not exist"),
+    (["--suite", "libero_plus", "--perturb", "camera"], "--plus-categories"),
+])
+def test_bad_flags(tmp_path, capsys, flags, msg):
+    try:
+        rc = main(["--out", str(tmp_path / "x"), "--no-progress"] + flags)
+    except SystemExit as e:  # argparse choices
+        rc = e.code
+    assert rc == 2
+    assert msg in capsys.readouterr().err
+
+
+@needs_sources
+def test_libero_plus_plan_matches_task_list():
+    from mjx_envs import libero_plus
+    from mjx_envs.scene import build_scene
+    from mjx_envs.perturb import Targets
+
+    cache = {}
+
+    def targets_for(suite, task):
+        if (suite, task) not in cache:
+            cache[(suite, task)] = Targets.from_model(*build_scene(suite, task))
+        return cache[(suite, task)]
+
+    cfg = E.EvalConfig(suite="libero_plus", tasks=(0,), plus_categories=("camera", "noise", "layout"))
+    specs = E.plan_episodes(cfg, targets_for)
+    expect = [p for s in E.SUITES for p in libero_plus.load_tasks(s)
+              if p.base_task == 0 and p.category in ("camera", "noise", "layout")]
+    assert sorted(s.key for s in specs) == sorted(f"libero_plus/{p.name}" for p in expect)
+    adds = [s for s in specs if s.skip_reason]
+    assert adds and all("_add_" in s.key for s in adds)
+    lay = [s for s in specs if s.axis == "layout" and not s.skip_reason]
+    assert lay and all(s.init_row is not None for s in lay)
+    cam = next(s for s in specs if s.axis == "camera")
+    p = next(p for p in expect if f"libero_plus/{p.name}" == cam.key)
+    assert cam.params["values"]["azimuth_deg"] == p.azimuth_deg
+
+
+def test_replay_policy_reads_libero_hdf5(tmp_path):
+    import h5py
+
+    path = tmp_path / "demo.hdf5"
+    with h5py.File(path, "w") as f:
+        for i in range(2):
+            f.create_dataset(f"data/demo_{i}/actions", data=np.full((4, 7), 0.1 * (i + 1), np.float32))
+    pol = E.make_policy(f"replay:{path}")
+    ctx = E.PolicyContext(state=None, instructions=["a", "b", "c"], rng=None, env=None,
+                          init_ids=np.array([1, 0, 5]), t=2)
+    a = pol(None, ctx)
+    np.testing.assert_allclose(a[:, 0, 0], [0.2, 0.1, 0.0])
+    bad = tmp_path / "bad.hdf5"
+    with h5py.File(bad, "w") as f:
+        f.create_dataset("x", data=np.zeros(3))
+    with pytest.raises(ValueError, match="no 'data' group"):
+        E.make_policy(f"replay:{bad}")
+
+
+def test_summary_and_table():
+    recs = [dict(suite="libero_goal", task=t % 2, axis="light", level=1 + t % 2, success=bool(t % 3 == 0))
+            for t in range(6)] + [dict(suite="libero_goal", task=0, axis="layout", level=1, success=False,
+                                       skipped=True)]
+    s = E.summarize(recs)
+    assert s["overall"]["episodes"] == 6 and s["overall"]["successes"] == 2 and s["skipped"] == 1
+    assert s["suites"]["libero_goal"]["tasks"]["0"]["successes"] == 1 == s["suites"]["libero_goal"]["tasks"]["1"]["successes"]
+    assert s["axes"]["light"]["levels"]["2"]["episodes"] == 3
+    table = E.format_table(s)
+    assert "libero_goal" in table and "33.3" in table and "1 skipped" in table
+
+
+@needs_sources
+def test_evaluate_forewam_checkpoint(tmp_path, capsys):
+    """A checkpoint written by train.py plugs into evaluate.py (tiny preset: 32x32 views, 8-step chunks)."""
+    from forewam_jax.train.cli import main as train_main
+
+    ck = tmp_path / "ckpt"
+    assert train_main(["--data", "synthetic", "--preset", "tiny", "--steps", "1", "--ckpt-dir", str(ck),
+                       "--log-every", "1"]) == 0
+    out = tmp_path / "ev"
+    args = [a for a in ARGS if a not in ("--image-size", "32")]
+    assert main(args + ["--policy", f"forewam:{ck}:2", "--replan-steps", "2", "--out", str(out)]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["run"]["policy"].startswith("forewam:ckpt@1:2steps")
+    assert len(res["episodes"]) == 3 and all(e["steps"] == 3 for e in res["episodes"])
+    assert "fallback encoder" in capsys.readouterr().err
+    assert main(["--policy", f"forewam:{tmp_path / 'nothing'}", "--out", str(tmp_path / "e2"), "--no-progress"]) == 2
+    assert "does not exist" in capsys.readouterr().err
