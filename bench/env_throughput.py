@@ -32,19 +32,25 @@ import numpy as np  # noqa: E402
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 
 
-def export_bundle(out: Path, suites=SUITES, task: int = 0) -> None:
-    """Copy each task's ported scene folder and its init states into `out/<suite>_task<k>/`."""
+def export_bundle(out: Path, suites=SUITES, tasks=(0,)) -> None:
+    """Copy each task's ported scene folder and its init states into `out/<suite>_task<k>/`.
+    (A whole suite is about 64 MB; `tar -cJf` with XZ_OPT=-9 shrinks it a lot, the tasks share meshes.)"""
+    for suite in suites:
+        for task in tasks:
+            _export_task(out, suite, task)
+
+
+def _export_task(out: Path, suite: str, task: int) -> None:
     from mjx_envs.scene import build_scene
     from mjx_envs.tasks import get_task
 
-    for suite in suites:
-        _, info = build_scene(suite, task)
-        src = Path(info.scene_xml).parent
-        dst = out / f"{suite}_task{task}"
-        shutil.rmtree(dst, ignore_errors=True)
-        shutil.copytree(src, dst / "scene")
-        np.save(dst / "init_states.npy", np.asarray(get_task(suite, task).init_states()))
-        print(f"bundled {suite} task {task}: {sum(f.stat().st_size for f in dst.rglob('*') if f.is_file()) / 1e6:.1f} MB")
+    _, info = build_scene(suite, task)
+    src = Path(info.scene_xml).parent
+    dst = out / f"{suite}_task{task}"
+    shutil.rmtree(dst, ignore_errors=True)
+    shutil.copytree(src, dst / "scene")
+    np.save(dst / "init_states.npy", np.asarray(get_task(suite, task).init_states()))
+    print(f"bundled {suite} task {task}: {sum(f.stat().st_size for f in dst.rglob('*') if f.is_file()) / 1e6:.1f} MB")
 
 
 def make_env(suite, task, n, image_size, render, bundle: Path | None):
@@ -89,7 +95,10 @@ def bench(env, steps: int) -> dict:
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
     if argv and argv[0] == "export-bundle":
-        export_bundle(Path(argv[1] if len(argv) > 1 else ".gpu/scenes"))
+        # export-bundle [DIR] [SUITE ...] [--all-tasks]
+        rest = [a for a in argv[2:] if a != "--all-tasks"]
+        export_bundle(Path(argv[1] if len(argv) > 1 else ".gpu/scenes"), suites=tuple(rest) or SUITES,
+                      tasks=tuple(range(10)) if "--all-tasks" in argv else (0,))
         return
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suites", nargs="+", default=list(SUITES), choices=SUITES)

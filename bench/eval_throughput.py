@@ -11,6 +11,7 @@ measured per-task cost. Prints a table and writes JSON (`--json`).
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import shutil
@@ -35,42 +36,43 @@ def main(argv=None) -> int:
     ap.add_argument("--image-size", type=int, default=224)
     ap.add_argument("--max-steps", type=int, default=None)
     ap.add_argument("--bundle", default=None)
+    ap.add_argument("--render", nargs="+", default=["always"], choices=["always", "never"],
+                    help="rows with and/or without the two 224x224 cameras")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
 
     from mjx_envs.evaluation import EvalConfig, run_evaluation
 
     rows = []
-    for n in args.worlds:
-        for suite in args.suites:
-            out = tempfile.mkdtemp(prefix="evalbench_")
-            cfg = EvalConfig(suite=suite, tasks=tuple(args.tasks), episodes_per_task=args.episodes_per_task,
-                             num_worlds=n, policy=args.policy, perturb=args.perturb, image_size=args.image_size,
-                             max_steps=args.max_steps, out=out, bundle=args.bundle, progress=False)
-            t0 = time.time()
-            s = run_evaluation(cfg)
-            wall = time.time() - t0
-            tim = s["timings"]
-            first = sum(t["env_build_s"] + t["batch_s"][0] for t in tim)
-            steady_batches = [b for t in tim for b in t["batch_s"][1:]]
-            eps = s["overall"]["episodes"]
-            env_steps = sum(t.get("env_steps", 0) for t in tim)
-            per_task = wall / max(len(tim), 1)
-            rows.append({"suite": suite, "tasks": len(tim), "worlds": n, "episodes": eps, "wall_s": round(wall, 1),
-                         "build_and_first_batch_s": round(first, 1),
-                         "steady_batch_s": round(sum(steady_batches) / len(steady_batches), 2) if steady_batches else None,
-                         "episodes_per_hour": round(3600 * eps / wall), "env_steps_per_s": round(env_steps / wall, 1),
-                         "success_rate": s["overall"]["success_rate"],
-                         "projected_full_libero_min": round(40 * per_task * (50 / args.episodes_per_task) / 60, 1),
-                         "timings": tim})
-            shutil.rmtree(out, ignore_errors=True)
+    for n, render, suite in itertools.product(args.worlds, args.render, args.suites):
+        out = tempfile.mkdtemp(prefix="evalbench_")
+        cfg = EvalConfig(suite=suite, tasks=tuple(args.tasks), episodes_per_task=args.episodes_per_task,
+                         num_worlds=n, policy=args.policy, perturb=args.perturb, image_size=args.image_size,
+                         max_steps=args.max_steps, out=out, bundle=args.bundle, render=render, progress=False)
+        t0 = time.time()
+        s = run_evaluation(cfg)
+        wall = time.time() - t0
+        tim = s["timings"]
+        first = sum(t["env_build_s"] + t["batch_s"][0] for t in tim)
+        steady_batches = [b for t in tim for b in t["batch_s"][1:]]
+        eps = s["overall"]["episodes"]
+        env_steps = sum(t.get("env_steps", 0) for t in tim)
+        per_task = wall / max(len(tim), 1)
+        rows.append({"suite": suite, "tasks": len(tim), "worlds": n, "render": render, "episodes": eps, "wall_s": round(wall, 1),
+                     "build_and_first_batch_s": round(first, 1),
+                     "steady_batch_s": round(sum(steady_batches) / len(steady_batches), 2) if steady_batches else None,
+                     "episodes_per_hour": round(3600 * eps / wall), "env_steps_per_s": round(env_steps / wall, 1),
+                     "success_rate": s["overall"]["success_rate"],
+                     "projected_full_libero_min": round(40 * per_task * (50 / args.episodes_per_task) / 60, 1),
+                     "timings": tim})
+        shutil.rmtree(out, ignore_errors=True)
     dev = jax.devices()[0]
     print(f"device: {dev.platform}:{getattr(dev, 'device_kind', '?')}  policy {args.policy}  image {args.image_size}")
-    print("| suite | tasks | worlds/batch | episodes | wall (s) | env build + first batch (s) | episodes/h | "
+    print("| suite | tasks | worlds/batch | cameras | episodes | wall (s) | env build + first batch (s) | episodes/h | "
           "env steps/s | full LIBERO projected (min) |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['suite']} | {r['tasks']} | {r['worlds']} | {r['episodes']} | {r['wall_s']} | "
+        print(f"| {r['suite']} | {r['tasks']} | {r['worlds']} | {'2 x ' + str(args.image_size) + chr(178) if r['render'] == 'always' else 'none'} | {r['episodes']} | {r['wall_s']} | "
               f"{r['build_and_first_batch_s']} | {r['episodes_per_hour']:,} | {r['env_steps_per_s']:,} | "
               f"{r['projected_full_libero_min']} |")
     if args.json:

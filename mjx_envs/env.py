@@ -64,6 +64,14 @@ Episode bookkeeping in :class:`State` (all [N])
     observations then come from the frozen end-of-step data (2 substeps later than the last
     regular observation, then constant).
 
+Perturbations (LIBERO-Plus's axes, ``mjx_envs.perturb``)
+    ``reset(..., perturb=P)`` takes a per-world :class:`~mjx_envs.perturb.Perturbation` and keeps it in
+    ``State.perturb``: robot-init offsets and layout shifts act in ``reset_fn``; the agentview pose
+    (``cam_xpos/cam_xmat``), the lights (per-world ``light_*`` model fields and ``light_xpos/xdir``)
+    and the background materials (``mat_texid/mat_rgba``) act in ``render``; the sensor noise
+    (``mjx_envs.corruptions``) is applied to the agentview image in ``observe`` with a key per
+    world and step. A nominal perturbation (the default) reproduces the unperturbed env exactly.
+
 Rendering: the MJX-warp ray tracer, one context for all N worlds (``nworld`` is fixed at
 ``make``), on a model copy whose sRGB textures are pre-decoded to linear, as MuJoCo's OpenGL
 renderer effectively shows them (:func:`srgb_textures_to_linear`). No anti-aliasing, no shadows

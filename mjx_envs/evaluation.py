@@ -68,6 +68,8 @@ class EvalConfig:
     plus_categories: tuple[str, ...] | None = None  # libero_plus: subset of categories
     bundle: str | None = None  # folder of ported scenes (bench/env_throughput.py export-bundle)
     text_cache: str | None = None  # forewam policies: instruction embeddings (python -m forewam_jax.text embed)
+    robot_init: str = "libero_plus"  # libero_plus: dq acts through the controller (as upstream); joints: also start there
+    render: str = "auto"  # auto: images only if the policy needs them or videos are written; always; never
     progress: bool = True
 
     def validate(self) -> None:
@@ -84,6 +86,12 @@ class EvalConfig:
             raise ValueError(f"--max-steps must be >= 1, got {self.max_steps}")
         if self.video < 0:
             raise ValueError(f"--video must be >= 0, got {self.video}")
+        if self.robot_init not in ("libero_plus", "joints"):
+            raise ValueError(f"--robot-init must be libero_plus or joints, got {self.robot_init!r}")
+        if self.render not in ("auto", "always", "never"):
+            raise ValueError(f"--render must be auto, always or never, got {self.render!r}")
+        if self.render == "never" and self.video:
+            raise ValueError("--video needs images: drop --render never")
         if self.tasks is not None:
             bad = [t for t in self.tasks if not 0 <= t < 10]
             if bad:
@@ -179,6 +187,7 @@ class PolicyContext:
 
 class ZeroPolicy:
     name = "zero"
+    needs_images = False
 
     def __call__(self, obs, ctx):
         return np.zeros((len(ctx.instructions), 1, 7), np.float32)
@@ -186,6 +195,7 @@ class ZeroPolicy:
 
 class RandomPolicy:
     name = "random"
+    needs_images = False
 
     def __init__(self, seed: int = 0):
         self.r = np.random.default_rng(seed)
@@ -197,6 +207,8 @@ class RandomPolicy:
 class ReplayPolicy:
     """Open-loop replay: init state i replays ``data/demo_i/actions`` of a LIBERO-layout HDF5
     (worlds without a demo get zeros after their demo ends), or one [T, 7] array for all worlds."""
+
+    needs_images = False
 
     def __init__(self, path: str):
         p = Path(path)
@@ -239,6 +251,7 @@ class ScriptedPolicy:
     """The privileged-state expert (``mjx_envs.expert``), one expert state per env batch."""
 
     name = "scripted"
+    needs_images = False
 
     def __init__(self, seed: int = 0):
         self.seed = seed
@@ -285,7 +298,8 @@ def make_policy(spec: str, seed: int = 0, text_cache: str | None = None):
 # ----------------------------------------------------------------------------------------------
 # running
 # ----------------------------------------------------------------------------------------------
-def _make_env(cfg: EvalConfig, suite: str, task: int, n: int, extra_rows: list[np.ndarray], image_size: int):
+def _make_env(cfg: EvalConfig, suite: str, task: int, n: int, extra_rows: list[np.ndarray], image_size: int,
+              render: bool = True):
     import mjx_envs
     from mjx_envs.tasks import get_task
 
@@ -304,7 +318,8 @@ def _make_env(cfg: EvalConfig, suite: str, task: int, n: int, extra_rows: list[n
         rows = np.concatenate([rows, np.stack(extra_rows)], axis=0)
     kw["init_states"] = rows
     horizon = (cfg.max_steps or MAX_STEPS[suite]) + cfg.num_wait
-    return mjx_envs.make(suite, task, num_worlds=n, image_size=image_size, render=True, horizon=horizon, **kw)
+    return mjx_envs.make(suite, task, num_worlds=n, image_size=image_size, render=render, horizon=horizon,
+                         robot_init_joints=cfg.robot_init == "joints", **kw)
 
 
 def _read_done(path: Path) -> dict[str, dict]:
@@ -511,6 +526,8 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
         os.replace(tmp, jsonl)
     policy = policy if policy is not None else make_policy(cfg.policy, cfg.seed, cfg.text_cache)
     image_size = getattr(policy, "image_size", None) or cfg.image_size
+    # Render only when someone looks: a vision policy, videos, or --render always.
+    render = {"always": True, "never": False}.get(cfg.render, getattr(policy, "needs_images", True) or cfg.video > 0)
 
     targets_cache: dict[tuple[str, int], P.Targets] = {}
 
@@ -528,7 +545,7 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
     specs = plan_episodes(cfg, targets_for)
     todo = [s for s in specs if s.key not in done]
     meta = {"config": dataclasses.asdict(cfg), "policy": getattr(policy, "name", str(cfg.policy)),
-            "episodes_planned": len(specs)}
+            "episodes_planned": len(specs), "render": render}
     _write_json_atomic(out / "run.json", meta)
     print(f"[evaluate] {len(specs)} episodes planned, {len(specs) - len(todo)} already done, {len(todo)} to run "
           f"({cfg.num_worlds} worlds per batch, policy {meta['policy']})", file=sys.stderr)
@@ -567,7 +584,7 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
             extra = [s.init_row for s in group if s.init_row is not None]
             n = min(cfg.num_worlds, len(group))
             tb = time.time()
-            env = _make_env(cfg, suite, task, n, extra, image_size)
+            env = _make_env(cfg, suite, task, n, extra, image_size, render)
             timing = {"suite": suite, "task": task, "worlds": n, "episodes": len(group),
                       "env_build_s": round(time.time() - tb, 2), "batch_s": []}
             timings.append(timing)
