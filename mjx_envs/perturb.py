@@ -366,23 +366,19 @@ _TABLES = ("martin_novak_wood_table", "table_light_wood", "kona_gotham", "white_
 
 def background_params(t: Targets, values: dict, level: int, rng: np.random.Generator) -> dict:
     """Textures per background role. ``values`` may name textures per role (``floor`` / ``wall`` /
-    ``table``: stems of the background bank, e.g. from a LIBERO-Plus variant) or carry a
-    ``background_seed``: then the first ``level`` roles in the order (table, floor, wall) get a
-    random texture of their role's list, and every swapped material an rgba tint of amplitude
-    0.05 level."""
+    ``table``: stems of the background bank, e.g. from a LIBERO-Plus variant's style) and list the
+    roles to change in ``roles``; by default (our sampled axis) the first ``level`` roles in the
+    order (table, floor, wall). Roles without a named texture get a seeded (``background_seed``)
+    choice from their list; every swapped material gets an rgba tint of amplitude 0.05 level."""
     texid = np.array(t.mat_texid)
     rgba = np.array(t.mat_rgba, float)
     pools = {"floor": _FLOORS, "wall": _WALLS, "table": _TABLES}
     order = [r for r in ("table", "floor", "wall") if r in t.mat_roles]
+    roles = [r for r in values.get("roles", order[:level]) if r in t.mat_roles]
     r = np.random.default_rng(int(values["background_seed"])) if "background_seed" in values else rng
     chosen = {}
-    for i_role, role in enumerate(order):
-        if role in values:
-            stem = values[role]
-        elif "background_seed" in values and i_role < level:
-            stem = str(r.choice(pools[role]))
-        else:
-            continue
+    for role in roles:
+        stem = values.get(role) or str(r.choice(pools[role]))
         if stem not in t.bank:
             raise ValueError(f"scene has no background-bank texture {stem!r}; rebuild the scene with "
                              "PortSettings(background_bank=True)")
@@ -564,11 +560,15 @@ def from_plus_task(t: Targets, p, rng: np.random.Generator) -> dict:
     elif p.category == "light":
         values = {"light_seed": _stable_seed(p.scene_problem or p.name)}
     elif p.category == "background":
-        values = {"background_seed": _stable_seed(p.scene_problem or p.name)}
+        # what the upstream variant changes: _table_ the table, _tb_ table + wall, floor scenes the
+        # floor (and wall) style; a named LIBERO style uses its texture, others a seeded one of ours
+        roles = (["table"] if p.table_id is not None or p.tb_id is not None else []) \
+            + (["floor"] if p.floor_style else []) + (["wall"] if p.wall_style or p.tb_id is not None else [])
+        values = {"background_seed": _stable_seed(p.scene_problem or p.name),
+                  "roles": [r for r in roles if r in t.mat_roles] or list(t.mat_roles)}
         for role, style in (("floor", p.floor_style), ("wall", p.wall_style)):
             if style in _STYLE_TEXTURE and _STYLE_TEXTURE[style] in t.bank and role in t.mat_roles:
                 values[role] = _STYLE_TEXTURE[style]
-        level = 5 if p.tb_id is not None else 3
     elif p.category == "noise":
         values = {"noise_id": int(p.noise_id), "noise_type": p.noise_type, "severity": int(p.noise_severity)}
     else:  # layout: LIBERO-Plus's own init state; fixtures follow their regions' shifts
