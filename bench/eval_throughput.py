@@ -4,8 +4,8 @@
 
 Runs `mjx_envs.evaluation.run_evaluation` per worlds-per-batch setting (fresh output folders) and
 reports wall time, the part spent building envs and compiling (first batch of each task), episodes
-per hour, and the projection to the full LIBERO (2,000 episodes: 4 suites x 10 tasks x 50) from the
-measured per-task cost. Prints a table and writes JSON (`--json`).
+per hour, world-steps per second, and (with 50 episodes per task) the projection to the full LIBERO
+(2,000 episodes: 4 suites x 10 tasks x 50) as 40 x the measured mean cost of one task. Prints a table and writes JSON (`--json`).
 """
 
 from __future__ import annotations
@@ -63,13 +63,14 @@ def main(argv=None) -> int:
                      "steady_batch_s": round(sum(steady_batches) / len(steady_batches), 2) if steady_batches else None,
                      "episodes_per_hour": round(3600 * eps / wall), "env_steps_per_s": round(env_steps / wall, 1),
                      "success_rate": s["overall"]["success_rate"],
-                     "projected_full_libero_min": round(40 * per_task * (50 / args.episodes_per_task) / 60, 1),
+                     # 40 tasks x the measured cost of one task's 50 episodes (only with 50 episodes per task)
+                     "projected_full_libero_min": round(40 * per_task / 60, 1) if args.episodes_per_task == 50 else None,
                      "timings": tim})
         shutil.rmtree(out, ignore_errors=True)
     dev = jax.devices()[0]
     print(f"device: {dev.platform}:{getattr(dev, 'device_kind', '?')}  policy {args.policy}  image {args.image_size}")
     print("| suite | tasks | worlds/batch | cameras | episodes | wall (s) | env build + first batch (s) | episodes/h | "
-          "env steps/s | full LIBERO projected (min) |")
+          "world steps/s | full LIBERO projected (min) |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['suite']} | {r['tasks']} | {r['worlds']} | {'2 x ' + str(args.image_size) + chr(178) if r['render'] == 'always' else 'none'} | {r['episodes']} | {r['wall_s']} | "

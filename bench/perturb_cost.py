@@ -1,0 +1,109 @@
+"""What each LIBERO-Plus perturbation axis costs per env step (both cameras rendered).
+
+    python bench/perturb_cost.py --bundle .gpu/scenes --suite libero_object --worlds 50 --image-size 224
+
+One env, every world perturbed on one axis at a time (fixed parameters, no LIBERO-Plus sources needed;
+the noise row mixes all 50 noise ids over the worlds), median env-step time of `--steps` steps after a
+warm-up. Prints a table, writes JSON (`--json`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def axis_items(t, axis: str, n: int) -> list[dict]:
+    from mjx_envs import perturb as P
+
+    r = np.random.default_rng(0)
+    if axis == "none":
+        return [{} for _ in range(n)]
+    out = []
+    for i in range(n):
+        if axis == "camera":
+            v = dict(azimuth_deg=float(r.uniform(-60, 60)), elevation_deg=15.0, distance_scale=1.0, yaw_deg=0.0,
+                     pitch_deg=0.0)
+        elif axis == "light":
+            v = dict(light_seed=i)
+        elif axis == "background":
+            v = dict(background_seed=i)
+        elif axis == "noise":
+            v = dict(noise_id=1 + i % 50)
+        elif axis == "layout":
+            g = len(t.group_names)
+            v = dict(shift_m=[0.02] * g, shift_angle=list(r.uniform(0, 6.28, g)))
+        else:
+            raise ValueError(axis)
+        out.append(P.params_for(t, axis, v, 3, r))
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--suite", default="libero_object")
+    ap.add_argument("--task", type=int, default=0)
+    ap.add_argument("--worlds", type=int, default=50)
+    ap.add_argument("--image-size", type=int, default=224)
+    ap.add_argument("--steps", type=int, default=5)
+    ap.add_argument("--axes", nargs="+", default=["none", "camera", "light", "background", "noise", "layout"])
+    ap.add_argument("--bundle", default=None)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+
+    import mjx_envs
+    from mjx_envs import perturb as P
+
+    kw = {}
+    if args.bundle:
+        from mjx_envs.scene import load_scene
+
+        d = Path(args.bundle) / f"{args.suite}_task{args.task}"
+        kw = dict(scene=load_scene(d / "scene"), init_states=np.load(d / "init_states.npy"))
+    n = args.worlds
+    env = mjx_envs.make(args.suite, args.task, num_worlds=n, image_size=args.image_size, render=True, **kw)
+    rows = []
+    a = np.zeros((n, 7), np.float32)
+    for axis in args.axes:
+        pert = P.stack(axis_items(env.targets, axis, n), env.targets)
+        s, o = env.reset(0, np.arange(n) % env.n_init, perturb=pert)
+        t0 = time.perf_counter()
+        s, o = env.step(s, a)
+        jax.block_until_ready(o["agentview_image"])
+        first = time.perf_counter() - t0
+        ts = []
+        for _ in range(args.steps):
+            t0 = time.perf_counter()
+            s, o = env.step(s, a)
+            jax.block_until_ready(o["agentview_image"])
+            ts.append(time.perf_counter() - t0)
+        med = float(np.median(ts))
+        rows.append({"axis": axis, "step_s": med, "first_step_s": first, "obs_per_s": n / med,
+                     "failed": int(np.asarray(s.failed).sum())})
+    base = rows[0]["step_s"]
+    dev = jax.devices()[0]
+    print(f"device: {dev.platform}:{getattr(dev, 'device_kind', '?')}  {args.suite} task {args.task}, {n} worlds, "
+          f"2 x {args.image_size}^2 images")
+    print("| axis | env step (ms) | x unperturbed | obs/s | failed worlds |")
+    print("|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['axis']} | {1e3 * r['step_s']:.1f} | {r['step_s'] / base:.2f} | {r['obs_per_s']:,.0f} | {r['failed']} |")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"device": f"{dev.platform}:{getattr(dev, 'device_kind', '?')}", "jax": jax.__version__,
+                       "args": vars(args), "rows": rows}, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
