@@ -153,3 +153,38 @@ def test_bad_inputs(env):
         env.reset(0, np.zeros(N, int), perturb=bad)
     with pytest.raises(KeyError, match="unknown perturbation field"):
         P.stack([{"arrays": {"fog": 1}}], t)
+
+
+def test_camera_pose_matches_libero_plus_construction():
+    """Independent reference with scipy, following LIBERO-Plus's _setup_camera (kitchen agentview):
+    elevation about the y-parallel axis through (0, 0, 0.8) by -V, azimuth about world z, distance
+    scale from the pivot, then in-place world-z (R) and world-y (-P) rotations of the orientation;
+    LIBERO-Plus rounds every stage to 4 decimals (hence the tolerance)."""
+    from scipy.spatial.transform import Rotation as R
+
+    pos0 = np.array([0.6586131746834771, 0.0, 1.6103500240372423])
+    quat0 = np.array([0.6380177736282349, 0.3048497438430786, 0.30484986305236816, 0.6380177736282349])
+    piv = np.array([0.0, 0.0, 0.8])
+
+    def ref(h, v, s, r, p):
+        rot = R.from_quat(quat0[[1, 2, 3, 0]])
+        pos = pos0.copy()
+        if v:
+            ry = R.from_rotvec(np.radians(-v) * np.array([0, 1, 0]))
+            pos, rot = ry.apply(pos - piv) + piv, ry * rot
+        rz = R.from_euler("z", h, degrees=True)
+        pos, rot = rz.apply(pos), rz * rot
+        pos = piv + (pos - piv) * s
+        if r:
+            rot = R.from_euler("z", r, degrees=True) * rot
+        if p:
+            rot = R.from_rotvec(np.radians(-p) * np.array([0, 1, 0])) * rot
+        q = rot.as_quat()
+        return pos, np.array([q[3], q[0], q[1], q[2]])
+
+    for h, v, s, r, p in [(-59, 15, 1.0, 0, 0), (30, 0, 1.0, 0, 0), (0, 0, 1.6, 0, 0), (0, 0, 1.0, 6, -4),
+                          (45, 15, 1.2, -2, 8)]:
+        pe, qe = ref(h, v, s, r, p)
+        po, qo = P.camera_pose(pos0, quat0, azimuth_deg=h, elevation_deg=v, distance_scale=s, yaw_deg=r, pitch_deg=p)
+        np.testing.assert_allclose(po, pe, atol=1e-9)
+        assert min(np.abs(qo - qe).max(), np.abs(qo + qe).max()) < 1e-9
