@@ -1,0 +1,144 @@
+"""Success rate of the scripted expert (mjx_envs/expert.py) under LIBERO's evaluation protocol.
+
+    python bench/expert_success.py --suites libero_object --tasks 0 --worlds 4          # CPU smoke run
+    python bench/expert_success.py --bundle .gpu/scenes --out bench/results/expert_success_h100.json  # GPU
+
+For every (suite, task): one env of --worlds worlds (init ids 0..N-1, cycled over the 50 LIBERO
+init states), the expert seeded with --seed, ``run_episode`` (10 wait steps, then the suite's max
+steps). Prints one row per task (successes / worlds, mean policy steps of the successful worlds,
+failed worlds, retries, wall time) and writes JSON (--out). Tasks without a plan are listed as
+unsupported. --bundle DIR loads ported scenes + init states from DIR/<suite>_task<k>/ (written by
+``python bench/env_throughput.py export-bundle``), so a GPU host needs no LIBERO sources.
+By default each task runs in its own child process (--no-isolate: all in this process), because
+MJX-Warp buffers of several envs are not released (BENCHMARKS.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
+
+
+def make_env(suite, task, n, bundle: Path | None):
+    import mjx_envs
+
+    if bundle is None:
+        return mjx_envs.make(suite, task, num_worlds=n, render=False)
+    from mjx_envs.scene import load_scene
+
+    d = bundle / f"{suite}_task{task}"
+    return mjx_envs.make(suite, task, num_worlds=n, render=False, scene=load_scene(d / "scene"),
+                         init_states=np.load(d / "init_states.npy"))
+
+
+def run_task(suite: str, task: int, n: int, seed: int, noise: float, bundle: Path | None) -> dict:
+    import jax
+
+    from mjx_envs.env import run_episode
+    from mjx_envs.expert import ScriptedExpert, expert_policy
+
+    t0 = time.perf_counter()
+    env = make_env(suite, task, n, bundle)
+    row = {"suite": suite, "task": task, "language": env.language, "worlds": n}
+    try:
+        expert = ScriptedExpert(env, noise=noise)
+    except ValueError as e:
+        row.update(supported=False, error=str(e))
+        return row
+    policy, callback = expert_policy(expert, seed=seed)
+    r = run_episode(env, policy, rng=jax.random.PRNGKey(seed), init_ids=np.arange(n) % env.n_init,
+                    callback=callback)
+    es = policy.expert_state
+    succ = np.asarray(r["success"])
+    steps = np.asarray(r["steps"])
+    row.update(supported=True, successes=int(succ.sum()), success_rate=float(succ.mean()),
+               failed=int(np.asarray(r["failed"]).sum()),
+               mean_steps_success=float(steps[succ].mean()) if succ.any() else None,
+               retries=int(np.asarray(es.retries).sum()),
+               final_stage=np.asarray(es.stage).tolist(), success_per_world=succ.astype(int).tolist(),
+               wall_s=time.perf_counter() - t0)
+    return row
+
+
+def _print_row(r):
+    if not r.get("supported", False):
+        print(f"{r['suite']:>15} {r['task']:>4}  unsupported ({r.get('error', '')[:80]})", flush=True)
+        return
+    ms = r["mean_steps_success"]
+    print(f"{r['suite']:>15} {r['task']:>4} {r['successes']:>5}/{r['worlds']:<5} {100 * r['success_rate']:6.1f}% "
+          f"{(f'{ms:.0f}' if ms is not None else '-'):>6} {r['failed']:>6} {r['retries']:>7} {r['wall_s']:8.0f}  "
+          f"{r['language']}", flush=True)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--suites", nargs="+", default=list(SUITES), choices=SUITES)
+    ap.add_argument("--tasks", type=int, nargs="+", default=list(range(10)))
+    ap.add_argument("--worlds", type=int, default=50)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--noise", type=float, default=1.0)
+    ap.add_argument("--bundle", type=Path, help="folder written by `env_throughput.py export-bundle`")
+    ap.add_argument("--no-isolate", action="store_true", help="run all tasks in this process")
+    ap.add_argument("--out", default="bench/results/expert_success.json")
+    ap.add_argument("--_child", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+
+    if args._child:  # one task, JSON row to --out
+        r = run_task(args.suites[0], args.tasks[0], args.worlds, args.seed, args.noise, args.bundle)
+        Path(args.out).write_text(json.dumps(r))
+        return
+
+    import jax
+
+    dev = jax.devices()[0]
+    device = f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
+    print(f"device {device}  jax {jax.__version__}  worlds/task {args.worlds}  seed {args.seed}", flush=True)
+    print(f"{'suite':>15} {'task':>4} {'succ':>11} {'rate':>7} {'steps':>6} {'failed':>6} {'retries':>7} "
+          f"{'wall_s':>8}  language", flush=True)
+    rows = []
+    for suite in args.suites:
+        for task in args.tasks:
+            if args.no_isolate:
+                r = run_task(suite, task, args.worlds, args.seed, args.noise, args.bundle)
+            else:
+                with tempfile.TemporaryDirectory() as tmp:
+                    out = Path(tmp) / "row.json"
+                    cmd = [sys.executable, __file__, "--_child", "--suites", suite, "--tasks", str(task),
+                           "--worlds", str(args.worlds), "--seed", str(args.seed), "--noise", str(args.noise),
+                           "--out", str(out)] + (["--bundle", str(args.bundle)] if args.bundle else [])
+                    p = subprocess.run(cmd, capture_output=True, text=True)
+                    if p.returncode != 0 or not out.exists():
+                        r = {"suite": suite, "task": task, "worlds": args.worlds, "supported": False,
+                             "error": f"child exited {p.returncode}: {p.stderr.strip().splitlines()[-1:]}"}
+                    else:
+                        r = json.loads(out.read_text())
+            rows.append(r)
+            _print_row(r)
+    ok = [r for r in rows if r.get("supported")]
+    by_suite = {}
+    for s in args.suites:
+        rs = [r for r in ok if r["suite"] == s]
+        if rs:
+            by_suite[s] = {"tasks": len(rs), "success_rate": float(np.mean([r["success_rate"] for r in rs]))}
+            print(f"{s}: mean success {100 * by_suite[s]['success_rate']:.1f}% over {len(rs)} supported tasks")
+    out = {"device": device, "host": platform.node(), "jax": jax.__version__, "worlds": args.worlds,
+           "seed": args.seed, "noise": args.noise, "suites": by_suite, "rows": rows}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(out, indent=2))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,578 @@
+"""Scripted privileged-state expert for the LIBERO tasks of the MJX port (batched, jittable).
+
+    expert = ScriptedExpert(env, noise=1.0)
+    es = expert.init(state, jax.random.PRNGKey(seed))       # per-world expert state [N, ...]
+    actions, es = jax.jit(expert.act)(es, state)             # actions [N, 7] in [-1, 1]
+
+It reads the env's privileged :class:`mjx_envs.env.State` (``state.data``: body/site poses, joint
+positions) and emits LIBERO's 7-D OSC_POSE actions (world-frame delta position * 0.05 m, delta
+axis-angle * 0.5 rad, gripper -1 open / +1 close). :func:`expert_policy` wraps it as a
+``run_episode`` policy.
+
+Primitives (one per-world stage machine; every stage has a timeout)
+    pick-place of object A onto/into a target:
+    0 APPROACH  hover above the grasp point (gripper open), yaw the hand to the grasp yaw
+    1 DESCEND   to the grasp point
+    2 CLOSE     close the gripper for a few steps (it ramps over ~8 control steps)
+    3 LIFT      raise until A's bottom clears the target's top; if A did not rise with the hand
+                (missed grasp) -> 8 RETRY
+    4 TRANSPORT move so that A's root-body origin is over the target point (A's live pose is used,
+                so grasp offsets are compensated); A dropped -> 8 RETRY
+    5 LOWER     until A's bottom is at the release height above the target surface
+    6 RELEASE   open the gripper
+    7 RETREAT   move up, then the next plan step (or 9 DONE: hold still, gripper open)
+    8 RETRY     open, rise to the hover height, back to APPROACH (the grasp noise is resampled)
+    knob turn (stove 'turnon' / 'turnoff'): APPROACH, DESCEND, CLOSE on the knob body (generic grasp
+    of the knob's own collision geoms), 10 TURN: hold the position and ramp the hand yaw about world
+    z (the knob's hinge axis, sign from the joint axis) by up to 1.3 rad until the joint passes its
+    goal (0.75 rad for turnon, LIBERO needs >= 0.5), then RELEASE, RETREAT; if the knob did not
+    reach its goal the world re-approaches (counts as a retry).
+    Position control is a saturated P-controller: a[0:3] = err / 0.05 * gain, scaled to a per-world
+    maximum speed. Orientation: the hand is kept pointing straight down (robosuite's initial
+    orientation, with its ~3 degree tilt removed) with a yaw about world z; a[3:6] is the axis-angle
+    error to that target / 0.5.
+
+Grasp geometry (from the model, once, at ``__init__``)
+    Each object's collision geoms (group 0) are turned into a point cloud in its root-body frame
+    (mesh vertices; box/cylinder/sphere/capsule surface points). Live, in world: bottom/top z, the
+    horizontal width along 18 candidate closing directions. Generic objects are grasped across the
+    narrowest horizontal direction (the Panda closes along the hand's y axis; with a small penalty
+    for yawing far, so cylinders are grasped without rotation), at the centre of the cloud's
+    footprint, ``depth`` (~3 cm) below the top but at least 1 cm above the bottom. Bowls and plates
+    (category contains 'bowl' / 'plate'; wider than the 8 cm gripper) are pinched at the rim wall,
+    fingers closing radially, ~1.8 cm below the rim, on the side (of 8 radial directions) whose hand
+    footprint (a +-9 cm segment along the closing direction) is farthest from every other body's
+    collision points above the fingertips (per-body farthest-point clouds, posed live; ties prefer
+    the +y side, i.e. no hand yaw). This keeps the hand out from under the cabinet top for a bowl in
+    an open drawer and away from neighbouring ramekins / boxes.
+
+Plans from goal predicates (``env.info.goal``)
+    ('in', A, R)  R a region site (basket, drawer, caddy...): A's origin over the site centre,
+                  release with A's bottom ~1.5 cm above the region's floor; carry height clears the
+                  region's top.
+    ('on', A, B)  B an object (plate, bowl): A's origin over B's origin, release with A's bottom
+                  ~1 cm above B's top.
+    ('on', A, R)  R a region site (stove cook region, cabinet top, rack, table zone): A's origin over
+                  the site, bottom ~1 cm above the site's top face.
+    ('turnon' | 'turnoff', stove)  knob turn.
+    A goal of several atoms becomes a sequence of these steps in goal order. ('open' | 'close') atoms
+    and ('in', A, R) with R inside a cabinet/microwave (closed at the start) have no plan yet:
+    :func:`supported` is False and the constructor raises ValueError naming the task
+    (libero_goal 0 and 3, libero_10 3 and 9).
+
+Noise model (per world, from the ``init`` key; ``noise`` scales all of it, 0 = deterministic plan)
+    grasp offset along the object's long horizontal axis (+-6 mm) and across (+-2 mm), grasp depth
+    (+-5 mm), hover height (6-10 cm), carry clearance (3-7 cm), release height (0.5-2 cm), maximum
+    speed (0.7-1.0 of full action), P gain (0.8-1.2), yaw offset (+-0.08 rad), and a Gaussian action
+    noise on the position/rotation channels (sigma 0.05 * noise per step, keyed per world and step).
+    A retry resamples the grasp offset/depth. Same key -> same actions (the expert is pure).
+
+Caveats: pick-place and knob turn only (no drawer/door opening or closing); no path planning beyond
+the carry height (objects are carried at max(target top, own start + 6 cm) + clearance; the move to
+the hover point rises before it travels); generic grasps ignore neighbouring objects; tall bottles
+are grasped ~3 cm below their top (the cap/neck), so a long bottle can swing while carried; the
+release is a short drop (0.5-2 cm), so objects can tip on uneven targets.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+
+from mjx_envs.tasks import get_task
+
+__all__ = ["ScriptedExpert", "ExpertState", "supported", "expert_policy", "plan_for_goal", "STAGES"]
+
+STAGES = ("approach", "descend", "close", "lift", "transport", "lower", "release", "retreat", "retry", "done", "turn")
+APPROACH, DESCEND, CLOSE, LIFT, TRANSPORT, LOWER, RELEASE, RETREAT, RETRY, DONE, TURN = range(11)
+
+PLACE_IN_SITE, PLACE_ON_OBJECT, PLACE_ON_SITE = 0, 1, 2
+GRASP_GENERIC, GRASP_BOWL_RIM = 0, 1
+_N_YAW = 18
+_MAX_POINTS = 160
+_OBST_POINTS = 96
+_N_RIM = 8
+
+
+@dataclasses.dataclass(frozen=True)
+class PickPlace:
+    obj: str  # BDDL name of the object to move (TURN: the fixture)
+    target: str  # object name (PLACE_ON_OBJECT) or region site name (TURN: the knob joint)
+    mode: int  # PLACE_* or TURN_ON / TURN_OFF
+
+
+TURN_ON, TURN_OFF = 10, 11
+_KNOB_CATEGORIES = ("flat_stove", "yellow_stove")
+# fixtures whose regions are inside a door/drawer (closed at the start): 'in' there needs an
+# 'open' primitive, which does not exist yet
+_CONTAINER_CATEGORIES = ("wooden_cabinet", "white_cabinet", "yellow_cabinet", "microwave", "short_cabinet",
+                         "short_fridge")
+
+
+def plan_for_goal(goal, movable: set[str], regions: dict[str, str | None], categories: dict[str, str]) -> list[PickPlace]:
+    """Goal atoms -> plan steps, in goal order.
+
+    movable: movable object names; regions: region name -> target (object/fixture or None);
+    categories: object/fixture name -> category. ValueError naming the atom if it has no primitive."""
+    steps = []
+    for atom in goal:
+        pred = atom[0].lower()
+        if pred in ("turnon", "turnoff") and categories.get(atom[1]) in _KNOB_CATEGORIES:
+            steps.append(PickPlace(atom[1], atom[1], TURN_ON if pred == "turnon" else TURN_OFF))
+            continue
+        if pred not in ("in", "on") or len(atom) != 3 or atom[1] not in movable:
+            raise ValueError(f"no scripted primitive for goal atom {atom}")
+        if atom[2] in movable and pred == "on":
+            steps.append(PickPlace(atom[1], atom[2], PLACE_ON_OBJECT))
+        elif atom[2] in regions:
+            tgt = regions[atom[2]]
+            if pred == "in" and categories.get(tgt) in _CONTAINER_CATEGORIES and not atom[2].endswith("_top_side"):
+                raise ValueError(f"goal atom {atom}: putting things inside a {categories[tgt]} needs an "
+                                 "open-door/drawer primitive (not implemented)")
+            steps.append(PickPlace(atom[1], atom[2], PLACE_IN_SITE if pred == "in" else PLACE_ON_SITE))
+        else:
+            raise ValueError(f"no scripted primitive for goal atom {atom}")
+    return steps
+
+
+def supported(suite: str, task: int) -> bool:
+    """Whether the scripted expert has a plan for this task (decided from the BDDL problem alone)."""
+    prob = get_task(suite, task).problem()
+    cats = dict(prob.objects) | dict(prob.fixtures)
+    try:
+        plan_for_goal(prob.goal, {n for n, _ in prob.objects}, {r.name: r.target for r in prob.regions}, cats)
+    except ValueError:
+        return False
+    return True
+
+
+@struct.dataclass
+class ExpertState:
+    """Per-world expert state (all leaves [N, ...])."""
+
+    plan_step: jax.Array  # [N] int32 index into the plan
+    stage: jax.Array  # [N] int32 (STAGES)
+    timer: jax.Array  # [N] int32 steps in the current stage
+    t: jax.Array  # [N] int32 total expert steps
+    retries: jax.Array  # [N] int32
+    key: jax.Array  # [N, 2] uint32
+    grasp_off: jax.Array  # [N, 2] (across, along) the closing direction, m
+    depth: jax.Array  # [N]
+    hover: jax.Array  # [N]
+    carry: jax.Array  # [N]
+    release: jax.Array  # [N]
+    speed: jax.Array  # [N]
+    gain: jax.Array  # [N]
+    yaw_noise: jax.Array  # [N]
+    yaw: jax.Array  # [N] hand yaw target (latched at CLOSE)
+    ref_bottom: jax.Array  # [N] object bottom z when the grasp closed
+    ref_eef_z: jax.Array  # [N] eef z when the grasp closed
+    hold: jax.Array  # [N, 3] eef position to hold (release/retreat/done)
+
+
+def _geom_points(m: mujoco.MjModel, d: mujoco.MjData, g: int) -> np.ndarray:
+    """World-frame surface points of geom g."""
+    t = int(m.geom_type[g])
+    s = m.geom_size[g]
+    T = mujoco.mjtGeom
+    if t == T.mjGEOM_MESH:
+        mid = int(m.geom_dataid[g])
+        a, n = int(m.mesh_vertadr[mid]), int(m.mesh_vertnum[mid])
+        loc = m.mesh_vert[a:a + n].astype(np.float64)
+    elif t == T.mjGEOM_BOX or t == T.mjGEOM_ELLIPSOID:
+        loc = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float) * s
+    elif t in (T.mjGEOM_CYLINDER, T.mjGEOM_CAPSULE):
+        ang = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+        hz = s[1] + (s[0] if t == T.mjGEOM_CAPSULE else 0.0)
+        ring = np.stack([s[0] * np.cos(ang), s[0] * np.sin(ang)], -1)
+        loc = np.concatenate([np.c_[ring, np.full(16, -hz)], np.c_[ring, np.full(16, hz)]])
+    elif t == T.mjGEOM_SPHERE:
+        loc = np.concatenate([np.eye(3), -np.eye(3)]) * s[0]
+    else:
+        return np.zeros((0, 3))
+    return d.geom_xpos[g] + loc @ d.geom_xmat[g].reshape(3, 3).T
+
+
+def _object_cloud(m, d, geoms, body: int, rng: np.random.Generator, max_points: int = 0) -> np.ndarray:
+    """Points of the given geoms in the frame of ``body``, subsampled to max_points (default
+    _MAX_POINTS; extremes kept)."""
+    P = max_points or _MAX_POINTS
+    pts = np.concatenate([_geom_points(m, d, g) for g in geoms] or [np.zeros((0, 3))])
+    if len(pts) == 0:
+        pts = d.xpos[body][None]
+    R = d.xmat[body].reshape(3, 3)
+    loc = (pts - d.xpos[body]) @ R  # R^T (p - x)
+    if max_points and len(loc) > P:  # farthest-point sampling (even coverage of large fixtures)
+        sel = [int(np.argmax(loc[:, 2]))]
+        dist = np.linalg.norm(loc - loc[sel[0]], axis=1)
+        for _ in range(P - 1):
+            sel.append(int(np.argmax(dist)))
+            dist = np.minimum(dist, np.linalg.norm(loc - loc[sel[-1]], axis=1))
+        loc = loc[np.array(sel)]
+    elif len(loc) > P:
+        keep = set()
+        for ax in range(3):
+            keep |= {int(np.argmin(loc[:, ax])), int(np.argmax(loc[:, ax]))}
+        rest = rng.choice(len(loc), P - len(keep), replace=False)
+        loc = loc[np.array(sorted(keep | set(int(i) for i in rest)))][:P]
+    out = np.zeros((P, 3))
+    out[:len(loc)] = loc
+    out[len(loc):] = loc[0]  # pad with a duplicate point
+    return out
+
+
+def _quat_mul(a, b):
+    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return jnp.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                      aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
+
+
+def _quat_to_mat(q):
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return jnp.stack([
+        jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+        jnp.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+        jnp.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], -2)
+
+
+def _rotvec_err(q_target, q_cur):
+    """Axis-angle (world frame) of q_target * conj(q_cur), [..., 3]."""
+    conj = q_cur * jnp.array([1.0, -1.0, -1.0, -1.0], q_cur.dtype)
+    e = _quat_mul(q_target, conj)
+    e = jnp.where(e[..., :1] < 0, -e, e)
+    v = e[..., 1:]
+    n = jnp.linalg.norm(v, axis=-1, keepdims=True)
+    ang = 2.0 * jnp.arctan2(n, e[..., :1])
+    return jnp.where(n > 1e-9, v / jnp.maximum(n, 1e-9) * ang, 0.0)
+
+
+def _wrap_half(a):
+    """Wrap to [-pi/2, pi/2) (the gripper is symmetric under a half turn)."""
+    return jnp.mod(a + jnp.pi / 2, jnp.pi) - jnp.pi / 2
+
+
+class ScriptedExpert:
+    """Privileged-state scripted expert (module docstring). Build once per env; ``act`` is pure."""
+
+    def __init__(self, env, noise: float = 1.0, *, max_retries: int = 3):
+        m, info = env.mj_model, env.info
+        self.env, self.noise, self.max_retries = env, float(noise), int(max_retries)
+        objs = {o.name: o for o in info.objects}
+        allobj = {o.name: o for o in info.objects + info.fixtures}
+        zone_sites = {r.name: r for r in info.regions}
+        try:
+            self.plan = plan_for_goal(info.goal, set(objs), {r.name: r.target for r in info.regions},
+                                      {o.name: o.category for o in info.objects + info.fixtures})
+        except ValueError as e:
+            raise ValueError(f"ScriptedExpert: task {env.suite} {env.task_id} ({env.language!r}) is not "
+                             f"supported: {e}") from None
+        self.site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "gripper0_grip_site")
+        self.hand = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "robot0_right_hand")
+
+        # geometry at init state 0
+        d = mujoco.MjData(m)
+        d.qpos[:] = np.asarray(env.params.init_qpos[0])
+        mujoco.mj_forward(m, d)
+        rng = np.random.default_rng(0)
+
+        def body_of(name):
+            b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, allobj[name].body)
+            assert b >= 0, name
+            return b
+
+        def cloud(name):
+            o = allobj[name]
+            gs = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, g) for g in o.contact_geoms]
+            return _object_cloud(m, d, [g for g in gs if g >= 0], body_of(name), rng)
+
+        def knob(name):  # (body id, qpos address, sign: +1 if a +z hand yaw increases q)
+            j = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, allobj[name].joints[0])
+            b = int(m.jnt_bodyid[j])
+            az = float((d.xmat[b].reshape(3, 3) @ m.jnt_axis[j])[2])
+            return b, int(m.jnt_qposadr[j]), 1.0 if az >= 0 else -1.0
+
+        def knob_cloud(name):
+            b = knob(name)[0]
+            gs = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, g) for g in allobj[name].contact_geoms]
+            return _object_cloud(m, d, [g for g in gs if g >= 0 and m.geom_bodyid[g] == b], b, rng)
+
+        K = len(self.plan)
+        self.K = K
+        turn = [s.mode in (TURN_ON, TURN_OFF) for s in self.plan]
+        self.obj_body = np.array([knob(s.obj)[0] if tr else body_of(s.obj) for s, tr in zip(self.plan, turn)], np.int32)
+        self.obj_pts = np.stack([knob_cloud(s.obj) if tr else cloud(s.obj)
+                                 for s, tr in zip(self.plan, turn)]).astype(np.float32)
+        self.grasp_mode = np.array([GRASP_BOWL_RIM if any(c in allobj[s.obj].category for c in ("bowl", "plate"))
+                                    else GRASP_GENERIC
+                                    for s in self.plan], np.int32)
+        self.place_mode = np.array([s.mode for s in self.plan], np.int32)
+        self.is_turn = np.array(turn, bool)
+        self.knob_qadr = np.array([knob(s.obj)[1] if tr else 0 for s, tr in zip(self.plan, turn)], np.int32)
+        # signed joint value to reach: turnon q >= 0.5 (go to 0.75), turnoff q < 0 (go to -0.05... from above)
+        self.knob_sign = np.array([knob(s.obj)[2] * (1.0 if s.mode == TURN_ON else -1.0) if tr else 0.0
+                                   for s, tr in zip(self.plan, turn)], np.float32)
+        self.knob_goal = np.array([(0.75 if s.mode == TURN_ON else -0.05) if tr else 0.0
+                                   for s, tr in zip(self.plan, turn)], np.float32)
+        self.tgt_body = np.array([body_of(s.target) if s.mode == PLACE_ON_OBJECT else 0 for s in self.plan], np.int32)
+        self.tgt_pts = np.stack([cloud(s.target) if s.mode == PLACE_ON_OBJECT else np.zeros((_MAX_POINTS, 3))
+                                 for s in self.plan]).astype(np.float32)
+        self.tgt_site = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, zone_sites[s.target].site)
+                                  if s.mode in (PLACE_IN_SITE, PLACE_ON_SITE) else 0 for s in self.plan], np.int32)
+        self.tgt_site_size = np.stack([m.site_size[i] for i in self.tgt_site]).astype(np.float32)
+        # obstacle clouds (every non-robot body with collision geoms), for choosing the rim-grasp side
+        robot_root = int(m.body_rootid[self.hand])
+        by_body: dict[int, list[int]] = {}
+        for gi in range(m.ngeom):
+            b = int(m.geom_bodyid[gi])
+            if b == 0 or int(m.body_rootid[b]) == robot_root or (m.geom_contype[gi] == 0 and m.geom_conaffinity[gi] == 0):
+                continue
+            by_body.setdefault(b, []).append(gi)
+        ob_ids = sorted(by_body)
+        self.obst_body = np.array(ob_ids, np.int32)
+        self.obst_root = np.array([int(m.body_rootid[b]) for b in ob_ids], np.int32)
+        self.obst_pts = np.stack([_object_cloud(m, d, by_body[b], b, rng, _OBST_POINTS) for b in ob_ids]).astype(np.float32)
+        self.obj_root = np.array([int(m.body_rootid[b]) for b in self.obj_body], np.int32)
+        # hand "down" orientation: 180 deg about x (fingers close along world y), wxyz
+        self.q_down = np.array([0.0, 1.0, 0.0, 0.0], np.float32)
+        ang = np.arange(_N_YAW) * np.pi / _N_YAW
+        self.dirs = np.stack([np.cos(ang), np.sin(ang)], -1).astype(np.float32)  # closing directions
+
+    # ------------------------------------------------------------------------------------------
+    def _sample(self, key, n):
+        ks = jax.random.split(key, 9)
+        z = self.noise
+        u = lambda k, lo, hi, shape=(n,): jax.random.uniform(k, shape, jnp.float32, -1.0, 1.0) * z * (hi - lo) / 2 + (lo + hi) / 2  # noqa: E731
+        return dict(
+            grasp_off=jax.random.uniform(ks[0], (n, 2), jnp.float32, -1.0, 1.0) * z * jnp.array([0.002, 0.006]),
+            depth=u(ks[1], 0.025, 0.035), hover=u(ks[2], 0.06, 0.10), carry=u(ks[3], 0.03, 0.07),
+            release=u(ks[4], 0.005, 0.02), speed=u(ks[5], 0.7, 1.0), gain=u(ks[6], 0.8, 1.2),
+            yaw_noise=jax.random.uniform(ks[7], (n,), jnp.float32, -1.0, 1.0) * z * 0.08)
+
+    def init(self, state, rng) -> ExpertState:
+        n = state.data.qpos.shape[0]
+        if isinstance(rng, (int, np.integer)):
+            rng = jax.random.PRNGKey(int(rng))
+        keys = jax.random.split(rng, n + 1)
+        s = jax.vmap(lambda k: self._sample(k, 1))(keys[1:])
+        s = {k: v[:, 0] for k, v in s.items()}
+        zi = jnp.zeros(n, jnp.int32)
+        zf = jnp.zeros(n, jnp.float32)
+        eef = state.data.site_xpos[:, self.site].astype(jnp.float32)
+        return ExpertState(plan_step=zi, stage=zi, timer=zi, t=zi, retries=zi, key=keys[1:], yaw=zf,
+                           ref_bottom=zf, ref_eef_z=zf, hold=eef, **s)
+
+    # ------------------------------------------------------------------------------------------
+    def _geometry(self, es, d):
+        """Live per-world geometry of the current plan step's object and target."""
+        n = es.stage.shape[0]
+        k = jnp.clip(es.plan_step, 0, self.K - 1)
+        ar = jnp.arange(n)
+        ob = jnp.asarray(self.obj_body)[k]
+        opos = d.xpos[ar, ob].astype(jnp.float32)
+        oR = _quat_to_mat(d.xquat[ar, ob].astype(jnp.float32))
+        pts = jnp.einsum("nij,npj->npi", oR, jnp.asarray(self.obj_pts)[k]) + opos[:, None]  # [N, P, 3]
+        bottom, top = pts[..., 2].min(-1), pts[..., 2].max(-1)
+
+        # target point (xy for A's origin) and surface z (where A's bottom goes) and clearance top
+        tb = jnp.asarray(self.tgt_body)[k]
+        tpos = d.xpos[ar, tb].astype(jnp.float32)
+        tR = _quat_to_mat(d.xquat[ar, tb].astype(jnp.float32))
+        tpts = jnp.einsum("nij,npj->npi", tR, jnp.asarray(self.tgt_pts)[k]) + tpos[:, None]
+        ts = jnp.asarray(self.tgt_site)[k]
+        spos = d.site_xpos[ar, ts].astype(jnp.float32)
+        sR = d.site_xmat[ar, ts].reshape(n, 3, 3).astype(jnp.float32)
+        h = jnp.abs(jnp.einsum("nij,nj->ni", sR, jnp.asarray(self.tgt_site_size)[k]))
+        mode = jnp.asarray(self.place_mode)[k]
+        on_obj = mode == PLACE_ON_OBJECT
+        in_site = mode == PLACE_IN_SITE
+        txy = jnp.where(on_obj[:, None], tpos[:, :2], spos[:, :2])
+        obj_top = tpts[..., 2].max(-1)
+        surface = jnp.where(on_obj, obj_top, jnp.where(in_site, spos[:, 2] - h[:, 2] + 0.005, spos[:, 2] + h[:, 2]))
+        clear = jnp.where(on_obj, obj_top, jnp.where(in_site, spos[:, 2] + h[:, 2], spos[:, 2] + h[:, 2]))
+        op = jnp.einsum("nbij,bpj->nbpi", _quat_to_mat(d.xquat[:, self.obst_body].astype(jnp.float32)),
+                        jnp.asarray(self.obst_pts)) + d.xpos[:, self.obst_body].astype(jnp.float32)[:, :, None]
+        omask = jnp.asarray(self.obst_root)[None, :] != jnp.asarray(self.obj_root)[k][:, None]  # [N, B]
+        omask = jnp.broadcast_to(omask[:, :, None], op.shape[:3]).reshape(n, -1)
+        return dict(obst=op.reshape(n, -1, 3), obst_mask=omask, k=k, opos=opos, pts=pts, bottom=bottom, top=top, txy=txy, surface=surface, clear=clear,
+                    grasp_mode=jnp.asarray(self.grasp_mode)[k])
+
+    def _grasp(self, es, g):
+        """Grasp point [N, 3] and hand yaw [N] from the object's live point cloud."""
+        pts = g["pts"]
+        dirs = jnp.asarray(self.dirs)  # [Y, 2]
+        proj = jnp.einsum("npj,yj->nyp", pts[..., :2], dirs)  # [N, Y, P]
+        lo, hi = proj.min(-1), proj.max(-1)
+        width = hi - lo
+        ang = jnp.arange(_N_YAW) * jnp.pi / _N_YAW
+        psi = _wrap_half(ang - jnp.pi / 2)  # hand yaw that closes along this direction
+        score = width + 0.015 * jnp.abs(psi)[None]
+        j = jnp.argmin(score, -1)
+        ar = jnp.arange(pts.shape[0])
+        u = dirs[j]  # closing direction [N, 2]
+        v = jnp.stack([-u[:, 1], u[:, 0]], -1)
+        cu = (lo[ar, j] + hi[ar, j]) / 2
+        pv = jnp.einsum("npj,nj->np", pts[..., :2], v)
+        cv = (pv.min(-1) + pv.max(-1)) / 2
+        xy = u * (cu + es.grasp_off[:, 0])[:, None] + v * (cv + es.grasp_off[:, 1])[:, None]
+        z = jnp.maximum(g["top"] - es.depth, g["bottom"] + 0.01)
+        yaw = psi[j] + es.yaw_noise
+        # bowls: pinch the rim wall on the +y side, fingers closing along y (yaw 0)
+        c = (pts[..., :2].min(1) + pts[..., :2].max(1)) / 2
+        r = jnp.max(jnp.linalg.norm(pts[..., :2] - c[:, None], axis=-1), -1)
+        bz = jnp.maximum(g["top"] - 0.018 - (es.depth - 0.03) * 0.5, g["bottom"] + 0.009)
+        # rim side: of 8 radial directions, the one whose hand footprint (a +-9 cm segment along the
+        # closing direction through the grasp point) is farthest from obstacles above the fingertips
+        th = jnp.arange(_N_RIM) * (2 * jnp.pi / _N_RIM) + jnp.pi / 2
+        rd = jnp.stack([jnp.cos(th), jnp.sin(th)], -1)  # [R, 2]
+        cand = c[:, None] + rd[None] * (r - 0.009)[:, None, None]  # [N, R, 2]
+        ob = g["obst"]  # [N, Q, 3]
+        valid = g["obst_mask"] & (ob[..., 2] > bz[:, None] - 0.005)  # [N, Q]
+        rel = ob[:, None, :, :2] - cand[:, :, None]  # [N, R, Q, 2]
+        along = jnp.clip(jnp.einsum("nrqj,rj->nrq", rel, rd), -0.09, 0.09)
+        dist = jnp.linalg.norm(rel - along[..., None] * rd[None, :, None], axis=-1)
+        clear = jnp.min(jnp.where(valid[:, None], dist, 1.0), -1)  # [N, R]
+        score = jnp.minimum(clear, 0.06) + 0.004 * rd[None, :, 1]  # ties: prefer +y (no hand yaw)
+        ri = jnp.argmax(score, -1)
+        rdir = rd[ri]  # [N, 2]
+        perp = jnp.stack([-rdir[:, 1], rdir[:, 0]], -1)
+        bxy = c + rdir * (r - 0.009 + es.grasp_off[:, 0])[:, None] + perp * es.grasp_off[:, 1:2]
+        byaw = _wrap_half(jnp.arctan2(rdir[:, 1], rdir[:, 0]) - jnp.pi / 2) + es.yaw_noise
+        bowl = g["grasp_mode"] == GRASP_BOWL_RIM
+        xy = jnp.where(bowl[:, None], bxy, xy)
+        z = jnp.where(bowl, bz, z)
+        yaw = jnp.where(bowl, byaw, yaw)
+        return jnp.concatenate([xy, z[:, None]], -1), yaw
+
+    def act(self, es: ExpertState, state):
+        """One expert step. Returns (actions [N, 7] float32 in [-1, 1], new ExpertState)."""
+        d = state.data
+        n = es.stage.shape[0]
+        eef = d.site_xpos[:, self.site].astype(jnp.float32)
+        qh = d.xquat[:, self.hand].astype(jnp.float32)
+        g = self._geometry(es, d)
+        gpt, gyaw = self._grasp(es, g)
+        st, tm = es.stage, es.timer
+        bottom = g["bottom"]
+        # eef offset above the object's bottom while held; carry / release eef heights follow A live
+        carry_bottom = jnp.maximum(g["clear"], es.ref_bottom + 0.06) + es.carry
+        carry_z = eef[:, 2] + (carry_bottom - bottom)
+        place_xy = eef[:, :2] + (g["txy"] - g["opos"][:, :2])
+        release_z = eef[:, 2] + (g["surface"] + es.release - bottom)
+        lifted = bottom - es.ref_bottom
+        held_far = jnp.linalg.norm(g["opos"] - eef, axis=-1) > 0.25
+
+        hover_pt = gpt + jnp.stack([jnp.zeros(n), jnp.zeros(n), es.hover], -1)
+        tgt = jnp.select(
+            [(st == c)[:, None] for c in (APPROACH, DESCEND, CLOSE, LIFT, TRANSPORT, LOWER, RETRY)],
+            [hover_pt, gpt, gpt,
+             jnp.concatenate([eef[:, :2], carry_z[:, None]], -1),
+             jnp.concatenate([place_xy, carry_z[:, None]], -1),
+             jnp.concatenate([place_xy, release_z[:, None]], -1),
+             jnp.concatenate([eef[:, :2], hover_pt[:, 2:]], -1)],
+            es.hold)
+        tgt = jnp.where((st == RETREAT)[:, None], es.hold + jnp.array([0.0, 0.0, 0.10]), tgt)
+        # on the way to the hover point, do not cut low through the scene: rise first
+        far_xy = jnp.linalg.norm(tgt[:, :2] - eef[:, :2], axis=-1)
+        low = (st == APPROACH) & (eef[:, 2] < hover_pt[:, 2] - 0.03) & (far_xy > 0.03)
+        tgt = jnp.where(low[:, None], jnp.concatenate([eef[:, :2] + 0.3 * (tgt[:, :2] - eef[:, :2]),
+                                                        tgt[:, 2:]], -1), tgt)
+        err = tgt - eef
+        k = g["k"]
+        is_turn = jnp.asarray(self.is_turn)[k]
+        kq = d.qpos[jnp.arange(n), jnp.asarray(self.knob_qadr)[k]].astype(jnp.float32)
+        ksign = jnp.asarray(self.knob_sign)[k]
+        knob_ok = ksign * (kq - jnp.asarray(self.knob_goal)[k]) >= 0
+        yaw_t = jnp.where(st <= DESCEND, gyaw, es.yaw)
+        yaw_t = jnp.where(st == TURN, es.yaw + ksign * jnp.minimum(0.15 * tm + 0.15, 1.3), yaw_t)
+        grip = jnp.where(((st >= CLOSE) & (st <= LOWER)) | (st == TURN), 1.0, -1.0)
+
+        # ---- transitions
+        exy = jnp.linalg.norm(err[:, :2], axis=-1)
+        enorm = jnp.linalg.norm(err, axis=-1)
+        q_t = _quat_mul(jnp.stack([jnp.cos(yaw_t / 2), jnp.zeros(n), jnp.zeros(n), jnp.sin(yaw_t / 2)], -1),
+                        jnp.broadcast_to(jnp.asarray(self.q_down), (n, 4)))
+        rerr = _rotvec_err(q_t, qh)
+        rnorm = jnp.linalg.norm(rerr, axis=-1)
+        t1 = tm + 1
+        nxt = st
+        nxt = jnp.where((st == APPROACH) & (((exy < 0.01) & (jnp.abs(err[:, 2]) < 0.02) & (rnorm < 0.08)) | (t1 > 80)), DESCEND, nxt)
+        nxt = jnp.where((st == DESCEND) & ((enorm < 0.006) | (t1 > 35)), CLOSE, nxt)
+        nxt = jnp.where((st == CLOSE) & (t1 >= 9), jnp.where(is_turn, TURN, LIFT), nxt)
+        nxt = jnp.where((st == TURN) & (knob_ok | (t1 > 30)), RELEASE, nxt)
+        lift_fail = (st == LIFT) & (eef[:, 2] > es.ref_eef_z + 0.05) & (lifted < 0.02)
+        nxt = jnp.where((st == LIFT) & ((jnp.abs(err[:, 2]) < 0.02) | (t1 > 60)), TRANSPORT, nxt)
+        nxt = jnp.where(lift_fail, RETRY, nxt)
+        obj_xy_err = jnp.linalg.norm(g["txy"] - g["opos"][:, :2], axis=-1)
+        nxt = jnp.where((st == TRANSPORT) & (((obj_xy_err < 0.008) & (jnp.abs(err[:, 2]) < 0.03)) | (t1 > 100)), LOWER, nxt)
+        dropped = ((st == TRANSPORT) | (st == LOWER)) & ((lifted < 0.01) & (t1 > 3) & (st == TRANSPORT) | held_far)
+        nxt = jnp.where(dropped, RETRY, nxt)
+        nxt = jnp.where((st == LOWER) & ((jnp.abs(err[:, 2]) < 0.006) | (t1 > 40)), RELEASE, nxt)
+        nxt = jnp.where((st == RELEASE) & (t1 >= 7), RETREAT, nxt)
+        retreat_done = (st == RETREAT) & ((enorm < 0.02) | (t1 > 15))
+        nxt = jnp.where((st == RETRY) & ((jnp.abs(err[:, 2]) < 0.02) | (t1 > 15)) & (t1 >= 6), APPROACH, nxt)
+        out_of_retries = (nxt == RETRY) & (st != RETRY) & (es.retries >= self.max_retries)
+        last = es.plan_step >= self.K - 1
+        turn_again = retreat_done & is_turn & ~knob_ok & (es.retries < self.max_retries)
+        plan_step = es.plan_step + (retreat_done & ~last & ~turn_again).astype(jnp.int32)
+        nxt = jnp.where(retreat_done, jnp.where(last & ~turn_again, DONE, APPROACH), nxt)
+        nxt = jnp.where(out_of_retries, DONE, nxt)  # give up: hold still with the gripper open
+        changed = nxt != st
+        timer = jnp.where(changed, 0, t1)
+
+        # latch values on entry to stages
+        enter = lambda s: changed & (nxt == s)  # noqa: E731
+        yaw = jnp.where(enter(CLOSE), gyaw, es.yaw)
+        ref_bottom = jnp.where(enter(LIFT), bottom, es.ref_bottom)
+        ref_eef_z = jnp.where(enter(LIFT), eef[:, 2], es.ref_eef_z)
+        hold = jnp.where((enter(RELEASE) | enter(RETREAT) | enter(DONE) | enter(TURN))[:, None], eef, es.hold)
+        # noise: resample the grasp on a retry
+        key, k_act, k_re = jax.vmap(lambda k: tuple(jax.random.split(k, 3)))(es.key)
+        re = jax.vmap(lambda k: self._sample(k, 1))(k_re)
+        retry_now = enter(RETRY)
+        grasp_off = jnp.where(retry_now[:, None], re["grasp_off"][:, 0], es.grasp_off)
+        depth = jnp.where(retry_now, re["depth"][:, 0], es.depth)
+        retries = es.retries + (retry_now | out_of_retries).astype(jnp.int32) + turn_again.astype(jnp.int32)
+
+        # ---- actions
+        a_pos = err / 0.05 * es.gain[:, None]
+        nrm = jnp.linalg.norm(a_pos, axis=-1, keepdims=True)
+        a_pos = a_pos * jnp.minimum(1.0, es.speed[:, None] / jnp.maximum(nrm, 1e-9))
+        still = (st == RELEASE) | (st == DONE) | (st == CLOSE) | (st == TURN)
+        a_rot = jnp.clip(rerr / 0.5, -1.0, 1.0)
+        a_noise = jax.vmap(lambda k: jax.random.normal(k, (6,), jnp.float32))(k_act) * 0.05 * self.noise
+        a_noise = jnp.where(still[:, None], 0.0, a_noise)
+        a_pos = jnp.where(((st == RELEASE) | (st == DONE) | (st == TURN))[:, None], err / 0.05 * 0.5, a_pos)
+        act = jnp.concatenate([a_pos, a_rot], -1) + a_noise
+        act = jnp.clip(jnp.concatenate([act, grip[:, None]], -1), -1.0, 1.0)
+        new = es.replace(plan_step=plan_step, stage=nxt, timer=timer, t=es.t + 1, retries=retries, key=key,
+                         grasp_off=grasp_off, depth=depth, yaw=yaw, ref_bottom=ref_bottom, ref_eef_z=ref_eef_z,
+                         hold=hold)
+        return act.astype(jnp.float32), new
+
+
+def expert_policy(expert: ScriptedExpert, seed=0):
+    """(policy, callback) for :func:`mjx_envs.env.run_episode`: the callback keeps the latest env
+    State (run_episode passes it after every step, waits included); the policy initialises the expert
+    state on its first call and then runs the jitted ``act``. ``policy.expert_state`` holds the last
+    ExpertState (for inspection)."""
+    act = jax.jit(expert.act)
+    box = {"state": None, "es": None}
+
+    def callback(t, state, obs):
+        box["state"] = state
+
+    def policy(obs, t):
+        if box["es"] is None or t == 0:
+            box["es"] = expert.init(box["state"], jax.random.PRNGKey(seed) if isinstance(seed, int) else seed)
+        a, box["es"] = act(box["es"], box["state"])
+        policy.expert_state = box["es"]
+        return a
+
+    policy.expert_state = None
+    return policy, callback

@@ -1,0 +1,143 @@
+"""Scripted expert (mjx_envs/expert.py).
+
+Fast tests drive the jitted ``act`` with a light fake env State built from MuJoCo C kinematics at
+the init state (no MJX compile): shapes, action range, stage transitions, determinism, diversity,
+unsupported tasks. The ``slow`` tests run the full LIBERO protocol in MJX (minutes on the CPU).
+"""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from flax import struct
+
+import mjx_envs
+from mjx_envs.expert import (APPROACH, CLOSE, DESCEND, LIFT, RETRY, ScriptedExpert, expert_policy,
+                             supported)
+
+
+@struct.dataclass
+class _Data:
+    xpos: jax.Array
+    xquat: jax.Array
+    site_xpos: jax.Array
+    site_xmat: jax.Array
+    qpos: jax.Array
+
+
+@struct.dataclass
+class _State:
+    data: _Data
+
+
+def _fake_state(env, n, init_id=0):
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(env.params.init_qpos[init_id])
+    mujoco.mj_forward(m, d)
+    t = lambda x: jnp.asarray(np.broadcast_to(x, (n,) + x.shape).copy(), jnp.float32)  # noqa: E731
+    return _State(_Data(t(d.xpos), t(d.xquat), t(d.site_xpos), t(d.site_xmat), t(d.qpos)))
+
+
+def _with_eef(ex, state, pos, quat):
+    d = state.data
+    return _State(d.replace(site_xpos=d.site_xpos.at[:, ex.site].set(pos), xquat=d.xquat.at[:, ex.hand].set(quat)))
+
+
+@pytest.fixture(scope="module")
+def object_env():
+    return mjx_envs.make("libero_object", 0, num_worlds=2, render=False)
+
+
+def test_act_shapes_range_and_transitions(object_env):
+    ex = ScriptedExpert(object_env, noise=0.0)
+    assert len(ex.plan) == 1 and ex.plan[0].obj == "alphabet_soup_1"
+    state = _fake_state(object_env, 2)
+    es = ex.init(state, jax.random.PRNGKey(0))
+    act = jax.jit(ex.act)
+    a, es1 = act(es, state)
+    assert a.shape == (2, 7) and a.dtype == jnp.float32
+    assert bool(jnp.all(jnp.abs(a) <= 1.0)) and bool(jnp.all(a[:, 6] == -1.0))
+    assert es1.stage.tolist() == [APPROACH, APPROACH]  # far from the object
+    # put the hand on the hover point with the target orientation -> DESCEND
+    g = ex._geometry(es, state.data)
+    gpt, yaw = ex._grasp(es, g)
+    q_t = jnp.stack([jnp.cos(yaw / 2), 0 * yaw, 0 * yaw, jnp.sin(yaw / 2)], -1)
+    q_t = jax.vmap(lambda a_: jnp.asarray(_qmul(a_, ex.q_down)))(q_t)
+    hover = gpt + jnp.stack([0 * yaw, 0 * yaw, es.hover], -1)
+    _, es2 = act(es1, _with_eef(ex, state, hover, q_t))
+    assert es2.stage.tolist() == [DESCEND, DESCEND]
+    at_grasp = _with_eef(ex, state, gpt, q_t)
+    _, es3 = act(es2, at_grasp)
+    assert es3.stage.tolist() == [CLOSE, CLOSE]
+    a, es4 = act(es3, at_grasp)
+    assert bool(jnp.all(a[:, 6] == 1.0))
+    for _ in range(8):
+        _, es4 = act(es4, at_grasp)
+    assert es4.stage.tolist() == [LIFT, LIFT]
+    # the hand rises but the object stays on the floor: missed grasp -> RETRY
+    _, es5 = act(es4, _with_eef(ex, state, gpt + jnp.array([0.0, 0.0, 0.08]), q_t))
+    assert es5.stage.tolist() == [RETRY, RETRY] and es5.retries.tolist() == [1, 1]
+
+
+def _qmul(a, b):
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return jnp.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                      aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw])
+
+
+def test_determinism_and_diversity(object_env):
+    ex = ScriptedExpert(object_env, noise=1.0)
+    state = _fake_state(object_env, 2)
+    act = jax.jit(ex.act)
+
+    def rollout(seed, k=3):
+        es = ex.init(state, jax.random.PRNGKey(seed))
+        out = []
+        for _ in range(k):
+            a, es = act(es, state)
+            out.append(np.asarray(a))
+        return np.stack(out)
+
+    a0, a0b, a1 = rollout(0), rollout(0), rollout(1)
+    np.testing.assert_array_equal(a0, a0b)  # same seed -> same actions
+    assert np.abs(a0 - a1).max() > 1e-3  # another seed -> other actions
+    assert np.abs(a0[:, 0] - a0[:, 1]).max() > 1e-3  # worlds differ within one seed
+    # noise=0: all worlds of the same state act alike
+    ex0 = ScriptedExpert(object_env, noise=0.0)
+    a, _ = jax.jit(ex0.act)(ex0.init(state, jax.random.PRNGKey(0)), state)
+    np.testing.assert_allclose(np.asarray(a[0]), np.asarray(a[1]), atol=1e-6)
+
+
+def test_supported_and_unsupported_error():
+    assert supported("libero_object", 0) and supported("libero_spatial", 0)
+    assert supported("libero_10", 0)  # two pick-places into the basket
+    assert not supported("libero_goal", 0)  # open the drawer: no primitive yet
+    env = mjx_envs.make("libero_goal", 0, num_worlds=1, render=False)
+    with pytest.raises(ValueError, match=r"libero_goal 0 .*open the middle drawer.*not supported"):
+        ScriptedExpert(env)
+
+
+def _success(suite, task, n=2, seed=0):
+    env = mjx_envs.make(suite, task, num_worlds=n, render=False)
+    policy, callback = expert_policy(ScriptedExpert(env), seed=seed)
+    r = mjx_envs.env.run_episode(env, policy, rng=seed, init_ids=np.arange(n), callback=callback)
+    assert not r["failed"].any()
+    return r["success"].mean()
+
+
+@pytest.mark.slow
+def test_expert_solves_libero_object_task0():
+    assert _success("libero_object", 0) >= 0.5
+
+
+@pytest.mark.slow
+def test_expert_solves_libero_spatial_task0():
+    assert _success("libero_spatial", 0) >= 0.5
+
+
+@pytest.mark.slow
+def test_expert_turns_on_the_stove_libero_goal_task7():
+    assert _success("libero_goal", 7) >= 0.5
