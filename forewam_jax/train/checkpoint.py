@@ -75,12 +75,13 @@ class Checkpointer:
         self.dir = os.path.abspath(ckpt_dir)
         self.mngr = _manager(self.dir, max_to_keep)
 
-    def save(self, state, *, data_state: dict, config: ForeWAMConfig, train: TrainConfig, total_steps: int) -> int:
+    def save(self, state, *, data_state: dict, config: ForeWAMConfig, train: TrainConfig, total_steps: int,
+             extra_meta: dict | None = None) -> int:
         step = int(jax.device_get(state.step))
         if step in self.mngr.all_steps():
             return step
         meta = {"step": step, "data": data_state, "model_config": config_to_dict(config),
-                "train_config": config_to_dict(train), "total_steps": int(total_steps)}
+                "train_config": config_to_dict(train), "total_steps": int(total_steps), **(extra_meta or {})}
         self.mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
                                                      meta=ocp.args.JsonSave(meta)))
         self.mngr.wait_until_finished()

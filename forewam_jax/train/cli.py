@@ -1,28 +1,49 @@
 """Command line of `python train.py` (train.py only calls `main`).
 
-    python train.py --data synthetic --preset tiny --steps 200 --ckpt-dir runs/tiny
-    python train.py --data synthetic --preset tiny --steps 400 --ckpt-dir runs/tiny --resume
+    python train.py                                   # the embedded default (below), on a CPU
+    python train.py --data DEMOS/ --preset small --steps 20000 --ckpt-dir runs/small
+    python train.py --data DEMOS/ --stage teacher --ckpt-dir runs/small      # the teacher alone
+    python train.py --data synthetic --preset tiny --steps 200 --ckpt-dir runs/tiny --resume
 
-The embedded default data (scripted demonstrations recorded in the MJX LIBERO port) lands with the
-data issue; until then `--data` must be given and only `synthetic` exists: deterministic batches
-with learnable structure (loop.SyntheticData), a smoke test of the full objective, optimiser and
-checkpointing, not a robot policy.
+Data (`--data`):
+  (none)     the embedded default: scripted demonstrations of LIBERO-Object task 0 recorded in the
+             MJX port by the privileged-state expert (`python -m forewam_jax.data generate`, first
+             use only; cached under ~/.cache/forewam/default_data), then the `tiny` preset trained on
+             them into runs/default; evaluate it with the printed evaluate.py command.
+  DIR        a folder of LIBERO-layout HDF5 demonstrations (the real LIBERO datasets or ours);
+             latents are encoded with the model's VAE on the fly, or read from `--latent-cache`
+             (`python -m forewam_jax.data cache`); instructions from `--text-cache`, else the labelled
+             fallback encoder.
+  synthetic  deterministic batches with learnable structure (loop.SyntheticData): a smoke test of
+             the objective, optimiser and checkpointing, not a robot policy.
+
+Stages: the latent-action teacher (FSQ inverse dynamics on VAE latents of frames t and t+32) is
+trained first (`--teacher-steps`, saved to CKPT_DIR/teacher/ and reused by a resume) unless
+`--teacher DIR` gives one; `--stage teacher` stops after it. The ForeWAM stage then trains with
+the teacher frozen (its code is the stop-gradient LA target).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import sys
+from pathlib import Path
 
 from forewam_jax.config import PRESETS, get_config
 from forewam_jax.train.losses import TRAIN_PRESETS, train_preset
 from forewam_jax.train.loop import SyntheticData, train
 
+DEFAULT_SUITE, DEFAULT_TASK = "libero_object", 0
+
 
 def parse(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="python train.py", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", choices=["synthetic"], help="training data (the LIBERO default is not available yet)")
+    ap.add_argument("--data", help="'synthetic' or a folder of LIBERO-layout HDF5 demos (default: the embedded "
+                                   "scripted LIBERO-Object demos)")
+    ap.add_argument("--stage", default="forewam", choices=["forewam", "teacher"])
     ap.add_argument("--preset", default="tiny", choices=sorted(PRESETS), help="model size")
     ap.add_argument("--ablation", default="forewam", choices=sorted(TRAIN_PRESETS),
                     help="paper Table 4 variant (routing and LA weight)")
@@ -33,21 +54,63 @@ def parse(argv=None) -> argparse.Namespace:
     ap.add_argument("--grad-accum", type=int, default=1)
     ap.add_argument("--bf16", action="store_true", help="bf16 matmuls with fp32 master weights")
     ap.add_argument("--remat", action="store_true", help="rematerialise the three passes in the backward")
-    ap.add_argument("--ckpt-dir", help="checkpoint folder (orbax); none: no checkpoints")
+    ap.add_argument("--ckpt-dir", help="checkpoint folder (orbax); none: no checkpoints (default run: runs/default)")
     ap.add_argument("--ckpt-every", type=int, default=50)
     ap.add_argument("--log-every", type=int, default=10)
     ap.add_argument("--resume", action="store_true", help="continue the run in --ckpt-dir")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--teacher", help="folder of a trained teacher (CKPT_DIR/teacher of an earlier run)")
+    ap.add_argument("--teacher-steps", type=int, default=300)
+    ap.add_argument("--latent-cache", help="VAE latent cache of --data (python -m forewam_jax.data cache)")
+    ap.add_argument("--text-cache", help="instruction embeddings (python -m forewam_jax.text embed)")
+    ap.add_argument("--demos", type=int, default=16, help="default data: successful demonstrations to record")
+    ap.add_argument("--demo-worlds", type=int, default=8, help="default data: worlds simulated at once")
     return ap.parse_args(argv)
+
+
+def default_data(cfg, episodes: int, worlds: int, seed: int) -> Path:
+    """Record (once) the embedded default: scripted LIBERO-Object task 0 demos at the preset's size."""
+    from forewam_jax.data.record import generate
+    from mjx_envs import sources
+
+    size = cfg.image_size[0]
+    out = sources.cache_dir() / "default_data" / f"{DEFAULT_SUITE}_t{DEFAULT_TASK}_{size}px_n{episodes}_s{seed}"
+    print(f"[train] default data: {episodes} scripted demos of {DEFAULT_SUITE} task {DEFAULT_TASK} at {size}px "
+          f"-> {out} (recorded once; a CPU takes minutes)")
+    generate(DEFAULT_SUITE, [DEFAULT_TASK], episodes=episodes, num_worlds=worlds, image_size=size, out=out,
+             seed=seed)
+    return out
+
+
+def _teacher_io(path: Path):
+    from flax import serialization
+
+    from forewam_jax.train.teacher import TeacherConfig
+
+    def save(params, tcfg):
+        path.mkdir(parents=True, exist_ok=True)
+        tmp = path / "params.msgpack.tmp"
+        tmp.write_bytes(serialization.msgpack_serialize(params))
+        os.replace(tmp, path / "params.msgpack")
+        (path / "config.json").write_text(json.dumps(tcfg.__dict__))
+
+    def load():
+        if not (path / "params.msgpack").exists():
+            raise ValueError(f"{path} holds no teacher (params.msgpack); train one with --stage teacher")
+        tcfg = TeacherConfig(**json.loads((path / "config.json").read_text()))
+        return serialization.msgpack_restore((path / "params.msgpack").read_bytes()), tcfg
+
+    return save, load
+
+
+def _pairs(loader):
+    while True:
+        b = next(loader)
+        yield b["z"][:, 0], b["z_t32"]
 
 
 def main(argv=None) -> int:
     args = parse(argv)
-    if args.data is None:
-        print("train.py: the default training data (scripted LIBERO demonstrations recorded in MJX) is not "
-              "available yet in this version; pass `--data synthetic` for a smoke run of the objective, "
-              "optimiser and checkpoints on synthetic batches.", file=sys.stderr)
-        return 2
     if args.resume and not args.ckpt_dir:
         print("train.py: --resume needs --ckpt-dir", file=sys.stderr)
         return 2
@@ -55,13 +118,67 @@ def main(argv=None) -> int:
     tc = train_preset(args.ablation, lr=args.lr, warmup_steps=args.warmup_steps, grad_accum=args.grad_accum,
                       compute_dtype="bfloat16" if args.bf16 else None, remat=args.remat, seed=args.seed,
                       log_every=args.log_every, ckpt_every=args.ckpt_every)
-    data = SyntheticData(cfg, args.batch_size * args.grad_accum, seed=args.seed)
+    teacher, extra_meta, params = None, {}, None
     try:
-        state, history = train(cfg, data, args.steps, args.ckpt_dir, train_config=tc, resume=args.resume)
-    except ValueError as e:  # e.g. a folder that already holds another run
+        if args.data == "synthetic":
+            if args.stage == "teacher":
+                raise ValueError("--stage teacher needs demonstrations (--data DIR or the default), not synthetic "
+                                 "batches (their la_code is given)")
+            data = SyntheticData(cfg, args.batch_size * args.grad_accum, seed=args.seed)
+        else:
+            import jax
+
+            from forewam_jax.data.clips import stats_for_checkpoint
+            from forewam_jax.data.loader import DemoLoader
+            from forewam_jax.model import init_params
+
+            if args.data is None:
+                if args.ckpt_dir is None:
+                    args.ckpt_dir = "runs/default"
+                root = default_data(cfg, args.demos, args.demo_worlds, args.seed)
+            else:
+                root = Path(args.data)
+                if not root.exists():
+                    raise ValueError(f"--data {args.data}: no such file or folder")
+            params = init_params(cfg, jax.random.key(tc.seed))
+            data = DemoLoader(cfg, str(root), args.batch_size * args.grad_accum, latent_cache=args.latent_cache,
+                              vae_params=None if args.latent_cache else params["vae"], text_cache=args.text_cache,
+                              seed=args.seed)
+            if data.stats is not None:
+                extra_meta["action_stats"] = stats_for_checkpoint(data.stats)
+            extra_meta["dataset"] = {"root": str(root)}
+            tdir = Path(args.teacher) if args.teacher else (Path(args.ckpt_dir) / "teacher" if args.ckpt_dir else None)
+            save_t, load_t = _teacher_io(tdir) if tdir else (None, None)
+            if tdir is not None and (tdir / "params.msgpack").exists() and args.stage == "forewam":
+                teacher = load_t()
+                print(f"[train] latent-action teacher from {tdir}")
+            elif args.teacher:
+                teacher = load_t()  # raises: names the folder
+            else:
+                from forewam_jax.train.teacher import TeacherConfig, fit_teacher
+
+                tcfg = TeacherConfig(latent_channels=cfg.video.in_dim, code_dim=cfg.la_dim)
+                print(f"[train] teacher: {args.teacher_steps} steps on (z_t, z_t+32) of {root}")
+                t_params, hist = fit_teacher(tcfg, _pairs(data), args.teacher_steps, seed=args.seed,
+                                             log_every=args.log_every * 5)
+                if hist:
+                    print(f"[train] teacher mse {hist[0]['teacher_mse']:.4f} -> {hist[-1]['teacher_mse']:.4f}")
+                if save_t is not None:
+                    save_t(t_params, tcfg)
+                teacher = (t_params, tcfg)
+            if args.stage == "teacher":
+                print(f"done: teacher saved to {tdir}" if tdir else "done: teacher trained (no --ckpt-dir: not saved)")
+                return 0
+            data.restore({**data.state(), "index": 0})  # the ForeWAM stage starts at the first batch
+        state, history = train(cfg, data, args.steps, args.ckpt_dir, train_config=tc, resume=args.resume,
+                               params=params, teacher=teacher, extra_meta=extra_meta or None)
+    except ValueError as e:  # e.g. a folder that already holds another run, a bad dataset
         print(f"train.py: {str(e).replace('resume=True', '--resume')}", file=sys.stderr)
         return 2
     if history:
         print(f"done: step {int(state.step)}, last loss {history[-1]['loss']:.4f}"
               + (f", checkpoints in {args.ckpt_dir}" if args.ckpt_dir else ""))
+    if args.ckpt_dir and args.data != "synthetic":
+        print(f"evaluate it: python evaluate.py --suite {DEFAULT_SUITE if args.data is None else 'SUITE'} "
+              f"--tasks {DEFAULT_TASK if args.data is None else 'T'} --policy forewam:{args.ckpt_dir} --out runs/eval")
     return 0

@@ -130,12 +130,13 @@ def _fmt(m: dict) -> str:
 def train(config: ForeWAMConfig, data_iter, steps: int, ckpt_dir: str | None = None, *,
           train_config: TrainConfig | None = None, params: dict | None = None, resume: bool = False,
           teacher=None, log_every: int | None = None, ckpt_every: int | None = None, print_fn=print,
-          callback=None, batch_keys: tuple[str, ...] = ("z", "text_context", "proprio", "actions", "la_code")):
+          callback=None, extra_meta: dict | None = None, batch_keys: tuple[str, ...] = ("z", "text_context", "proprio", "actions", "la_code")):
     """Train for `steps` optimizer updates in total (a resumed run continues to the same total).
 
     teacher: optional (teacher_params, TeacherConfig); batches without 'la_code' but with 'z_t32' get
       la_code = teacher_code(z[:, 0], z_t32).
     callback(step, metrics): called after every step (tests use it to simulate a kill).
+    extra_meta: JSON-able entries stored in every checkpoint's meta (e.g. ``action_stats``).
     Returns (final TrainState, history: list of per-step metric dicts of the steps run here).
     Non-finite loss or gradients stop the run: the last good state is checkpointed, then
     FloatingPointError is raised.
@@ -173,7 +174,8 @@ def train(config: ForeWAMConfig, data_iter, steps: int, ckpt_dir: str | None = N
 
     def save(s):
         if ckpt is not None:
-            ckpt.save(s, data_state=data_iter.state(), config=config, train=tc, total_steps=steps)
+            ckpt.save(s, data_state=data_iter.state(), config=config, train=tc, total_steps=steps,
+                      extra_meta=extra_meta)
 
     log_f = open(os.path.join(ckpt_dir, "metrics.jsonl"), "a") if ckpt_dir else None
     history, t0, n0 = [], None, 0
