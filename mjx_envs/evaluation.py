@@ -257,6 +257,14 @@ class ScriptedPolicy:
         self.seed = seed
         self._env = None
 
+    @staticmethod
+    def supports(suite: str, task: int) -> tuple[bool, str]:
+        from mjx_envs import expert
+
+        if expert.supported(suite, task):
+            return True, ""
+        return False, "the scripted expert has no plan for this task (open/close primitives missing)"
+
     def __call__(self, obs, ctx):
         import jax
 
@@ -571,6 +579,10 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
         for s in todo:
             groups.setdefault((s.suite, s.task), []).append(s)
         for (suite, task), group in groups.items():
+            ok, why = policy.supports(suite, task) if hasattr(policy, "supports") else (True, "")
+            if not ok:
+                for s in group:
+                    s.skip_reason = s.skip_reason or why
             skipped = [s for s in group if s.skip_reason]
             if skipped:
                 write([{"key": s.key, "suite": s.suite, "task": s.task, "episode": s.episode, "axis": s.axis,

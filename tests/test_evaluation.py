@@ -144,3 +144,14 @@ def test_evaluate_forewam_checkpoint(tmp_path, capsys):
     assert "fallback encoder" in capsys.readouterr().err
     assert main(["--policy", f"forewam:{tmp_path / 'nothing'}", "--out", str(tmp_path / "e2"), "--no-progress"]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+@needs_sources
+def test_scripted_policy_skips_unsupported_tasks(tmp_path, capsys):
+    """libero_goal task 0 (open a drawer) has no expert plan: recorded as skipped with the reason."""
+    out = tmp_path / "s"
+    args = [a if a != "libero_object" else "libero_goal" for a in ARGS]
+    assert main(args + ["--policy", "scripted", "--out", str(out)]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert len(res["episodes"]) == 3 and all(e["skipped"] and "no plan" in e["reason"] for e in res["episodes"])
+    assert res["summary"]["skipped"] == 3 and res["summary"]["overall"]["episodes"] == 0
