@@ -486,6 +486,7 @@ def _plot(summary: dict, path: Path) -> bool:
     axes = [a for a in summary["axes"]]
     fig, ax = plt.subplots(figsize=(max(4, 1.6 * len(axes)), 3.2))
     width = 0.8 / 6
+    drawn = False
     for k, lvl in enumerate(("all",) + tuple(str(l) for l in P.LEVELS)):
         xs, ys = [], []
         for i, a in enumerate(axes):
@@ -495,10 +496,14 @@ def _plot(summary: dict, path: Path) -> bool:
                 ys.append(100 * d["success_rate"])
         if xs:
             ax.bar(xs, ys, width, label="all levels" if lvl == "all" else f"level {lvl}")
+            drawn = True
     ax.set_xticks(range(len(axes)), axes)
     ax.set_ylabel("success (%)")
     ax.set_ylim(0, 100)
-    ax.legend(fontsize=7, ncol=3)
+    if drawn:
+        ax.legend(fontsize=7, ncol=3)
+    else:
+        ax.text(0.5, 0.5, "no episodes ran (all skipped)", ha="center", transform=ax.transAxes)
     fig.tight_layout()
     tmp = path.with_suffix(".tmp.png")
     fig.savefig(tmp, dpi=120)
