@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import os
 import shutil
 import sys
@@ -23,6 +22,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
 import jax  # noqa: E402
+
+from bench._report import device_name, write_json  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -67,8 +68,7 @@ def main(argv=None) -> int:
                      "projected_full_libero_min": round(40 * per_task / 60, 1) if args.episodes_per_task == 50 else None,
                      "timings": tim})
         shutil.rmtree(out, ignore_errors=True)
-    dev = jax.devices()[0]
-    print(f"device: {dev.platform}:{getattr(dev, 'device_kind', '?')}  policy {args.policy}  image {args.image_size}")
+    print(f"device: {device_name()}  policy {args.policy}  image {args.image_size}")
     print("| suite | tasks | worlds/batch | cameras | episodes | wall (s) | env build + first batch (s) | episodes/h | "
           "world steps/s | full LIBERO projected (min) |")
     print("|---|---|---|---|---|---|---|---|---|---|")
@@ -76,10 +76,7 @@ def main(argv=None) -> int:
         print(f"| {r['suite']} | {r['tasks']} | {r['worlds']} | {'2 x ' + str(args.image_size) + chr(178) if r['render'] == 'always' else 'none'} | {r['episodes']} | {r['wall_s']} | "
               f"{r['build_and_first_batch_s']} | {r['episodes_per_hour']:,} | {r['env_steps_per_s']:,} | "
               f"{r['projected_full_libero_min']} |")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"device": f"{dev.platform}:{getattr(dev, 'device_kind', '?')}", "jax": jax.__version__,
-                       "args": vars(args), "rows": rows}, f, indent=1)
+    write_json(args.json, args, rows)
     return 0
 
 

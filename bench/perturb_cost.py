@@ -10,7 +10,6 @@ warm-up. Prints a table, writes JSON (`--json`).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -21,6 +20,8 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
+
+from bench._report import device_name, write_json  # noqa: E402
 
 
 def axis_items(t, axis: str, n: int) -> list[dict]:
@@ -91,17 +92,13 @@ def main(argv=None) -> int:
         rows.append({"axis": axis, "step_s": med, "first_step_s": first, "obs_per_s": n / med,
                      "failed": int(np.asarray(s.failed).sum())})
     base = rows[0]["step_s"]
-    dev = jax.devices()[0]
-    print(f"device: {dev.platform}:{getattr(dev, 'device_kind', '?')}  {args.suite} task {args.task}, {n} worlds, "
+    print(f"device: {device_name()}  {args.suite} task {args.task}, {n} worlds, "
           f"2 x {args.image_size}^2 images")
     print("| axis | env step (ms) | x unperturbed | obs/s | failed worlds |")
     print("|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['axis']} | {1e3 * r['step_s']:.1f} | {r['step_s'] / base:.2f} | {r['obs_per_s']:,.0f} | {r['failed']} |")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"device": f"{dev.platform}:{getattr(dev, 'device_kind', '?')}", "jax": jax.__version__,
-                       "args": vars(args), "rows": rows}, f, indent=1)
+    write_json(args.json, args, rows)
     return 0
 
 
