@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import shutil
 import statistics
 import sys
 import time
@@ -41,28 +40,16 @@ def export_bundle(out: Path, suites=SUITES, tasks=(0,)) -> None:
 
 
 def _export_task(out: Path, suite: str, task: int) -> None:
-    from mjx_envs.scene import build_scene
-    from mjx_envs.tasks import get_task
+    from mjx_envs.scene import export_bundle_task
 
-    _, info = build_scene(suite, task)
-    src = Path(info.scene_xml).parent
-    dst = out / f"{suite}_task{task}"
-    shutil.rmtree(dst, ignore_errors=True)
-    shutil.copytree(src, dst / "scene")
-    np.save(dst / "init_states.npy", np.asarray(get_task(suite, task).init_states()))
+    dst = export_bundle_task(out, suite, task)
     print(f"bundled {suite} task {task}: {sum(f.stat().st_size for f in dst.rglob('*') if f.is_file()) / 1e6:.1f} MB")
 
 
 def make_env(suite, task, n, image_size, render, bundle: Path | None):
     import mjx_envs
 
-    if bundle is None:
-        return mjx_envs.make(suite, task, num_worlds=n, image_size=image_size, render=render)
-    from mjx_envs.scene import load_scene
-
-    d = bundle / f"{suite}_task{task}"
-    return mjx_envs.make(suite, task, num_worlds=n, image_size=image_size, render=render,
-                         scene=load_scene(d / "scene"), init_states=np.load(d / "init_states.npy"))
+    return mjx_envs.make(suite, task, num_worlds=n, image_size=image_size, render=render, bundle=bundle)
 
 
 def smooth_actions(n: int, steps: int, seed: int = 0) -> np.ndarray:

@@ -34,13 +34,7 @@ SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 def make_env(suite, task, n, bundle: Path | None):
     import mjx_envs
 
-    if bundle is None:
-        return mjx_envs.make(suite, task, num_worlds=n, render=False)
-    from mjx_envs.scene import load_scene
-
-    d = bundle / f"{suite}_task{task}"
-    return mjx_envs.make(suite, task, num_worlds=n, render=False, scene=load_scene(d / "scene"),
-                         init_states=np.load(d / "init_states.npy"))
+    return mjx_envs.make(suite, task, num_worlds=n, render=False, bundle=bundle)
 
 
 def run_task(suite: str, task: int, n: int, seed: int, noise: float, bundle: Path | None) -> dict:

@@ -13,7 +13,6 @@ import argparse
 import os
 import sys
 import time
-from pathlib import Path
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
@@ -65,14 +64,9 @@ def main(argv=None) -> int:
     import mjx_envs
     from mjx_envs import perturb as P
 
-    kw = {}
-    if args.bundle:
-        from mjx_envs.scene import load_scene
-
-        d = Path(args.bundle) / f"{args.suite}_task{args.task}"
-        kw = dict(scene=load_scene(d / "scene"), init_states=np.load(d / "init_states.npy"))
     n = args.worlds
-    env = mjx_envs.make(args.suite, args.task, num_worlds=n, image_size=args.image_size, render=True, **kw)
+    env = mjx_envs.make(args.suite, args.task, num_worlds=n, image_size=args.image_size, render=True,
+                        bundle=args.bundle)
     rows = []
     a = np.zeros((n, 7), np.float32)
     for axis in args.axes:

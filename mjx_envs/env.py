@@ -107,7 +107,7 @@ from mujoco.mjx._src import math as mjx_math
 from mjx_envs import perturb as _perturb
 from mjx_envs.control import ControllerState, OSCConfig, OSCController, validate_action
 from mjx_envs.predicates import GoalPredicates, compile_goal
-from mjx_envs.scene import POLICY_CAMERAS, PortSettings, build_scene, fixture_placement_arrays
+from mjx_envs.scene import POLICY_CAMERAS, PortSettings, build_scene, fixture_placement_arrays, task_scene
 from mjx_envs.tasks import MAX_STEPS, get_task
 
 __all__ = ["LiberoEnv", "State", "EnvParams", "make", "EpisodeProtocol", "run_episode", "quat2axisangle",
@@ -230,7 +230,7 @@ class LiberoEnv:
                  freeze_done: bool = True, cameras: Sequence[str] = POLICY_CAMERAS,
                  settings: PortSettings | None = None, osc_config: OSCConfig = OSCConfig(),
                  scene: tuple | None = None, init_states: np.ndarray | None = None,
-                 robot_init_joints: bool = False):
+                 bundle: str | None = None, robot_init_joints: bool = False):
         self.task = get_task(suite, task)  # ValueError for unknown suite / task id
         if not isinstance(num_worlds, (int, np.integer)) or num_worlds < 1:
             raise ValueError(f"num_worlds must be a positive int, got {num_worlds!r}")
@@ -254,8 +254,14 @@ class LiberoEnv:
         self.naconmax = self.num_worlds * int(naconmax_per_world)
         self.njmax = int(njmax)
 
-        # scene / init_states: a ported scene (scene.load_scene) and its LIBERO init states, for machines
-        # without the LIBERO sources (e.g. a GPU host); by default both come from the sources.
+        # scene / init_states: a ported scene (scene.load_scene) and its LIBERO init states; bundle: a
+        # folder holding both (scene.export_bundle_task), for machines without the LIBERO sources
+        # (e.g. a GPU host); by default both come from the sources.
+        if bundle is not None:
+            if scene is not None:
+                raise ValueError("give either scene= or bundle=, not both")
+            scene, bundle_rows = task_scene(suite, task, bundle)
+            init_states = bundle_rows if init_states is None else init_states
         m, info = build_scene(suite, task, settings=settings) if scene is None else scene
         self.mj_model, self.info = m, info
         self.ctl = OSCController(m, osc_config)

@@ -786,6 +786,35 @@ def load_scene(scene_dir: str | Path, *, pedestal_collision: bool = True) -> tup
     return model, info
 
 
+def bundle_dir(bundle: str | Path, suite: str, task: int) -> Path:
+    """A task's folder in a scene bundle: ``scene/`` (a ported scene) and ``init_states.npy``."""
+    return Path(bundle) / f"{suite}_task{task}"
+
+
+def export_bundle_task(bundle: str | Path, suite: str, task: int) -> Path:
+    """Copy a task's ported scene and its LIBERO init states into the bundle (for machines without
+    the LIBERO sources, e.g. a GPU host). Returns the task's folder."""
+    _, info = build_scene(suite, task)
+    dst = bundle_dir(bundle, suite, task)
+    shutil.rmtree(dst, ignore_errors=True)
+    shutil.copytree(Path(info.scene_xml).parent, dst / "scene")
+    np.save(dst / "init_states.npy", np.asarray(get_task(suite, task).init_states()))
+    return dst
+
+
+def task_scene(suite: str, task: int, bundle: str | Path | None = None
+               ) -> tuple[tuple[mujoco.MjModel, SceneInfo], np.ndarray]:
+    """((model, info), init_states [n, 1 + nq + nv]) of a task: ported from the LIBERO sources
+    (cached), or read from a bundle written by :func:`export_bundle_task`."""
+    if bundle is None:
+        return build_scene(suite, task), np.asarray(get_task(suite, task).init_states())
+    d = bundle_dir(bundle, suite, task)
+    if not d.exists():
+        raise ValueError(f"bundle {bundle}: no {d.name}/ (write it with `python bench/env_throughput.py "
+                         "export-bundle`)")
+    return load_scene(d / "scene"), np.load(d / "init_states.npy")
+
+
 def apply_libero_options(opt) -> None:
     """LIBERO's MuJoCo options (LIBERO.md §2) on an MjSpec option struct."""
     opt.timestep = 0.002

@@ -44,13 +44,7 @@ def make_env(suite: str, task: int, n: int, image_size: int, bundle: Path | None
     """The env (render on); ``bundle``: ported scenes + init states (bench/env_throughput.py export-bundle)."""
     import mjx_envs
 
-    if bundle is None:
-        return mjx_envs.make(suite, task, num_worlds=n, image_size=image_size, render=True)
-    from mjx_envs.scene import load_scene
-
-    d = Path(bundle) / f"{suite}_task{task}"
-    return mjx_envs.make(suite, task, num_worlds=n, image_size=image_size, render=True,
-                         scene=load_scene(d / "scene"), init_states=np.load(d / "init_states.npy"))
+    return mjx_envs.make(suite, task, num_worlds=n, image_size=image_size, render=True, bundle=bundle)
 
 
 def output_path(out: Path, suite: str, task: int) -> Path:
