@@ -56,7 +56,7 @@ def main(argv=None) -> int:
         first = sum(t["env_build_s"] + t["batch_s"][0] for t in tim)
         steady_batches = [b for t in tim for b in t["batch_s"][1:]]
         eps = s["overall"]["episodes"]
-        env_steps = sum(t.get("env_steps", 0) for t in tim)
+        env_steps = sum(t["env_steps"] for t in tim)
         per_task = wall / max(len(tim), 1)
         rows.append({"suite": suite, "tasks": len(tim), "worlds": n, "render": render, "episodes": eps, "wall_s": round(wall, 1),
                      "build_and_first_batch_s": round(first, 1),

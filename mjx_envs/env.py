@@ -603,11 +603,13 @@ class EpisodeProtocol:
 
 def run_episode(env: LiberoEnv, policy: Callable[[dict, int], Any], rng=0, init_ids=None,
                 protocol: EpisodeProtocol | None = None, callback: Callable | None = None,
-                fixture_poses: dict | None = None, perturb=None) -> dict:
+                fixture_poses: dict | None = None, perturb=None, policy_gets_state: bool = False) -> dict:
     """Run one batched episode with the evaluation protocol (``perturb``: optional per-world
     :class:`mjx_envs.perturb.Perturbation`).
 
-    policy(obs, t) -> actions [N, 7] (numpy or jax), t = policy step index from 0.
+    policy(obs, t) -> actions [N, 7] (numpy or jax), t = policy step index from 0; with
+    ``policy_gets_state`` policy(obs, t, state), the State about to be stepped (privileged policies,
+    and ``state.done`` tells which worlds this step still counts for).
     init_ids: [N] (default arange(N) % 50). callback(t, state, obs), optional, after every step.
     Returns {'success' [N] bool, 'failed' [N] bool, 'steps' [N] int (policy steps until done or the
     limit), 'state', 'obs'}.
@@ -630,7 +632,7 @@ def run_episode(env: LiberoEnv, policy: Callable[[dict, int], Any], rng=0, init_
         active = ~np.asarray(state.done)
         if not active.any():
             break
-        state, obs = env.step(state, policy(obs, t))
+        state, obs = env.step(state, policy(obs, t, state) if policy_gets_state else policy(obs, t))
         steps += active
         success |= np.asarray(state.goal) & active
         if callback is not None:

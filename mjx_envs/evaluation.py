@@ -37,7 +37,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from mjx_envs import perturb as P
-from mjx_envs.env import NUM_WAIT_STEPS, WAIT_ACTION  # noqa: F401 (re-exported for the CLI)
+from mjx_envs.env import NUM_WAIT_STEPS, EpisodeProtocol, run_episode
 from mjx_envs.tasks import MAX_STEPS, get_suite
 
 __all__ = ["EvalConfig", "EpisodeSpec", "plan_episodes", "run_evaluation", "make_policy", "summarize",
@@ -299,35 +299,24 @@ def make_policy(spec: str, seed: int = 0, text_cache: str | None = None):
         if ":" in rest and rest.rsplit(":", 1)[1].isdigit():
             rest, s = rest.rsplit(":", 1)
             steps = int(s)
-        return load_checkpoint_policy(rest, num_steps=steps, seed=seed, text_cache=text_cache)
+        return load_checkpoint_policy(rest, num_steps=steps, text_cache=text_cache)
     raise ValueError(f"--policy must be zero, random, scripted, replay:FILE or forewam:CKPT[:STEPS]; got {spec!r}")
 
 
 # ----------------------------------------------------------------------------------------------
 # running
 # ----------------------------------------------------------------------------------------------
-def _make_env(cfg: EvalConfig, suite: str, task: int, n: int, extra_rows: list[np.ndarray], image_size: int,
-              render: bool = True):
+def _make_env(cfg: EvalConfig, task_scene: tuple, suite: str, task: int, n: int, extra_rows: list[np.ndarray],
+              image_size: int, render: bool = True):
+    """The env of one task; ``task_scene`` = ``mjx_envs.scene.task_scene(...)`` (loaded once per task)."""
     import mjx_envs
-    from mjx_envs.tasks import get_task
 
-    kw = {}
-    if cfg.bundle:
-        from mjx_envs.scene import load_scene
-
-        d = Path(cfg.bundle) / f"{suite}_task{task}"
-        if not d.exists():
-            raise ValueError(f"--bundle {cfg.bundle}: no {d.name}/ (export it with bench/env_throughput.py export-bundle)")
-        kw["scene"] = load_scene(d / "scene")
-        rows = np.load(d / "init_states.npy")
-    else:
-        rows = np.asarray(get_task(suite, task).init_states())
+    scene, rows = task_scene
     if extra_rows:
         rows = np.concatenate([rows, np.stack(extra_rows)], axis=0)
-    kw["init_states"] = rows
     horizon = (cfg.max_steps or MAX_STEPS[suite]) + cfg.num_wait
     return mjx_envs.make(suite, task, num_worlds=n, image_size=image_size, render=render, horizon=horizon,
-                         robot_init_joints=cfg.robot_init == "joints", **kw)
+                         robot_init_joints=cfg.robot_init == "joints", scene=scene, init_states=rows)
 
 
 def _read_done(path: Path) -> dict[str, dict]:
@@ -376,51 +365,46 @@ class _Video:
 
 
 def _run_batch(env, specs: list[EpisodeSpec], policy, cfg: EvalConfig, videos: dict[int, _Video], batch_seed: int):
-    """Run len(specs) <= env.num_worlds episodes (padded with copies of the last). Returns records."""
+    """Run len(specs) <= env.num_worlds episodes (padded with copies of the last) with LIBERO's
+    protocol (``mjx_envs.env.run_episode``), replanning every ``cfg.replan_steps``. Returns records."""
     import jax
-    import jax.numpy as jnp
 
     n = env.num_worlds
     pad = specs + [specs[-1]] * (n - len(specs))
-    items = [s.params if s.params else {} for s in pad]
-    pert = P.stack(items, env.targets, env.params.mx.body_pos.dtype)
+    pert = P.stack([s.params for s in pad], env.targets, env.params.mx.body_pos.dtype)
     init_ids = np.array([s.init_id for s in pad], np.int64)
-    state, obs = env.reset(jax.random.PRNGKey(batch_seed), init_ids, perturb=pert)
-    wait = np.tile(np.asarray(WAIT_ACTION, np.float32), (n, 1))
-    for _ in range(cfg.num_wait):
-        state, obs = env.step(state, wait)
-    state = state.replace(success=jnp.zeros(n, bool), done=state.failed, goal=jnp.zeros(n, bool))
     instructions = [s.instruction for s in pad]
-    max_steps = cfg.max_steps or MAX_STEPS[specs[0].suite]
-    success = np.zeros(n, bool)
-    steps = np.zeros(n, np.int64)
-    key = jax.random.PRNGKey(batch_seed + 1)
-    chunk, j = None, 0
-    for t in range(max_steps):
-        done = np.asarray(state.done)
-        if done.all():
-            break
-        if chunk is None or j >= min(cfg.replan_steps, chunk.shape[1]):
-            key, sub = jax.random.split(key)
+    protocol = EpisodeProtocol(num_wait=cfg.num_wait, max_steps={env.suite: cfg.max_steps or MAX_STEPS[env.suite]})
+    box = {"chunk": None, "j": 0, "key": jax.random.PRNGKey(batch_seed + 1), "active": None}
+
+    def act(obs, t, state):
+        box["active"] = ~np.asarray(state.done)  # the worlds this step counts for (video frames)
+        chunk = box["chunk"]
+        if chunk is None or box["j"] >= min(cfg.replan_steps, chunk.shape[1]):
+            box["key"], sub = jax.random.split(box["key"])
             ctx = PolicyContext(state=state, instructions=instructions, rng=sub, env=env, init_ids=init_ids, t=t)
-            chunk = np.asarray(policy(obs, ctx), np.float32)
+            chunk = box["chunk"] = np.asarray(policy(obs, ctx), np.float32)
             if chunk.ndim != 3 or chunk.shape[0] != n or chunk.shape[2] != 7:
                 raise ValueError(f"policy {getattr(policy, 'name', policy)} returned actions of shape {chunk.shape}, "
                                  f"expected [{n}, H, 7]")
             if not np.all(np.isfinite(chunk)):
                 raise ValueError(f"policy {getattr(policy, 'name', policy)} returned non-finite actions")
-            j = 0
-        act = np.clip(chunk[:, j], -1.0, 1.0)
-        j += 1
-        state, obs = env.step(state, act)
-        steps += ~done
-        success |= np.asarray(state.goal) & ~done
-        if videos:
-            a, w = np.asarray(obs["agentview_image"]), np.asarray(obs["robot0_eye_in_hand_image"])
-            for i, v in videos.items():
-                if not done[i]:
-                    v.add(a[i], w[i])
-    failed = np.asarray(state.failed)
+            box["j"] = 0
+        box["j"] += 1
+        return np.clip(chunk[:, box["j"] - 1], -1.0, 1.0)
+
+    def record(t, state, obs):
+        if t < 0 or not videos:
+            return
+        a, w = np.asarray(obs["agentview_image"]), np.asarray(obs["robot0_eye_in_hand_image"])
+        for i, v in videos.items():
+            if box["active"][i]:
+                v.add(a[i], w[i])
+
+    r = run_episode(env, act, rng=jax.random.PRNGKey(batch_seed), init_ids=init_ids, protocol=protocol,
+                    callback=record, perturb=pert, policy_gets_state=True)
+    success, steps = r["success"], r["steps"]
+    failed = r["failed"]
     recs = []
     for i, s in enumerate(specs):
         recs.append({"key": s.key, "suite": s.suite, "task": s.task, "task_name": env.task.name,
@@ -542,17 +526,19 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
     # Render only when someone looks: a vision policy, videos, or --render always.
     render = {"always": True, "never": False}.get(cfg.render, getattr(policy, "needs_images", True) or cfg.video > 0)
 
+    from mjx_envs.scene import task_scene
+
+    scenes: dict[tuple[str, int], tuple] = {}  # one scene load per task, for planning and the env
     targets_cache: dict[tuple[str, int], P.Targets] = {}
+
+    def scene_for(suite, task):
+        if (suite, task) not in scenes:
+            scenes[(suite, task)] = task_scene(suite, task, cfg.bundle)
+        return scenes[(suite, task)]
 
     def targets_for(suite, task):
         if (suite, task) not in targets_cache:
-            from mjx_envs.scene import build_scene, load_scene
-
-            if cfg.bundle:
-                m, info = load_scene(Path(cfg.bundle) / f"{suite}_task{task}" / "scene")
-            else:
-                m, info = build_scene(suite, task)
-            targets_cache[(suite, task)] = P.Targets.from_model(m, info)
+            targets_cache[(suite, task)] = P.Targets.from_model(*scene_for(suite, task)[0])
         return targets_cache[(suite, task)]
 
     specs = plan_episodes(cfg, targets_for)
@@ -568,7 +554,7 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
     bar = tqdm(total=len(specs), initial=len(specs) - len(todo), disable=not cfg.progress, unit="ep",
                dynamic_ncols=True)
     n_succ = sum(r["success"] for r in done.values() if not r.get("skipped"))
-    n_run = sum(1 for r in done.values() if not r.get("skipped"))
+    n_run = n_run0 = sum(1 for r in done.values() if not r.get("skipped"))
     t0 = time.time()
     videos_left = max(0, cfg.video - sum(1 for _ in (out / "videos").glob("*.mp4"))) if (out / "videos").exists() \
         else cfg.video
@@ -601,9 +587,9 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
             extra = [s.init_row for s in group if s.init_row is not None]
             n = min(cfg.num_worlds, len(group))
             tb = time.time()
-            env = _make_env(cfg, suite, task, n, extra, image_size, render)
+            env = _make_env(cfg, scene_for(suite, task), suite, task, n, extra, image_size, render)
             timing = {"suite": suite, "task": task, "worlds": n, "episodes": len(group),
-                      "env_build_s": round(time.time() - tb, 2), "batch_s": []}
+                      "env_build_s": round(time.time() - tb, 2), "batch_s": [], "env_steps": 0}
             timings.append(timing)
             k = 0
             for s in group:  # LIBERO-Plus layout tasks load their own init state (appended rows)
@@ -622,7 +608,6 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
                 recs = _run_batch(env, batch, policy, cfg, videos,
                                   batch_seed=_batch_seed(cfg.seed, suite, task, b))
                 timing["batch_s"].append(round(time.time() - tb, 2))
-                timing.setdefault("env_steps", 0)
                 timing["env_steps"] += int(sum(r["steps"] for r in recs)) + cfg.num_wait * len(recs)
                 for v in videos.values():
                     v.close()
@@ -632,8 +617,9 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
                 bar.update(len(recs))
                 el = time.time() - t0
                 bar.set_postfix(success=f"{100 * n_succ / max(n_run, 1):.1f}%",
-                                eps_per_s=f"{(n_run - len([r for r in done.values() if not r.get('skipped')])) / max(el, 1e-9):.2f}")
+                                eps_per_s=f"{(n_run - n_run0) / max(el, 1e-9):.2f}")
             del env
+            scenes.pop((suite, task), None)
     bar.close()
     records = list(_read_done(jsonl).values())
     keys = {s.key for s in specs}
