@@ -53,7 +53,9 @@ parameters). :func:`from_plus_task` turns one of LIBERO-Plus's 10,030 tasks into
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+from pathlib import Path
 from typing import Any, Sequence
 
 import jax
@@ -61,6 +63,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from flax import struct
+
+from mjx_envs.arenas import FLOOR_STYLE, WALL_STYLE
 
 __all__ = ["AXES", "LEVELS", "Perturbation", "Targets", "nominal", "stack", "sample", "params_for", "camera_pose",
            "light_params", "background_params", "episode_rng", "plus_level", "CAMERA_PIVOT"]
@@ -137,10 +141,9 @@ class Targets:
     group_body: np.ndarray  # [G] fixture body id or -1
     group_qadr: tuple[tuple[int, ...], ...]  # free-joint qpos addresses of the objects in each group
     group_region: tuple[str, ...] = ()  # the fixture's BDDL placement region ('' for objects)
-    instructions: tuple[str, ...] = ()
 
     @classmethod
-    def from_model(cls, m: mujoco.MjModel, info, instructions: Sequence[str] = ()) -> "Targets":
+    def from_model(cls, m: mujoco.MjModel, info) -> "Targets":
         cam = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "agentview")
         if cam < 0:
             raise ValueError("scene has no 'agentview' camera")
@@ -180,8 +183,7 @@ class Targets:
             group_names=tuple(g[0] for g in groups), group_body=np.array([g[1] for g in groups], np.int32),
             group_qadr=tuple(g[2] for g in groups),
             group_region=tuple({fp.fixture: fp.region for fp in info.fixture_placements}.get(g[0], "")
-                               for g in groups),
-            instructions=tuple(instructions))
+                               for g in groups))
 
 
 def _placement_groups(m: mujoco.MjModel, info) -> list[tuple[str, int, tuple[int, ...]]]:
@@ -220,26 +222,28 @@ def _placement_groups(m: mujoco.MjModel, info) -> list[tuple[str, int, tuple[int
     return groups
 
 
+_INT_FIELDS = ("language_id", "mat_texid", "noise_id")
+
+
+def _nominal_fields(t: Targets) -> dict[str, np.ndarray]:
+    """One world's unperturbed value of every Perturbation field (the scene's own)."""
+    g = len(t.group_names)
+    return {"cam_pos": t.cam_pos, "cam_quat": t.cam_quat, "robot_dq": np.zeros(7), "language_id": np.int32(0),
+            "light_pos": t.light_pos, "light_dir": t.light_dir, "light_diffuse": t.light_diffuse,
+            "light_ambient": t.light_ambient, "light_specular": t.light_specular,
+            "light_castshadow": t.light_castshadow, "mat_texid": t.mat_texid, "mat_rgba": t.mat_rgba,
+            "noise_id": np.int32(0), "shift": np.zeros((g, 2)), "fixture_shift": np.zeros((g, 2))}
+
+
 def nominal(t: Targets, n: int, dtype=jnp.float32) -> Perturbation:
     """The unperturbed parameters for n worlds (the scene's own values)."""
-    def rep(x, dt=dtype):
-        x = np.asarray(x)
-        return jnp.broadcast_to(jnp.asarray(x, dt), (n,) + x.shape)
-
-    return Perturbation(
-        cam_pos=rep(t.cam_pos), cam_quat=rep(t.cam_quat), robot_dq=jnp.zeros((n, 7), dtype),
-        language_id=jnp.zeros(n, jnp.int32), light_pos=rep(t.light_pos), light_dir=rep(t.light_dir),
-        light_diffuse=rep(t.light_diffuse), light_ambient=rep(t.light_ambient),
-        light_specular=rep(t.light_specular), light_castshadow=rep(t.light_castshadow, bool),
-        mat_texid=rep(t.mat_texid, jnp.int32), mat_rgba=rep(t.mat_rgba), noise_id=jnp.zeros(n, jnp.int32),
-        shift=jnp.zeros((n, len(t.group_names), 2), dtype), fixture_shift=jnp.zeros((n, len(t.group_names), 2), dtype))
+    return stack([{}] * n, t, dtype)
 
 
 def stack(items: Sequence[dict], t: Targets, dtype=jnp.float32) -> Perturbation:
     """Per-world parameter dicts (from :func:`sample`; {} = nominal) -> a batched Perturbation."""
     n = len(items)
-    base = {k: np.array(v) for k, v in dataclasses.asdict(_nominal_np(t)).items()}
-    cols = {k: np.repeat(v[None], n, axis=0) for k, v in base.items()}
+    cols = {k: np.repeat(np.asarray(v)[None], n, axis=0) for k, v in _nominal_fields(t).items()}
     for i, it in enumerate(items):
         for k, v in it.get("arrays", {}).items():
             if k not in cols:
@@ -247,41 +251,13 @@ def stack(items: Sequence[dict], t: Targets, dtype=jnp.float32) -> Perturbation:
             cols[k][i] = v
     out = {}
     for k, v in cols.items():
-        if k in ("language_id", "mat_texid", "noise_id"):
+        if k in _INT_FIELDS:
             out[k] = jnp.asarray(v, jnp.int32)
         elif k == "light_castshadow":
             out[k] = jnp.asarray(v, bool)
         else:
             out[k] = jnp.asarray(v, dtype)
     return Perturbation(**out)
-
-
-@dataclasses.dataclass
-class _NP:
-    cam_pos: Any
-    cam_quat: Any
-    robot_dq: Any
-    language_id: Any
-    light_pos: Any
-    light_dir: Any
-    light_diffuse: Any
-    light_ambient: Any
-    light_specular: Any
-    light_castshadow: Any
-    mat_texid: Any
-    mat_rgba: Any
-    noise_id: Any
-    shift: Any
-    fixture_shift: Any
-
-
-def _nominal_np(t: Targets) -> _NP:
-    return _NP(cam_pos=t.cam_pos, cam_quat=t.cam_quat, robot_dq=np.zeros(7), language_id=np.int32(0),
-               light_pos=t.light_pos, light_dir=t.light_dir, light_diffuse=t.light_diffuse,
-               light_ambient=t.light_ambient, light_specular=t.light_specular,
-               light_castshadow=t.light_castshadow, mat_texid=t.mat_texid, mat_rgba=t.mat_rgba,
-               noise_id=np.int32(0), shift=np.zeros((len(t.group_names), 2)),
-               fixture_shift=np.zeros((len(t.group_names), 2)))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -429,17 +405,13 @@ def plus_level(p) -> int:
     return 3
 
 
+@functools.lru_cache(maxsize=None)
 def _camera_edges() -> np.ndarray:
+    """Quintile edges of the camera magnitude over all of LIBERO-Plus's camera tasks."""
     from mjx_envs import libero_plus
 
-    global _CAM_EDGES
-    if _CAM_EDGES is None:
-        mags = np.array([_camera_magnitude(p) for p in libero_plus.load_tasks(None, "camera")])
-        _CAM_EDGES = np.quantile(mags, [0.2, 0.4, 0.6, 0.8])
-    return _CAM_EDGES
-
-
-_CAM_EDGES = None
+    mags = np.array([_camera_magnitude(p) for p in libero_plus.load_tasks(None, "camera")])
+    return np.quantile(mags, [0.2, 0.4, 0.6, 0.8])
 
 
 def _plus_pool(category: str, level: int | None, suite: str | None = None, base_task: int | None = None):
@@ -452,12 +424,27 @@ def _plus_pool(category: str, level: int | None, suite: str | None = None, base_
     return pool
 
 
+CAMERA_KEYS = ("azimuth_deg", "elevation_deg", "distance_scale", "yaw_deg", "pitch_deg")
+
+
+def _plus_values(p) -> dict:
+    """JSON-able parameters of a LIBERO-Plus camera / robot / language / noise task."""
+    if p.category == "camera":
+        return {k: float(getattr(p, k)) for k in CAMERA_KEYS}
+    if p.category == "robot":
+        return {"robot_init_id": int(p.robot_init_id), "dq": [float(x) for x in p.robot_init_offset]}
+    if p.category == "language":
+        return {"instruction": p.instruction}
+    if p.category == "noise":
+        return {"noise_id": int(p.noise_id), "noise_type": p.noise_type, "severity": int(p.noise_severity)}
+    raise ValueError(f"no LIBERO-Plus parameter values for category {p.category!r}")
+
+
 def params_for(t: Targets, axis: str, values: dict, level: int, rng: np.random.Generator) -> dict:
     """Axis parameters (JSON-able ``values``) -> {"arrays": {field: value}, "values": values}."""
     arrays: dict[str, Any] = {}
     if axis == "camera":
-        p, q = camera_pose(t.cam_pos, t.cam_quat, **{k: values[k] for k in (
-            "azimuth_deg", "elevation_deg", "distance_scale", "yaw_deg", "pitch_deg")})
+        p, q = camera_pose(t.cam_pos, t.cam_quat, **{k: values[k] for k in CAMERA_KEYS})
         arrays.update(cam_pos=p, cam_quat=q)
     elif axis == "robot":
         arrays["robot_dq"] = np.asarray(values["dq"], float)
@@ -483,30 +470,15 @@ def sample(t: Targets, axis: str, level: int, rng: np.random.Generator, *, suite
     language values are drawn from LIBERO-Plus's own tasks (level per :func:`plus_level`; language
     rewrites of this task at any level: the wheel defines no language levels)."""
     _check(axis, level)
-    if axis == "camera":
-        pool = _plus_pool("camera", level)
+    if axis in ("camera", "robot", "noise", "language"):
+        # language: this task's rewrites at any level (the wheel defines no language levels)
+        pool = _plus_pool(axis, None, suite, task) if axis == "language" else _plus_pool(axis, level)
         p = pool[rng.integers(len(pool))]
-        values = {k: float(getattr(p, k)) for k in ("azimuth_deg", "elevation_deg", "distance_scale", "yaw_deg",
-                                                    "pitch_deg")}
-        values["plus_task"] = p.name
-    elif axis == "robot":
-        pool = _plus_pool("robot", level)
-        p = pool[rng.integers(len(pool))]
-        values = {"robot_init_id": int(p.robot_init_id), "dq": [float(x) for x in p.robot_init_offset],
-                  "plus_task": p.name}
-    elif axis == "language":
-        pool = _plus_pool("language", None, suite, task)
-        p = pool[rng.integers(len(pool))]
-        values = {"instruction": p.instruction, "plus_task": p.name}
+        values = {**_plus_values(p), "plus_task": p.name}
     elif axis == "light":
         values = {"light_seed": int(rng.integers(2**31))}
     elif axis == "background":
         values = {"background_seed": int(rng.integers(2**31))}
-    elif axis == "noise":
-        pool = _plus_pool("noise", level)
-        p = pool[rng.integers(len(pool))]
-        values = {"noise_id": int(p.noise_id), "noise_type": p.noise_type, "severity": int(p.noise_severity),
-                  "plus_task": p.name}
     else:  # layout
         g = len(t.group_names)
         values = {"shift_m": [0.01 * level] * g, "shift_angle": [float(a) for a in rng.uniform(0, 2 * np.pi, g)],
@@ -517,18 +489,16 @@ def sample(t: Targets, axis: str, level: int, rng: np.random.Generator, *, suite
 # ----------------------------------------------------------------------------------------------
 # LIBERO-Plus's own task list
 # ----------------------------------------------------------------------------------------------
-# LIBERO-Plus floor/wall style names (its arenas/style.py) whose textures ship with LIBERO.
+# LIBERO-Plus's floor / wall style names -> texture stems of the background bank: LIBERO's own styles
+# (mjx_envs.arenas, from robosuite) plus the styles LIBERO-Plus adds (its arenas/style.py) whose
+# textures ship with LIBERO.
 _STYLE_TEXTURE = {
-    "dark": "dark_floor_texture", "rustic": "rustic_floor", "light-gray": "light-gray-floor-tile",
-    "white-marble": "white_marble_floor", "wood-plank": "seamless_wood_planks_floor",
-    "brown-ceramic": "brown_ceramic_tile", "gray-ceramic": "gray_ceramic_tile",
-    "tile_grigia_caldera": "tile_grigia_caldera_porcelain_floor", "dapper_gray": "dapper_gray_floor",
-    "gray": "gray_floor", "light": "light_floor", "marble": "marble_floor",
-    "light-blue": "light_blue_wall", "dark-blue": "dark_blue_wall", "dark-gray-plaster": "dark_gray_plaster",
-    "gray-plaster": "gray_plaster", "dark-green": "dark_green_plaster_wall",
-    "light-gray-plaster": "light_gray_plaster", "ceramic": "ceramic", "white": "white_wall",
-    "yellow-linen": "yellow_linen_wall_texture", "stucco": "stucco_wall", "canvas": "canvas_sky_blue",
-    "capriccio": "capriccio_sky", "cream": "cream-plaster",
+    "floor": {**{k: Path(v).stem for k, v in FLOOR_STYLE.items()},
+              "dapper_gray": "dapper_gray_floor", "gray": "gray_floor", "light": "light_floor",
+              "marble": "marble_floor"},
+    "wall": {**{k: Path(v).stem for k, v in WALL_STYLE.items()},
+             "stucco": "stucco_wall", "canvas": "canvas_sky_blue", "capriccio": "capriccio_sky",
+             "cream": "cream-plaster"},
 }
 
 
@@ -547,16 +517,11 @@ def _stable_seed(name: str) -> int:
 
 def from_plus_task(t: Targets, p, rng: np.random.Generator) -> dict:
     """One LIBERO-Plus task -> the parameters of its (single) episode, like :func:`sample`.
-    Layout tasks with their own init state also return ``"init_state"`` (the row to load) and move
-    the fixtures by the BDDL region shifts."""
+    Layout tasks move the fixtures by the BDDL region shifts (their objects come from the task's own
+    init state, ``libero_plus.plus_init_states``, which the evaluation appends to the env's rows)."""
     level = plus_level(p)
-    if p.category == "camera":
-        values = {k: float(getattr(p, k)) for k in ("azimuth_deg", "elevation_deg", "distance_scale", "yaw_deg",
-                                                    "pitch_deg")}
-    elif p.category == "robot":
-        values = {"robot_init_id": int(p.robot_init_id), "dq": [float(x) for x in p.robot_init_offset]}
-    elif p.category == "language":
-        values = {"instruction": p.instruction}
+    if p.category in ("camera", "robot", "language", "noise"):
+        values = _plus_values(p)
     elif p.category == "light":
         values = {"light_seed": _stable_seed(p.scene_problem or p.name)}
     elif p.category == "background":
@@ -567,10 +532,9 @@ def from_plus_task(t: Targets, p, rng: np.random.Generator) -> dict:
         values = {"background_seed": _stable_seed(p.scene_problem or p.name),
                   "roles": [r for r in roles if r in t.mat_roles] or list(t.mat_roles)}
         for role, style in (("floor", p.floor_style), ("wall", p.wall_style)):
-            if style in _STYLE_TEXTURE and _STYLE_TEXTURE[style] in t.bank and role in t.mat_roles:
-                values[role] = _STYLE_TEXTURE[style]
-    elif p.category == "noise":
-        values = {"noise_id": int(p.noise_id), "noise_type": p.noise_type, "severity": int(p.noise_severity)}
+            stem = _STYLE_TEXTURE[role].get(style)
+            if stem in t.bank and role in t.mat_roles:
+                values[role] = stem
     else:  # layout: LIBERO-Plus's own init state; fixtures follow their regions' shifts
         shifts = {r: (dx, dy) for r, dx, dy in p.region_shift}
         g = len(t.group_names)
