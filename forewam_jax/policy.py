@@ -97,11 +97,12 @@ class CheckpointPolicy:
     as LIBERO datasets store them; ``proprio`` [N, 8]) and ``ctx.instructions`` / ``ctx.rng``. All
     worlds go through one jitted call. Instructions are embedded once each: from ``text_cache`` (a
     ``python -m forewam_jax.text embed`` file) when given, else with the labelled fallback encoder
-    (NOT a language model; a warning says so). If the checkpoint's meta holds ``action_stats``
+    (NOT a language model; a warning says so) with its default seed, the one ``train.py``'s loader
+    embeds with, so that a checkpoint sees the contexts it was trained on. If the checkpoint's meta holds ``action_stats``
     (mean/std of the training actions), actions are un-normalised with them.
     """
 
-    def __init__(self, ckpt_dir: str, num_steps: int = 10, seed: int = 0, text_cache: str | None = None):
+    def __init__(self, ckpt_dir: str, num_steps: int = 10, text_cache: str | None = None):
         import os
         import sys
 
@@ -136,24 +137,17 @@ class CheckpointPolicy:
         else:
             print("[forewam] no --text-cache: instructions are embedded with the labelled fallback encoder "
                   "(random, NOT umT5)", file=sys.stderr)
-        self._seed = seed
 
     def _context(self, texts) -> "np.ndarray":
-        import numpy as np
-
-        from forewam_jax.text import TextEncoder
+        from forewam_jax.text import TextEncoder, pad_contexts
 
         missing = sorted({t for t in texts if t not in self._contexts})
         if missing:
             if self._encoder is None:
-                self._encoder = TextEncoder.fallback(self.config.video.text_dim, seed=self._seed)
+                self._encoder = TextEncoder.fallback(self.config.video.text_dim)
             for t, c in zip(missing, self._encoder.encode(missing)):
                 self._contexts[t] = c
-        rows = [self._contexts[t][: self.config.video.text_len] for t in texts]
-        out = np.zeros((len(rows), max(len(r) for r in rows), rows[0].shape[-1]), np.float32)
-        for i, r in enumerate(rows):
-            out[i, : len(r)] = r
-        return out
+        return pad_contexts([self._contexts[t] for t in texts], self.config.video.text_len)
 
     def __call__(self, obs, ctx):
         import numpy as np
@@ -167,7 +161,6 @@ class CheckpointPolicy:
         return a
 
 
-def load_checkpoint_policy(ckpt_dir: str, num_steps: int = 10, seed: int = 0, text_cache: str | None = None
-                           ) -> CheckpointPolicy:
+def load_checkpoint_policy(ckpt_dir: str, num_steps: int = 10, text_cache: str | None = None) -> CheckpointPolicy:
     """``forewam:CKPT`` of evaluate.py (see :class:`CheckpointPolicy`)."""
-    return CheckpointPolicy(ckpt_dir, num_steps=num_steps, seed=seed, text_cache=text_cache)
+    return CheckpointPolicy(ckpt_dir, num_steps=num_steps, text_cache=text_cache)

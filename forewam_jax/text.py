@@ -138,6 +138,16 @@ class TextEncoder:
 # Cache file: safetensors with one tensor per instruction and the texts in the metadata.
 
 
+def pad_contexts(contexts: Sequence[np.ndarray], max_len: int) -> np.ndarray:
+    """Per-instruction contexts ``[L_i, d]`` -> one zero-padded float32 batch ``[B, L, d]``, each row
+    cut at ``max_len`` and L the longest kept row."""
+    rows = [np.asarray(c, np.float32)[:max_len] for c in contexts]
+    out = np.zeros((len(rows), max(r.shape[0] for r in rows), rows[0].shape[-1]), np.float32)
+    for i, r in enumerate(rows):
+        out[i, : len(r)] = r
+    return out
+
+
 def save_context_cache(path: str | os.PathLike, texts: Sequence[str], contexts: Sequence[np.ndarray],
                        encoder_name: str) -> None:
     from safetensors.numpy import save_file

@@ -37,6 +37,7 @@ import numpy as np
 from forewam_jax.data.cache import LatentCache, load_text_cache, make_clip_encoder, open_latent_cache, resize_views
 from forewam_jax.data.clips import ClipSpec, clip_indices, compute_stats, load_stats, normalize, valid_starts, STATS_FILE
 from forewam_jax.data.hdf5 import Dataset, list_dataset_files, read_dataset
+from forewam_jax.text import pad_contexts
 
 __all__ = ["DemoLoader"]
 
@@ -93,11 +94,7 @@ class DemoLoader:
                       "(random, NOT umT5)", file=sys.stderr)
                 u = list(dict.fromkeys(langs))
                 text_contexts = dict(zip(u, TextEncoder.fallback(config.video.text_dim).encode(u)))
-        rows = [np.asarray(text_contexts[t], np.float32)[: config.video.text_len] for t in langs]
-        lmax = max(r.shape[0] for r in rows)
-        self._ctx = np.zeros((len(rows), lmax, config.video.text_dim), np.float32)
-        for i, r in enumerate(rows):
-            self._ctx[i, : len(r)] = r
+        self._ctx = pad_contexts([text_contexts[t] for t in langs], config.video.text_len)
 
         # normalisation
         if stats == "auto":
