@@ -224,11 +224,12 @@ def _check_substrate(z, config):
 
 
 def video_forward(params: dict, z_substrate: jax.Array, context: jax.Array, sigma_future, *,
-                  config: ForeWAMConfig, with_head: bool = True) -> VideoOutput:
+                  config: ForeWAMConfig, with_head: bool = True, remat: bool = False) -> VideoOutput:
     """One video-DiT pass over [C, D, F].
 
     z_substrate [B, F_lat, H_lat, W_lat, C]: frame 0 is the clean current latent, frames 1.. the future
     slots at noise level sigma_future (scalar or [B]); context [B, 513, text_dim] from `build_context`.
+    remat: `jax.checkpoint` each block (training: the backward recomputes one block at a time).
     """
     _check_substrate(z_substrate, config)
     cfg, dtype = config.video, _dtype(config)
@@ -236,7 +237,7 @@ def video_forward(params: dict, z_substrate: jax.Array, context: jax.Array, sigm
     x, temb, e0, ctx = _embed_video(params, z_substrate, context, sigma_future, config)
     angles = rope_angles(jnp.asarray(lay.video_positions), cfg.head_dim, cfg.rope_theta)
     x, (k, v) = run_blocks(params["video_dit"]["blocks"], x, e0, lay.video_segments, angles, lay.video_mask,
-                           ctx, cfg, dtype)
+                           ctx, cfg, dtype, remat=remat)
     c, r = config.tokens_per_frame, config.num_registers
     vel = _video_head(params, x, temb, config) if with_head else None
     return VideoOutput(k=k, v=v, registers=x[:, c:c + r], velocity=vel)
@@ -265,20 +266,22 @@ def action_context_kv(params: dict, context: jax.Array, *, config: ForeWAMConfig
 
 
 def prefill(params: dict, z_substrate: jax.Array, context: jax.Array, *, config: ForeWAMConfig,
-            sigma_future=1.0) -> tuple[KVCache, jax.Array]:
+            sigma_future=1.0, remat: bool = False) -> tuple[KVCache, jax.Array]:
     """The one video pass of inference: clean current latent + noise future slots at sigma=1.
 
     Returns the Future-KV cache and the registers' last-layer hidden states [B, R, d].
     """
-    out = video_forward(params, z_substrate, context, sigma_future, config=config, with_head=False)
+    out = video_forward(params, z_substrate, context, sigma_future, config=config, with_head=False, remat=remat)
     ctx_k, ctx_v = action_context_kv(params, context, config=config)
     return KVCache(k=out.k, v=out.v, ctx_k=ctx_k, ctx_v=ctx_v), out.registers
 
 
-def denoise_step(params: dict, kv: KVCache, a_t: jax.Array, sigma, *, config: ForeWAMConfig) -> jax.Array:
+def denoise_step(params: dict, kv: KVCache, a_t: jax.Array, sigma, *, config: ForeWAMConfig,
+                 remat: bool = False) -> jax.Array:
     """Action velocity v(a_t, sigma) [B, H, action_dim], reading the cache layer by layer.
 
     a_t [B, H, action_dim]; sigma scalar or [B]. The context enters through kv.ctx_k/ctx_v.
+    remat: `jax.checkpoint` each block (training).
     """
     dtype, heads, eps = _dtype(config), config.video.num_heads, config.action.eps
     lay = token_layout(config)
@@ -297,6 +300,8 @@ def denoise_step(params: dict, kv: KVCache, a_t: jax.Array, sigma, *, config: Fo
         out = attention(q, jnp.concatenate([vk.astype(dtype), k], 1), jnp.concatenate([vv.astype(dtype), v], 1))
         return block_post(bp, y, out, mod, seg, ck, cv, heads, eps, dtype), None
 
+    if remat:
+        layer = jax.checkpoint(layer, prevent_cse=False)  # inside scan CSE cannot undo the remat
     y, _ = jax.lax.scan(layer, y, (params["action_dit"]["blocks"], kv.k, kv.v, kv.ctx_k, kv.ctx_v))
     return head(params["action_dit"]["head"], y, temb, seg, eps, dtype)
 

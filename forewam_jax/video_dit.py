@@ -187,8 +187,9 @@ def head(p: dict, x: jax.Array, temb: jax.Array, segments: Segments, eps: float,
 
 
 def run_blocks(blocks: dict, x: jax.Array, e0: jax.Array, segments: Segments, angles: jax.Array,
-               mask: np.ndarray | None, ctx_emb: jax.Array, cfg: VideoDiTConfig, dtype):
-    """The plain video stack: scan over layers. Returns (x [B, S, d], (k, v) each [L, B, S, H, Dh])."""
+               mask: np.ndarray | None, ctx_emb: jax.Array, cfg: VideoDiTConfig, dtype, remat: bool = False):
+    """The plain video stack: scan over layers. Returns (x [B, S, d], (k, v) each [L, B, S, H, Dh]).
+    remat: `jax.checkpoint` the layer body, so the backward keeps only each block's input."""
 
     def layer(x, bp):
         mod = block_modulation(bp, e0)
@@ -198,6 +199,8 @@ def run_blocks(blocks: dict, x: jax.Array, e0: jax.Array, segments: Segments, an
         x = block_post(bp, x, out, mod, segments, ck, cv, cfg.num_heads, cfg.eps, dtype)
         return x, (k, v)
 
+    if remat:
+        layer = jax.checkpoint(layer, prevent_cse=False)  # inside scan CSE cannot undo the remat
     return jax.lax.scan(layer, x, blocks)
 
 

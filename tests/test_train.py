@@ -265,3 +265,27 @@ def test_checkpoint_records_the_trained_routing(tmp_path):
     train(CFG, SyntheticData(CFG, 2), 1, ckpt, train_config=tc)
     assert read_meta(ckpt)["model_config"]["routing"] == "base" != CFG.routing
     train(CFG, SyntheticData(CFG, 2), 1, ckpt, train_config=tc, resume=True)
+
+
+def test_remat_modes_give_the_same_loss_and_gradients(params, batch):
+    """--remat passes / blocks only change what the backward recomputes, not the result."""
+    def grads(mode):
+        tc = train_preset("forewam", remat=mode)
+        return jax.jit(jax.value_and_grad(lambda p: forewam_loss(p, batch, jax.random.key(3), config=CFG,
+                                                                 train=tc)[0]))(params)
+
+    (l0, g0), (l1, g1), (l2, g2) = grads("none"), grads("passes"), grads("blocks")
+    np.testing.assert_allclose(l1, l0, rtol=1e-6)
+    np.testing.assert_allclose(l2, l0, rtol=1e-6)
+    for a, b, c in zip(jax.tree.leaves(g0), jax.tree.leaves(g1), jax.tree.leaves(g2)):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(c, a, rtol=1e-4, atol=1e-6)
+    # The jaxpr of the blocks mode holds a checkpoint inside the layer scans; a bool from an old
+    # checkpoint's config maps onto the named modes; anything else is refused.
+    jaxpr = str(jax.make_jaxpr(lambda p: forewam_loss(p, batch, jax.random.key(3), config=CFG,
+                                                      train=train_preset("forewam", remat="blocks"))[0])(params))
+    assert "checkpoint" in jaxpr or "remat" in jaxpr
+    assert train_preset("forewam", remat=True).remat == "passes"
+    assert train_preset("forewam", remat=False).remat == "none"
+    with pytest.raises(ValueError, match="remat"):
+        train_preset("forewam", remat="layers")

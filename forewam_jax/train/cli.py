@@ -80,7 +80,9 @@ def parse(argv=None) -> argparse.Namespace:
     ap.add_argument("--warmup-steps", type=int, default=100)
     ap.add_argument("--grad-accum", type=int, default=1)
     ap.add_argument("--bf16", action="store_true", help="bf16 matmuls with fp32 master weights")
-    ap.add_argument("--remat", action="store_true", help="rematerialise the three passes in the backward")
+    ap.add_argument("--remat", nargs="?", const="passes", default="none", choices=["none", "passes", "blocks"],
+                    help="recompute activations in the backward: 'passes' (each of the three passes; the default "
+                         "of a bare --remat) or 'blocks' (each DiT block: least memory)")
     ap.add_argument("--fsdp", type=int, default=1,
                     help="FSDP size: mesh (data, fsdp) = (devices / N, N) over all visible devices (sharding.py)")
     ap.add_argument("--distributed", action="store_true",

@@ -537,7 +537,7 @@ def main_flash(args, argv=None) -> int:
         print("train.py: --stage flash needs --teacher CKPT (the --ckpt-dir of a trained ForeWAM run)",
               file=sys.stderr)
         return 2
-    if args.grad_accum != 1 or args.remat or getattr(args, "fsdp", 1) != 1 or getattr(args, "distributed", False):
+    if args.grad_accum != 1 or args.remat != "none" or getattr(args, "fsdp", 1) != 1 or getattr(args, "distributed", False):
         print("train.py: --stage flash runs on one device and does not support --grad-accum / --remat / --fsdp / "
               "--distributed", file=sys.stderr)
         return 2

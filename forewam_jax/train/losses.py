@@ -33,6 +33,9 @@ from forewam_jax.model import (KVCache, action_context_kv, build_context, denois
                                prefill, video_forward)
 
 
+REMAT_MODES = ("none", "passes", "blocks")
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """Everything about training that is not the architecture. Presets: `train_preset(name)`."""
@@ -58,7 +61,7 @@ class TrainConfig:
     clip_norm: float = 1.0
     grad_accum: int = 1  # micro-batches per optimizer step (the batch is split along B)
     compute_dtype: str | None = None  # "bfloat16": bf16 matmuls, fp32 master weights; None: model's dtype
-    remat: bool = False  # jax.checkpoint around each of the three passes (see optim.py)
+    remat: str = "none"  # "none" | "passes" (each of the three passes) | "blocks" (each DiT block); optim.py
     # Loop / checkpoints (loop.py).
     seed: int = 0
     log_every: int = 10
@@ -78,6 +81,10 @@ class TrainConfig:
             raise ValueError(f"compute_dtype={self.compute_dtype!r}: expected None, 'float32' or 'bfloat16'")
         if self.lambda_la < 0:
             raise ValueError("lambda_la must be >= 0")
+        if isinstance(self.remat, bool):  # checkpoints written before per-block remat stored a bool
+            object.__setattr__(self, "remat", "passes" if self.remat else "none")
+        if self.remat not in REMAT_MODES:
+            raise ValueError(f"remat={self.remat!r}: expected one of {', '.join(REMAT_MODES)}")
 
     def replace(self, **kw) -> "TrainConfig":
         return dataclasses.replace(self, **kw)
@@ -153,8 +160,8 @@ def compute_params(params: dict, dtype) -> dict:
     return jax.tree_util.tree_map_with_path(cast, params)
 
 
-def _maybe_remat(fn, remat: bool):
-    return jax.checkpoint(fn) if remat else fn
+def _maybe_remat(fn, remat: str):
+    return jax.checkpoint(fn) if remat == "passes" else fn
 
 
 def forewam_loss(params: dict, batch: dict, rng, *, config: ForeWAMConfig, train: TrainConfig):
@@ -181,7 +188,8 @@ def forewam_loss(params: dict, batch: dict, rng, *, config: ForeWAMConfig, train
     z_cur, z_fut = z[:, :1], z[:, 1:]
     eps_v = jax.random.normal(k_ev, z_fut.shape, jnp.float32)
     z_sub = jnp.concatenate([z_cur, flow.add_noise(z_fut, eps_v, t_v)], axis=1)
-    vid = _maybe_remat(lambda p, zs, c, t: video_forward(p, zs, c, t, config=cfg), train.remat)(
+    blocks = train.remat == "blocks"
+    vid = _maybe_remat(lambda p, zs, c, t: video_forward(p, zs, c, t, config=cfg, remat=blocks), train.remat)(
         params, z_sub, ctx, t_v)
     l_video = jnp.mean(jnp.square(vid.velocity.astype(jnp.float32) - flow.velocity_target(z_fut, eps_v)))
 
@@ -189,8 +197,8 @@ def forewam_loss(params: dict, batch: dict, rng, *, config: ForeWAMConfig, train
     if train.action_kv == "prefill" and prefill_needed(cfg.routing):
         eps_f = jax.random.normal(k_ef, z_fut.shape, jnp.float32)
         z_pre = jnp.concatenate([z_cur, eps_f], axis=1)
-        kv, regs = _maybe_remat(lambda p, zs, c: prefill(p, zs, c, config=cfg, sigma_future=1.0), train.remat)(
-            params, z_pre, ctx)
+        kv, regs = _maybe_remat(lambda p, zs, c: prefill(p, zs, c, config=cfg, sigma_future=1.0, remat=blocks),
+                                train.remat)(params, z_pre, ctx)
     else:
         ck, cv = action_context_kv(params, ctx, config=cfg)
         kv, regs = KVCache(k=vid.k, v=vid.v, ctx_k=ck, ctx_v=cv), vid.registers
@@ -201,7 +209,8 @@ def forewam_loss(params: dict, batch: dict, rng, *, config: ForeWAMConfig, train
     t_a = flow.sample_train_sigma(k_ta, (b,), train.action_shift, cfg.num_train_timesteps, train.time_dist)
     eps_a = jax.random.normal(k_ea, actions.shape, jnp.float32)
     a_t = flow.add_noise(actions, eps_a, t_a)
-    v_a = _maybe_remat(lambda p, kv, a, t: denoise_step(p, kv, a, t, config=cfg), train.remat)(params, kv, a_t, t_a)
+    v_a = _maybe_remat(lambda p, kv, a, t: denoise_step(p, kv, a, t, config=cfg, remat=blocks), train.remat)(
+        params, kv, a_t, t_a)
     l_action = jnp.mean(jnp.square(v_a.astype(jnp.float32) - flow.velocity_target(actions, eps_a)))
 
     loss = train.video_weight * l_video + train.action_weight * l_action

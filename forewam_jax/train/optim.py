@@ -13,11 +13,12 @@ train step with gradient accumulation.
 - bf16: params stay fp32 (master weights, optimizer state fp32); with compute_dtype="bfloat16" the loss
   casts the matmul kernels to bf16 (losses.compute_params) and the model runs matmuls/attention in bf16,
   norms/modulation/softmax statistics in fp32. Gradients arrive in fp32.
-- Remat (TrainConfig.remat): `jax.checkpoint` around each of the three passes of the objective (noised
-  video pass, sigma=1 prefill, action denoiser). The forward keeps only each pass's inputs/outputs;
-  the backward recomputes one pass at a time, so peak activation memory is about that of the largest
-  single pass instead of all three. Per-block remat needs `jax.checkpoint` on the layer body inside the
-  model's `lax.scan` (model.py), which this package does not own.
+- Remat (TrainConfig.remat): "passes" puts `jax.checkpoint` around each of the three passes of the
+  objective (noised video pass, sigma=1 prefill, action denoiser): the forward keeps only each pass's
+  inputs/outputs and the backward recomputes one pass at a time, so peak activation memory is about
+  that of the largest pass. "blocks" checkpoints the body of every DiT layer inside the model's
+  `lax.scan` (video_dit.run_blocks, model.denoise_step): only each block's input is kept, the least
+  activation memory, at the cost of one extra forward. Gradients are the same in every mode.
 - Devices: `make_train_step(..., mesh=None)` is the single-device step; with a ("data", "fsdp") mesh
   (sharding.py) the same step is jitted with FSDP state shardings and a batch split over all devices.
 """
