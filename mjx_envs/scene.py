@@ -787,18 +787,23 @@ def load_scene(scene_dir: str | Path, *, pedestal_collision: bool = True) -> tup
 
 
 def bundle_dir(bundle: str | Path, suite: str, task: int) -> Path:
-    """A task's folder in a scene bundle: ``scene/`` (a ported scene) and ``init_states.npy``."""
+    """A task's folder in a scene bundle: ``scene/`` (a ported scene), ``init_states.npy`` and
+    ``problem.bddl`` (the task's BDDL: goal predicates and objects for the scripted expert)."""
     return Path(bundle) / f"{suite}_task{task}"
 
 
 def export_bundle_task(bundle: str | Path, suite: str, task: int) -> Path:
-    """Copy a task's ported scene and its LIBERO init states into the bundle (for machines without
-    the LIBERO sources, e.g. a GPU host). Returns the task's folder."""
+    """Copy a task's ported scene, its LIBERO init states and its BDDL into the bundle (for machines
+    without the LIBERO sources, e.g. a GPU host). Returns the task's folder."""
+    from mjx_envs.sources import bddl_path
+
     _, info = build_scene(suite, task)
     dst = bundle_dir(bundle, suite, task)
     shutil.rmtree(dst, ignore_errors=True)
     shutil.copytree(Path(info.scene_xml).parent, dst / "scene")
     np.save(dst / "init_states.npy", np.asarray(get_task(suite, task).init_states()))
+    t = get_task(suite, task)
+    shutil.copyfile(bddl_path(suite, t.name), dst / "problem.bddl")
     return dst
 
 
@@ -812,6 +817,10 @@ def task_scene(suite: str, task: int, bundle: str | Path | None = None
     if not d.exists():
         raise ValueError(f"bundle {bundle}: no {d.name}/ (write it with `python bench/env_throughput.py "
                          "export-bundle`)")
+    if (d / "problem.bddl").exists():
+        from mjx_envs.tasks import register_bundled_bddl
+
+        register_bundled_bddl(suite, get_task(suite, task).name, d / "problem.bddl")
     return load_scene(d / "scene"), np.load(d / "init_states.npy")
 
 

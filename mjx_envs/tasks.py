@@ -112,12 +112,28 @@ class Task:
         return init_states(self.suite, self.name)
 
 
+# BDDL files that a scene bundle carries (scene.task_scene registers them), for machines without the
+# LIBERO sources: (suite, task name) -> path. Consulted before the sources.
+_BUNDLED_BDDL: dict[tuple[str, str], str] = {}
+
+
+def register_bundled_bddl(suite: str, name: str, path) -> None:
+    key = (suite, name)
+    if _BUNDLED_BDDL.get(key) != str(path):
+        _BUNDLED_BDDL[key] = str(path)
+        _problem.cache_clear()
+
+
 @functools.lru_cache(maxsize=None)
 def _problem(suite: str, name: str):
     from mjx_envs.bddl import load_bddl
-    from mjx_envs.sources import bddl_path
 
-    return load_bddl(bddl_path(suite, name))
+    path = _BUNDLED_BDDL.get((suite, name))
+    if path is None:
+        from mjx_envs.sources import bddl_path
+
+        path = bddl_path(suite, name)
+    return load_bddl(path)
 
 
 def suite_names() -> tuple[str, ...]:
