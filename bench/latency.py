@@ -54,12 +54,18 @@ def make_obs(cfg, b: int, seed: int = 0) -> dict:
     }
 
 
-def bench_one(preset: str, dtype: str, b: int, params32, warmup: int, repeats: int) -> dict:
-    cfg = get_config(preset, dtype=dtype, param_dtype=dtype)
+def bench_one(preset: str, dtype: str, b: int, params32, warmup: int, repeats: int, attention: str = "auto",
+              unroll: int = 1, reference: dict | None = None) -> dict:
+    """One row. reference: {(dtype, batch): actions} of the first variant, for the parity column
+    (max |actions - reference| with the same weights, observation and noise)."""
+    cfg = get_config(preset, dtype=dtype, param_dtype=dtype, attention=attention, layer_unroll=unroll)
     params = params32 if dtype == "float32" else jax.jit(lambda p: cast_params(p, jnp.dtype(dtype)))(params32)
     obs = make_obs(cfg, b)
     rng = jax.random.key(0)
-    row = {"preset": preset, "dtype": dtype, "batch": b}
+    from forewam_jax.layers import resolve_attention
+
+    row = {"preset": preset, "dtype": dtype, "batch": b, "attention": resolve_attention(attention, dtype),
+           "unroll": unroll}
 
     enc = jax.jit(lambda p, im: encode_current(p, im, cfg))
     row["vae_encode_ms"], row["vae_encode_first_ms"] = timed(enc, params, obs["images"], warmup=warmup, repeats=repeats)
@@ -82,6 +88,10 @@ def bench_one(preset: str, dtype: str, b: int, params32, warmup: int, repeats: i
         fn = make_policy_fn(cfg, num_steps=n)
         row[f"policy_{n}step_ms"], row[f"policy_{n}step_first_ms"] = timed(fn, params, obs, rng, warmup=warmup,
                                                                            repeats=repeats)
+        if n == 10 and reference is not None:
+            acts = np.asarray(fn(params, obs, rng), np.float32)
+            ref = reference.setdefault((dtype, b), acts)
+            row["max_abs_diff_vs_first"] = float(np.max(np.abs(acts - ref)))
     row["policy_10step_chunks_per_s"] = b / row["policy_10step_ms"] * 1e3
     return row
 
@@ -91,6 +101,9 @@ def main(argv=None):
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--batch", type=int, nargs="+", default=[1])
     ap.add_argument("--dtype", nargs="+", default=["bfloat16", "float32"], choices=["bfloat16", "float32"])
+    ap.add_argument("--attention", nargs="+", default=["auto"], choices=["auto", "xla", "cudnn"],
+                    help="attention kernels to compare (ForeWAMConfig.attention)")
+    ap.add_argument("--unroll", type=int, nargs="+", default=[1], help="DiT layers per scan iteration")
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--out", default="bench/latency.json")
@@ -101,15 +114,19 @@ def main(argv=None):
     print(f"device {device}  jax {jax.__version__}  preset {args.preset}", flush=True)
     params32 = init_params(get_config(args.preset), jax.random.key(0))
     rows = []
-    cols = ["dtype", "batch", "vae_encode_ms", "prefill_ms", "denoise_step_ms", "policy_10step_ms",
-            "policy_2step_ms", "policy_10step_chunks_per_s"]
+    cols = ["dtype", "batch", "attention", "unroll", "vae_encode_ms", "prefill_ms", "denoise_step_ms", "policy_10step_ms",
+            "policy_2step_ms", "policy_10step_chunks_per_s", "max_abs_diff_vs_first"]
     print(" | ".join(f"{c:>14}" for c in cols), flush=True)
+    reference = {}
     for dtype in args.dtype:
         for b in args.batch:
-            row = bench_one(args.preset, dtype, b, params32, args.warmup, args.repeats)
-            rows.append(row)
-            print(" | ".join(f"{row[c]:>14.2f}" if isinstance(row[c], float) else f"{row[c]:>14}" for c in cols),
-                  flush=True)
+            for attn in args.attention:
+                for unroll in args.unroll:
+                    row = bench_one(args.preset, dtype, b, params32, args.warmup, args.repeats, attn, unroll,
+                                    reference)
+                    rows.append(row)
+                    print(" | ".join(f"{row[c]:>14.4g}" if isinstance(row[c], float) else f"{row[c]:>14}"
+                                     for c in cols), flush=True)
     out = {"device": device, "host": platform.node(), "jax": jax.__version__, "preset": args.preset,
            "warmup": args.warmup, "repeats": args.repeats, "rows": rows}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -97,8 +97,17 @@ class ForeWAMConfig:
     # Compute dtype of matmuls and attention; norms, modulation and softmax statistics stay fp32.
     dtype: str = "float32"
     param_dtype: str = "float32"
+    # Execution only (results equal up to rounding; a checkpoint may be run with other values):
+    # attention kernel ("auto": cuDNN fused attention on a GPU in bf16, else the XLA einsum form) and
+    # DiT layers per `lax.scan` iteration (unrolling removes loop overhead at batch 1, compiles longer).
+    attention: str = "auto"
+    layer_unroll: int = 1
 
     def __post_init__(self):
+        if self.attention not in ("auto", "xla", "cudnn"):
+            raise ValueError(f"attention={self.attention!r}: expected 'auto', 'xla' or 'cudnn'")
+        if self.layer_unroll < 1:
+            raise ValueError(f"layer_unroll must be >= 1, got {self.layer_unroll}")
         if self.routing not in ROUTINGS:
             raise ValueError(f"routing={self.routing!r}: expected one of {sorted(ROUTINGS)}")
         if self.video.dim % self.video.num_heads:

@@ -135,14 +135,34 @@ def apply_rope(x: jax.Array, angles: jax.Array) -> jax.Array:
 # Attention
 
 
+ATTENTION_IMPLS = ("auto", "xla", "cudnn")
+
+
+def resolve_attention(impl: str, dtype) -> str:
+    """"auto": cuDNN's fused (flash) attention on a GPU for bf16/fp16 inputs, else our XLA einsum form
+    (fp32 on any backend, and every CPU run, stay on the exact path the parity tests check)."""
+    if impl not in ATTENTION_IMPLS:
+        raise ValueError(f"attention={impl!r}: expected one of {', '.join(ATTENTION_IMPLS)}")
+    if impl == "auto":
+        fused_ok = jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
+        return "cudnn" if fused_ok and jax.default_backend() == "gpu" else "xla"
+    return impl
+
+
 def attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None = None,
-              scale: float | None = None) -> jax.Array:
+              scale: float | None = None, impl: str = "xla") -> jax.Array:
     """Scaled dot-product attention.
 
     q [B, T, H, D], k/v [B, S, H, D], mask bool [T, S] (True = may attend) or None.
-    Logits and softmax in fp32; returns [B, T, H, D] in q.dtype.
+    impl: "xla" (logits and softmax in fp32, written out), "cudnn" (cuDNN's fused kernel via
+    `jax.nn.dot_product_attention`; bf16/fp16 on a GPU) or "auto" (`resolve_attention`).
+    Returns [B, T, H, D] in q.dtype.
     """
     scale = 1.0 / math.sqrt(q.shape[-1]) if scale is None else scale
+    if resolve_attention(impl, q.dtype) == "cudnn":
+        m = None if mask is None else jnp.broadcast_to(jnp.asarray(mask, bool), (1, 1) + tuple(mask.shape))
+        return jax.nn.dot_product_attention(q, k.astype(q.dtype), v.astype(q.dtype), mask=m, scale=scale,
+                                            implementation="cudnn")
     logits = jnp.einsum("bthd,bshd->bhts", q, k, preferred_element_type=jnp.float32) * scale
     if mask is not None:
         logits = jnp.where(mask[None, None], logits, jnp.finfo(jnp.float32).min)

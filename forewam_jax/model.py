@@ -237,7 +237,8 @@ def video_forward(params: dict, z_substrate: jax.Array, context: jax.Array, sigm
     x, temb, e0, ctx = _embed_video(params, z_substrate, context, sigma_future, config)
     angles = rope_angles(jnp.asarray(lay.video_positions), cfg.head_dim, cfg.rope_theta)
     x, (k, v) = run_blocks(params["video_dit"]["blocks"], x, e0, lay.video_segments, angles, lay.video_mask,
-                           ctx, cfg, dtype, remat=remat)
+                           ctx, cfg, dtype, remat=remat, attn_impl=config.attention,
+                           unroll=config.layer_unroll)
     c, r = config.tokens_per_frame, config.num_registers
     vel = _video_head(params, x, temb, config) if with_head else None
     return VideoOutput(k=k, v=v, registers=x[:, c:c + r], velocity=vel)
@@ -297,12 +298,14 @@ def denoise_step(params: dict, kv: KVCache, a_t: jax.Array, sigma, *, config: Fo
             vk, vv = vk[:, keys_idx], vv[:, keys_idx]
         mod = block_modulation(bp, e0)
         q, k, v = self_qkv(bp, y, mod, seg, angles, heads, eps, dtype)
-        out = attention(q, jnp.concatenate([vk.astype(dtype), k], 1), jnp.concatenate([vv.astype(dtype), v], 1))
-        return block_post(bp, y, out, mod, seg, ck, cv, heads, eps, dtype), None
+        out = attention(q, jnp.concatenate([vk.astype(dtype), k], 1), jnp.concatenate([vv.astype(dtype), v], 1),
+                        impl=config.attention)
+        return block_post(bp, y, out, mod, seg, ck, cv, heads, eps, dtype, config.attention), None
 
     if remat:
         layer = jax.checkpoint(layer, prevent_cse=False)  # inside scan CSE cannot undo the remat
-    y, _ = jax.lax.scan(layer, y, (params["action_dit"]["blocks"], kv.k, kv.v, kv.ctx_k, kv.ctx_v))
+    y, _ = jax.lax.scan(layer, y, (params["action_dit"]["blocks"], kv.k, kv.v, kv.ctx_k, kv.ctx_v),
+                        unroll=config.layer_unroll)
     return head(params["action_dit"]["head"], y, temb, seg, eps, dtype)
 
 
@@ -353,11 +356,11 @@ def joint_forward(params: dict, z_substrate: jax.Array, context: jax.Array, a_t:
         qv, kv_, vv = self_qkv(vb, x, mv, lay.video_segments, ang_v, heads, vc.eps, dtype)
         qa, ka, va = self_qkv(ab, y, ma, seg_a, ang_a, heads, config.action.eps, dtype)
         out = attention(jnp.concatenate([qv, qa], 1), jnp.concatenate([kv_, ka], 1),
-                        jnp.concatenate([vv, va], 1), mask)
+                        jnp.concatenate([vv, va], 1), mask, impl=config.attention)
         ck, cv = cross_kv(vb["cross_attn"], ctx_v, heads, vc.eps, dtype)
-        x = block_post(vb, x, out[:, :s], mv, lay.video_segments, ck, cv, heads, vc.eps, dtype)
+        x = block_post(vb, x, out[:, :s], mv, lay.video_segments, ck, cv, heads, vc.eps, dtype, config.attention)
         ck, cv = cross_kv(ab["cross_attn"], ctx_a, heads, config.action.eps, dtype)
-        y = block_post(ab, y, out[:, s:], ma, seg_a, ck, cv, heads, config.action.eps, dtype)
+        y = block_post(ab, y, out[:, s:], ma, seg_a, ck, cv, heads, config.action.eps, dtype, config.attention)
         return (x, y), None
 
     (x, y), _ = jax.lax.scan(layer, (x, y), (params["video_dit"]["blocks"], params["action_dit"]["blocks"]))

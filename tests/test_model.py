@@ -218,3 +218,31 @@ def test_init_vae_equals_the_models_vae():
     assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(full), jax.tree.leaves(alone)))
     other = init_vae(cfg, jax.random.key(6))
     assert not all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(full), jax.tree.leaves(other)))
+
+
+def test_execution_options_do_not_change_results(tiny):
+    """layer_unroll and the attention kernel are execution choices: prefill and the action velocity
+    are the same with the layers unrolled; "auto" resolves to the exact XLA form on the CPU and in
+    fp32; bad values are refused by name."""
+    from forewam_jax.layers import resolve_attention
+
+    cfg, params = tiny
+    z, text, proprio, a_t, sigma = _inputs(cfg)
+    ctx = build_context(params, text, proprio, cfg)
+
+    def run(c):
+        kv, regs = jax.jit(lambda p, z, x: prefill(p, z, x, config=c))(params, z, ctx)
+        return kv, regs, jax.jit(lambda p, kv, a, s: denoise_step(p, kv, a, s, config=c))(params, kv, a_t, sigma)
+
+    kv0, r0, v0 = run(cfg)
+    kv1, r1, v1 = run(cfg.replace(layer_unroll=cfg.video.num_layers, attention="xla"))
+    np.testing.assert_allclose(kv1.k, kv0.k, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(r1, r0, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(v1, v0, rtol=1e-5, atol=1e-6)
+    assert resolve_attention("auto", jnp.float32) == "xla"
+    if jax.default_backend() == "cpu":
+        assert resolve_attention("auto", jnp.bfloat16) == "xla"
+    with pytest.raises(ValueError, match="attention"):
+        cfg.replace(attention="flash")
+    with pytest.raises(ValueError, match="layer_unroll"):
+        cfg.replace(layer_unroll=0)

@@ -145,7 +145,9 @@ def abstract_state(config: ForeWAMConfig, train: TrainConfig, total_steps: int):
 
 def check_compatible(meta: dict, config: ForeWAMConfig, train: TrainConfig, total_steps: int) -> None:
     """Clear errors for resuming a run with another model config / objective."""
-    stored = model_config_from_dict(meta["model_config"])
+    # Execution-only fields (attention kernel, scan unrolling) may differ between runs of one checkpoint.
+    stored = model_config_from_dict(meta["model_config"]).replace(attention=config.attention,
+                                                                  layer_unroll=config.layer_unroll)
     if stored != config:
         diff = {k: (v, getattr(config, k)) for k, v in dataclasses.asdict(stored).items()
                 if dataclasses.asdict(config)[k] != v}
