@@ -7,9 +7,10 @@
 Random weights and synthetic batches (speed does not depend on their values). For each (remat, batch):
 median of --repeats timed steps after --warmup steps, each ended with block_until_ready.
 
-FLOPs come from XLA's cost analysis of the compiled step. `model_tflop` is the step without remat
-(the work the objective needs); `hw_tflop` is what the variant actually executes (remat recomputes
-forwards). MFU = model FLOPs / step time / the device's peak dense bf16 (or fp32) rate, the usual
+FLOPs are counted on the step's jaxpr (bench/_flops.py: matmuls and convolutions, scan bodies times
+their length; XLA's cost analysis counts a while-loop body once). `model_tflop` is the step without
+remat (the work the objective needs); `hw_tflop` is what the variant's program contains (remat
+recomputes forwards). MFU = model FLOPs / step time / the device's peak dense bf16 (or fp32) rate, the usual
 definition (PaLM appendix B), so remat lowers MFU while raising hardware utilisation. Peak rates are
 the vendors' dense figures for the chip named by `jax.devices()[0].device_kind`; for other devices MFU
 is left empty. Prints a table and writes JSON with the device.
@@ -26,10 +27,12 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
+from _flops import count_flops  # noqa: E402
 from forewam_jax import get_config, init_params  # noqa: E402
 from forewam_jax.train.loop import SyntheticData  # noqa: E402
 from forewam_jax.train.losses import train_preset  # noqa: E402
@@ -51,13 +54,6 @@ def peak_tflops(device_kind: str, dtype: str) -> float | None:
     return None
 
 
-def _flops(compiled) -> float:
-    ca = compiled.cost_analysis()
-    if isinstance(ca, (list, tuple)):  # older jax: one dict per module
-        ca = ca[0]
-    return float(ca.get("flops", 0.0))
-
-
 def bench_one(cfg, params, batch_np, remat: str, bf16: bool, warmup: int, repeats: int, model_flops: dict) -> dict:
     train = train_preset("forewam", compute_dtype="bfloat16" if bf16 else None, remat=remat, warmup_steps=10)
     steps = warmup + repeats + 1
@@ -66,15 +62,15 @@ def bench_one(cfg, params, batch_np, remat: str, bf16: bool, warmup: int, repeat
     batch = jax.tree.map(jnp.asarray, batch_np)
     b = batch["z"].shape[0]
 
-    t0 = time.perf_counter()
-    compiled = step_fn.lower(state, batch).compile()
-    compile_s = time.perf_counter() - t0
-    hw = _flops(compiled)
+    hw = count_flops(step_fn, state, batch)
     if remat == "none":
         model_flops[b] = hw
     elif b not in model_flops:  # the objective's own FLOPs: the same step without remat
         no_remat, _ = make_train_step(cfg, train.replace(remat="none"), steps)
-        model_flops[b] = _flops(no_remat.lower(state, batch).compile())
+        model_flops[b] = count_flops(no_remat, state, batch)
+    t0 = time.perf_counter()
+    compiled = step_fn.lower(state, batch).compile()
+    compile_s = time.perf_counter() - t0
 
     for _ in range(warmup):
         state, m = compiled(state, batch)

@@ -172,6 +172,12 @@ class ForeWAMConfig:
     def replace(self, **kw) -> "ForeWAMConfig":
         return dataclasses.replace(self, **kw)
 
+    def for_training(self) -> "ForeWAMConfig":
+        """The config a gradient step runs with: "auto" attention becomes the XLA form, because
+        cuDNN's fused backward refuses our shapes (measured on an H100: with a mask it needs even
+        lengths, and the context has 513 rows); an explicit "cudnn" is kept."""
+        return self.replace(attention="xla") if self.attention == "auto" else self
+
 
 def _tiny() -> ForeWAMConfig:
     return ForeWAMConfig(

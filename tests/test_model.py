@@ -242,6 +242,12 @@ def test_execution_options_do_not_change_results(tiny):
     assert resolve_attention("auto", jnp.float32) == "xla"
     if jax.default_backend() == "cpu":
         assert resolve_attention("auto", jnp.bfloat16) == "xla"
+    # Gradient steps run "auto" as the XLA form (cuDNN's backward refuses the 513-row context).
+    assert cfg.for_training().attention == "xla"
+    assert cfg.replace(attention="cudnn").for_training().attention == "cudnn"
+    from forewam_jax.train import train_preset
+
+    assert train_preset("forewam").model_config(cfg).attention == "xla"
     with pytest.raises(ValueError, match="attention"):
         cfg.replace(attention="flash")
     with pytest.raises(ValueError, match="layer_unroll"):

@@ -246,6 +246,7 @@ def init_flash_state(teacher_params: dict, fc: FlashConfig) -> FlashState:
 
 
 def _run_config(config: ForeWAMConfig, fc: FlashConfig) -> ForeWAMConfig:
+    config = config.for_training()
     return config.replace(dtype=fc.compute_dtype) if fc.compute_dtype and fc.compute_dtype != config.dtype else config
 
 

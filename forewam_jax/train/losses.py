@@ -97,7 +97,8 @@ class TrainConfig:
         return cls(**d)
 
     def model_config(self, cfg: ForeWAMConfig) -> ForeWAMConfig:
-        """The model config the objective runs with (routing and compute dtype applied)."""
+        """The model config the objective runs with (routing and compute dtype applied; `for_training`)."""
+        cfg = cfg.for_training()
         kw = {}
         if self.routing is not None and self.routing != cfg.routing:
             kw["routing"] = self.routing
