@@ -223,7 +223,9 @@ def main(argv=None) -> int:
             data = DemoLoader(cfg, str(root), args.batch_size * args.grad_accum // n_proc,
                               latent_cache=args.latent_cache,
                               vae_params=params["vae"], text_cache=args.text_cache,
-                              seed=args.seed, process_index=jax.process_index(), process_count=n_proc)
+                              seed=args.seed, process_index=jax.process_index(), process_count=n_proc,
+                              # placed on the mesh in the prefetch thread; the loop's shard_batch passes them on
+                              sharding=None if mesh is None else shd.batch_sharding(mesh))
             if data.stats is not None:
                 extra_meta["norm_stats"] = stats_for_checkpoint(data.stats, data.norm_mode)
             extra_meta["dataset"] = {"root": str(root), "latent_cache": args.latent_cache}
