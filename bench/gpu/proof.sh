@@ -1,0 +1,21 @@
+# bash .gpu/proof.sh END_S STAGES... : run learning_proof stages on the device; the train stage gets
+# the seconds left until END_S (from the call's start) minus what the later stages need (RESERVE_S).
+source bench/gpu/setup.sh >/dev/null
+export PYTHONUNBUFFERED=1
+END=$1; shift
+P=(python3 bench/learning_proof.py --work /tmp/proof --preset small --suite libero_object --task 0 --demos 50
+   --demo-worlds 50 --steps 2500 --batch-size 32 --lr 2e-4 --warmup-steps 150 --teacher-steps 300 --bf16
+   --bundle /tmp/bundle --baselines "" --eval-worlds 50 --episodes 50)
+for st in "$@"; do
+  if [ "$st" = train ]; then
+    S=$((END - SECONDS - ${RESERVE_S:-0})); echo "[gpu] train seconds $S"
+    [ $S -gt 40 ] || continue
+    "${P[@]}" --stages train --train-seconds $S 2>&1 | grep -v -i "warn\|cuda_timer\|absl"  | tail -30
+  else
+    "${P[@]}" --stages $st 2>&1 | grep -v -i "warn\|cuda_timer\|absl" | tail -20
+  fi
+  echo "[gpu] after $st: ${SECONDS}s"
+done
+cp /tmp/proof/proof.json /tmp/proof/ckpt/metrics.jsonl $OUT/ 2>/dev/null
+for d in /tmp/proof/eval_*; do [ -f $d/results.json ] && cp $d/results.json $OUT/$(basename $d).json; done
+du -sh /tmp/proof/* 2>/dev/null

@@ -1,0 +1,10 @@
+# source bench/gpu/setup.sh : on the device machine, collect the carried warp parts (one per call) and install once per warm machine
+mkdir -p /tmp/site /tmp/wp
+for d in .gpu/wa .gpu/wb .gpu/wc; do [ -d $d ] && cp $d/part_* /tmp/wp/; done
+if [ ! -f /tmp/site/.done ] && [ -f /tmp/wp/part_aa ] && [ -f /tmp/wp/part_ab ] && [ -f /tmp/wp/part_ac ] && [ -d .whl ]; then
+  cat /tmp/wp/part_aa /tmp/wp/part_ab /tmp/wp/part_ac > /tmp/wp/warp_lang-1.19.0-py3-none-manylinux_2_28_x86_64.whl
+  pip install -q --no-index --no-deps --target /tmp/site .whl/*.whl /tmp/wp/warp_lang-1.19.0-py3-none-manylinux_2_28_x86_64.whl && touch /tmp/site/.done
+fi
+if [ -f .gpu/bundle.tar.xz ] && [ ! -d /tmp/bundle ]; then mkdir -p /tmp/bundle && tar -C /tmp/bundle -xJf .gpu/bundle.tar.xz; fi
+export PYTHONPATH=/tmp/site:$PWD XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
+ls /tmp/wp; ls /tmp/site | head -3; ls /tmp/bundle 2>/dev/null | wc -l
