@@ -161,8 +161,12 @@ def attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None =
     scale = 1.0 / math.sqrt(q.shape[-1]) if scale is None else scale
     if resolve_attention(impl, q.dtype) == "cudnn":
         m = None if mask is None else jnp.broadcast_to(jnp.asarray(mask, bool), (1, 1) + tuple(mask.shape))
-        return jax.nn.dot_product_attention(q, k.astype(q.dtype), v.astype(q.dtype), mask=m, scale=scale,
-                                            implementation="cudnn")
+        try:
+            return jax.nn.dot_product_attention(q, k.astype(q.dtype), v.astype(q.dtype), mask=m, scale=scale,
+                                                implementation="cudnn")
+        except NotImplementedError:  # cuDNN refuses these shapes (checked while tracing)
+            if impl != "auto":
+                raise
     logits = jnp.einsum("bthd,bshd->bhts", q, k, preferred_element_type=jnp.float32) * scale
     if mask is not None:
         logits = jnp.where(mask[None, None], logits, jnp.finfo(jnp.float32).min)

@@ -289,3 +289,13 @@ def test_remat_modes_give_the_same_loss_and_gradients(params, batch):
     assert train_preset("forewam", remat=False).remat == "none"
     with pytest.raises(ValueError, match="remat"):
         train_preset("forewam", remat="layers")
+
+
+def test_checkpoint_compatibility_ignores_execution_options():
+    """A checkpoint runs with another attention kernel or layer unrolling; other fields still refuse."""
+    from forewam_jax.train.checkpoint import check_compatible, config_to_dict
+
+    meta = {"model_config": config_to_dict(CFG), "train_config": config_to_dict(LOOP_TC), "total_steps": 5}
+    check_compatible(meta, CFG.replace(attention="xla", layer_unroll=2), LOOP_TC, 5)
+    with pytest.raises(ValueError, match="another model config"):
+        check_compatible(meta, CFG.replace(num_registers=2), LOOP_TC, 5)
