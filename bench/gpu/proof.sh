@@ -1,9 +1,11 @@
 # bash .gpu/proof.sh END_S STAGES... : run learning_proof stages on the device; the train stage gets
 # the seconds left until END_S (from the call's start) minus what the later stages need (RESERVE_S).
+# ABLATION=base runs the `base` ablation in /tmp/proof_base (default: forewam in /tmp/proof).
 source bench/gpu/setup.sh >/dev/null
 export PYTHONUNBUFFERED=1
 END=$1; shift
-P=(python3 bench/learning_proof.py --work /tmp/proof --preset small --suite libero_object --task 0 --demos 50
+A=${ABLATION:-forewam}; W=/tmp/proof; [ "$A" = forewam ] || W=/tmp/proof_$A
+P=(python3 bench/learning_proof.py --work $W --ablation $A --preset small --suite libero_object --task 0 --demos 50
    --demo-worlds 50 --steps 2500 --batch-size 32 --lr 2e-4 --warmup-steps 150 --teacher-steps 300 --bf16
    --bundle /tmp/bundle --baselines "" --eval-worlds 50 --episodes 50)
 for st in "$@"; do
@@ -16,6 +18,6 @@ for st in "$@"; do
   fi
   echo "[gpu] after $st: ${SECONDS}s"
 done
-cp /tmp/proof/proof.json /tmp/proof/ckpt/metrics.jsonl $OUT/ 2>/dev/null
-for d in /tmp/proof/eval_*; do [ -f $d/results.json ] && cp $d/results.json $OUT/$(basename $d).json; done
-du -sh /tmp/proof/* 2>/dev/null
+cp $W/proof.json $OUT/proof_$A.json 2>/dev/null; cp $W/ckpt/metrics.jsonl $OUT/metrics_$A.jsonl 2>/dev/null
+for d in $W/eval_*; do [ -f $d/results.json ] && cp $d/results.json $OUT/${A}_$(basename $d).json; done
+du -sh $W/* 2>/dev/null
