@@ -75,6 +75,12 @@ class ActionDiTConfig:
     eps: float = 1e-6
 
 
+# Attention kernels (layers.attention) and the ForeWAMConfig fields that only choose how the model is
+# executed, not what it computes (a checkpoint may be run or resumed with other values).
+ATTENTION_IMPLS = ("auto", "xla", "cudnn")
+EXECUTION_FIELDS = ("attention", "layer_unroll")
+
+
 @dataclasses.dataclass(frozen=True)
 class ForeWAMConfig:
     name: str = "wan2.1-1.3b"
@@ -104,8 +110,8 @@ class ForeWAMConfig:
     layer_unroll: int = 1
 
     def __post_init__(self):
-        if self.attention not in ("auto", "xla", "cudnn"):
-            raise ValueError(f"attention={self.attention!r}: expected 'auto', 'xla' or 'cudnn'")
+        if self.attention not in ATTENTION_IMPLS:
+            raise ValueError(f"attention={self.attention!r}: expected one of {', '.join(ATTENTION_IMPLS)}")
         if self.layer_unroll < 1:
             raise ValueError(f"layer_unroll must be >= 1, got {self.layer_unroll}")
         if self.routing not in ROUTINGS:

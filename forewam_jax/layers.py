@@ -12,6 +12,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from forewam_jax.config import ATTENTION_IMPLS
+
 # ---------------------------------------------------------------------------------------------
 # Initialisation. Init functions build *specs* (leaf = ("normal", shape, std) | ("zeros", shape) |
 # ("ones", shape)); `materialize` draws every normal leaf from ONE random array. One RNG op instead of
@@ -133,9 +135,6 @@ def apply_rope(x: jax.Array, angles: jax.Array) -> jax.Array:
 
 # ---------------------------------------------------------------------------------------------
 # Attention
-
-
-ATTENTION_IMPLS = ("auto", "xla", "cudnn")
 
 
 def resolve_attention(impl: str, dtype) -> str:

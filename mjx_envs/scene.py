@@ -795,15 +795,13 @@ def bundle_dir(bundle: str | Path, suite: str, task: int) -> Path:
 def export_bundle_task(bundle: str | Path, suite: str, task: int) -> Path:
     """Copy a task's ported scene, its LIBERO init states and its BDDL into the bundle (for machines
     without the LIBERO sources, e.g. a GPU host). Returns the task's folder."""
-    from mjx_envs.sources import bddl_path
-
     _, info = build_scene(suite, task)
+    t = get_task(suite, task)
     dst = bundle_dir(bundle, suite, task)
     shutil.rmtree(dst, ignore_errors=True)
     shutil.copytree(Path(info.scene_xml).parent, dst / "scene")
-    np.save(dst / "init_states.npy", np.asarray(get_task(suite, task).init_states()))
-    t = get_task(suite, task)
-    shutil.copyfile(bddl_path(suite, t.name), dst / "problem.bddl")
+    np.save(dst / "init_states.npy", np.asarray(t.init_states()))
+    shutil.copyfile(t.bddl_path(), dst / "problem.bddl")
     return dst
 
 

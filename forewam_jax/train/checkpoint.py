@@ -17,7 +17,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from forewam_jax.config import ActionDiTConfig, ForeWAMConfig, VAEConfig, VideoDiTConfig
+from forewam_jax.config import EXECUTION_FIELDS, ActionDiTConfig, ForeWAMConfig, VAEConfig, VideoDiTConfig
 from forewam_jax.train.losses import TrainConfig
 
 
@@ -145,9 +145,9 @@ def abstract_state(config: ForeWAMConfig, train: TrainConfig, total_steps: int):
 
 def check_compatible(meta: dict, config: ForeWAMConfig, train: TrainConfig, total_steps: int) -> None:
     """Clear errors for resuming a run with another model config / objective."""
-    # Execution-only fields (attention kernel, scan unrolling) may differ between runs of one checkpoint.
-    stored = model_config_from_dict(meta["model_config"]).replace(attention=config.attention,
-                                                                  layer_unroll=config.layer_unroll)
+    # Execution-only fields (config.EXECUTION_FIELDS) may differ between runs of one checkpoint.
+    stored = model_config_from_dict(meta["model_config"]).replace(
+        **{f: getattr(config, f) for f in EXECUTION_FIELDS})
     if stored != config:
         diff = {k: (v, getattr(config, k)) for k, v in dataclasses.asdict(stored).items()
                 if dataclasses.asdict(config)[k] != v}
