@@ -1,13 +1,13 @@
 # bash .gpu/proof.sh END_S STAGES... : run learning_proof stages on the device; the train stage gets
 # the seconds left until END_S (from the call's start) minus what the later stages need (RESERVE_S).
-# ABLATION=base runs the `base` ablation in /tmp/proof_base (default: forewam in /tmp/proof).
+# EXTRA='--eval-2step ...' adds learning_proof flags. ABLATION=base runs the `base` ablation in /tmp/proof_base (default: forewam in /tmp/proof).
 source bench/gpu/setup.sh >/dev/null
 export PYTHONUNBUFFERED=1
 END=$1; shift
 A=${ABLATION:-forewam}; W=/tmp/proof; [ "$A" = forewam ] || W=/tmp/proof_$A
 P=(python3 bench/learning_proof.py --work $W --ablation $A --preset small --suite libero_object --task 0 --demos 50
    --demo-worlds 50 --steps 2500 --batch-size 32 --lr 2e-4 --warmup-steps 150 --teacher-steps 300 --bf16
-   --bundle /tmp/bundle --baselines "" --eval-worlds 50 --episodes 50)
+   --bundle /tmp/bundle --baselines "" --eval-worlds 50 --episodes 50 ${EXTRA:-})
 for st in "$@"; do
   if [ "$st" = train ]; then
     S=$((END - SECONDS - ${RESERVE_S:-0})); echo "[gpu] train seconds $S"
