@@ -27,6 +27,13 @@ Primitives (one per-world stage machine; every stage has a timeout)
     z (the knob's hinge axis, sign from the joint axis) by up to 1.3 rad until the joint passes its
     goal (0.75 rad for turnon, LIBERO needs >= 0.5), then RELEASE, RETREAT; if the knob did not
     reach its goal the world re-approaches (counts as a retry).
+    drawer push ('close' a drawer region): APPROACH / DESCEND with the gripper closed to a point 4 cm
+    in front of the handle (the drawer's collision geom reaching farthest along its open direction
+    u), at the handle's height, the fingers leaning 0.5 rad into the cabinet so that the hand clears
+    the drawer above (upright, the hand meets the upper drawer's handle with the drawer ~5 cm open);
+    11 PUSH: drive the contact point to where the handle would be 1.2 cm past the close threshold,
+    until the joint passes it; RETREAT: back off 6 cm along u and up 3 cm, then rise. A drawer that
+    is not closed after the retreat is pushed again (counts as a retry).
     Position control is a saturated P-controller: a[0:3] = err / 0.05 * gain, scaled to a per-world
     maximum speed. Orientation: the hand is kept pointing straight down (robosuite's initial
     orientation, with its ~3 degree tilt removed) with a yaw about world z; a[3:6] is the axis-angle
@@ -55,10 +62,16 @@ Plans from goal predicates (``env.info.goal``)
     ('on', A, R)  R a region site (stove cook region, cabinet top, rack, table zone): A's origin over
                   the site, bottom ~1 cm above the site's top face.
     ('turnon' | 'turnoff', stove)  knob turn.
-    A goal of several atoms becomes a sequence of these steps in goal order. ('open' | 'close') atoms
-    and ('in', A, R) with R inside a cabinet/microwave (closed at the start) have no plan yet:
-    :func:`supported` is False and the constructor raises ValueError naming the task
-    (libero_goal 0 and 3, libero_10 3 and 9).
+    ('close', R)  R a drawer region of a wooden/white/yellow cabinet: drawer push.
+    A goal of several atoms becomes a sequence of these steps in goal order, with drawer pushes
+    last (a drawer closes after what goes into it). ('in', A, R) into a drawer needs the drawer open
+    in the BDDL init. No plan yet (:func:`supported` is False, the constructor raises ValueError
+    naming the task and the atom): ('open', X), and ('close', X) of a hinged door (libero_goal 0: the
+    middle drawer's handle lies under the top drawer's handle, so only a sideways grasp reaches it,
+    and the hand is then too tall for the plate in front of the cabinet; libero_goal 3: the
+    top-down pinch of the handle's top edge moves the drawer ~3 cm before it slips, since the
+    finger's 1.4-1.8 cm tip does not fit the 1.6 cm gap behind the handle), and ('in', A, R) into a
+    microwave (a sideways insertion through the door; libero_10 9).
 
 Noise model (per world, from the ``init`` key; ``noise`` scales all of it, 0 = deterministic plan)
     grasp offset along the object's long horizontal axis (+-6 mm) and across (+-2 mm), grasp depth
@@ -67,7 +80,7 @@ Noise model (per world, from the ``init`` key; ``noise`` scales all of it, 0 = d
     noise on the position/rotation channels (sigma 0.05 * noise per step, keyed per world and step).
     A retry resamples the grasp offset/depth. Same key -> same actions (the expert is pure).
 
-Caveats: pick-place and knob turn only (no drawer/door opening or closing); no path planning beyond
+Caveats: pick-place, knob turn and drawer push only (no opening, no hinged doors); no path planning beyond
 the carry height (objects are carried at max(target top, own start + 6 cm) + clearance; the move to
 the hover point rises before it travels); generic grasps ignore neighbouring objects; tall bottles
 are grasped ~3 cm below their top (the cap/neck), so a long bottle can swing while carried; the
@@ -84,12 +97,14 @@ import mujoco
 import numpy as np
 from flax import struct
 
+from mjx_envs.predicates import ARTICULATION
 from mjx_envs.tasks import get_task
 
 __all__ = ["ScriptedExpert", "ExpertState", "supported", "expert_policy", "plan_for_goal", "STAGES"]
 
-STAGES = ("approach", "descend", "close", "lift", "transport", "lower", "release", "retreat", "retry", "done", "turn")
-APPROACH, DESCEND, CLOSE, LIFT, TRANSPORT, LOWER, RELEASE, RETREAT, RETRY, DONE, TURN = range(11)
+STAGES = ("approach", "descend", "close", "lift", "transport", "lower", "release", "retreat", "retry", "done", "turn",
+          "push")
+APPROACH, DESCEND, CLOSE, LIFT, TRANSPORT, LOWER, RELEASE, RETREAT, RETRY, DONE, TURN, PUSH = range(12)
 
 PLACE_IN_SITE, PLACE_ON_OBJECT, PLACE_ON_SITE = 0, 1, 2
 GRASP_GENERIC, GRASP_BOWL_RIM = 0, 1
@@ -107,37 +122,61 @@ class PickPlace:
 
 
 TURN_ON, TURN_OFF = 10, 11
+PUSH_CLOSE = 12
 _KNOB_CATEGORIES = ("flat_stove", "yellow_stove")
+# fixtures whose regions are drawers on slide joints (pushed closed at their handle)
+_DRAWER_CATEGORIES = ("wooden_cabinet", "white_cabinet", "yellow_cabinet")
+_PUSH_PITCH = 0.5  # rad the fingers lean into the cabinet while pushing, so the hand clears the drawer above
+_PUSH_OVERSHOOT = 0.012  # push the handle to where it would be this far past the close threshold
 # fixtures whose regions are inside a door/drawer (closed at the start): 'in' there needs an
 # 'open' primitive, which does not exist yet
 _CONTAINER_CATEGORIES = ("wooden_cabinet", "white_cabinet", "yellow_cabinet", "microwave", "short_cabinet",
                          "short_fridge")
 
 
-def plan_for_goal(goal, movable: set[str], regions: dict[str, str | None], categories: dict[str, str]) -> list[PickPlace]:
-    """Goal atoms -> plan steps, in goal order.
+def plan_for_goal(goal, movable: set[str], regions: dict[str, str | None], categories: dict[str, str],
+                  open_at_start: set[str] = frozenset()) -> list[PickPlace]:
+    """Goal atoms -> plan steps: pick-places and knob turns in goal order, then drawer closes (a
+    drawer is closed after everything that goes into it).
 
     movable: movable object names; regions: region name -> target (object/fixture or None);
-    categories: object/fixture name -> category. ValueError naming the atom if it has no primitive."""
-    steps = []
+    categories: object/fixture name -> category; open_at_start: regions / fixtures the BDDL init
+    declares ``(open X)``. ValueError naming the atom if it has no primitive."""
+    steps, closes = [], []
     for atom in goal:
         pred = atom[0].lower()
         if pred in ("turnon", "turnoff") and categories.get(atom[1]) in _KNOB_CATEGORIES:
             steps.append(PickPlace(atom[1], atom[1], TURN_ON if pred == "turnon" else TURN_OFF))
             continue
+        if pred == "close" and len(atom) == 2 and categories.get(regions.get(atom[1])) in _DRAWER_CATEGORIES:
+            closes.append(PickPlace(regions[atom[1]], atom[1], PUSH_CLOSE))
+            continue
+        if pred in ("open", "close"):
+            what = "opening a drawer or door (its handle is too close to the drawer front for the Panda's " \
+                   "fingertips to grasp from above)" if pred == "open" else "closing a hinged door"
+            raise ValueError(f"goal atom {atom}: {what} has no scripted primitive yet")
         if pred not in ("in", "on") or len(atom) != 3 or atom[1] not in movable:
             raise ValueError(f"no scripted primitive for goal atom {atom}")
         if atom[2] in movable and pred == "on":
             steps.append(PickPlace(atom[1], atom[2], PLACE_ON_OBJECT))
         elif atom[2] in regions:
             tgt = regions[atom[2]]
-            if pred == "in" and categories.get(tgt) in _CONTAINER_CATEGORIES and not atom[2].endswith("_top_side"):
-                raise ValueError(f"goal atom {atom}: putting things inside a {categories[tgt]} needs an "
-                                 "open-door/drawer primitive (not implemented)")
+            cat = categories.get(tgt)
+            if pred == "in" and cat in _CONTAINER_CATEGORIES and not atom[2].endswith("_top_side"):
+                if cat not in _DRAWER_CATEGORIES:
+                    raise ValueError(f"goal atom {atom}: putting things inside a {cat} needs a sideways "
+                                     "insertion through its door (not implemented)")
+                if atom[2] not in open_at_start:
+                    raise ValueError(f"goal atom {atom}: the drawer is closed at the start and opening it has "
+                                     "no scripted primitive yet")
             steps.append(PickPlace(atom[1], atom[2], PLACE_IN_SITE if pred == "in" else PLACE_ON_SITE))
         else:
             raise ValueError(f"no scripted primitive for goal atom {atom}")
-    return steps
+    return steps + closes
+
+
+def _opened(init) -> set[str]:
+    return {a[1] for a in init if a[0].lower() == "open" and len(a) == 2}
 
 
 def supported(suite: str, task: int) -> bool:
@@ -145,7 +184,8 @@ def supported(suite: str, task: int) -> bool:
     prob = get_task(suite, task).problem()
     cats = dict(prob.objects) | dict(prob.fixtures)
     try:
-        plan_for_goal(prob.goal, {n for n, _ in prob.objects}, {r.name: r.target for r in prob.regions}, cats)
+        plan_for_goal(prob.goal, {n for n, _ in prob.objects}, {r.name: r.target for r in prob.regions}, cats,
+                      _opened(prob.init))
     except ValueError:
         return False
     return True
@@ -268,7 +308,8 @@ class ScriptedExpert:
         zone_sites = {r.name: r for r in info.regions}
         try:
             self.plan = plan_for_goal(info.goal, set(objs), {r.name: r.target for r in info.regions},
-                                      {o.name: o.category for o in info.objects + info.fixtures})
+                                      {o.name: o.category for o in info.objects + info.fixtures},
+                                      _opened(info.init_predicates))
         except ValueError as e:
             raise ValueError(f"ScriptedExpert: task {env.suite} {env.task_id} ({env.language!r}) is not "
                              f"supported: {e}") from None
@@ -302,12 +343,42 @@ class ScriptedExpert:
             gs = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, g) for g in allobj[name].contact_geoms]
             return _object_cloud(m, d, [g for g in gs if g >= 0 and m.geom_bodyid[g] == b], b, rng)
 
+        def drawer(region):
+            """(drawer body, qpos address, handle front centre [3] and open direction u [3] and joint
+            axis [3], all in the drawer body's frame; close test sign and threshold). The handle is
+            the drawer's collision geom reaching farthest along u."""
+            close = next(a for a in env.preds.atoms if a.atom == ("close", region))
+            qadr = close.qpos[0]
+            j = int(np.flatnonzero(m.jnt_qposadr == qadr)[0])
+            b = int(m.jnt_bodyid[j])
+            R = d.xmat[b].reshape(3, 3)
+            ax = R @ m.jnt_axis[j]
+            opens_lt = ARTICULATION[allobj[zone_sites[region].target].category]["open"][0] == "lt"
+            u = -ax if opens_lt else ax
+            gs = [g for g in range(m.ngeom) if int(m.geom_bodyid[g]) == b
+                  and (m.geom_contype[g] or m.geom_conaffinity[g])]
+            bar = max(gs, key=lambda g: float((_geom_points(m, d, g) @ u).max()))
+            bp = _geom_points(m, d, bar)
+            front = bp.mean(0) + u * ((bp @ u).max() - bp.mean(0) @ u)
+            sign = 1.0 if close.cmp == "gt" else -1.0
+            return (b, qadr, R.T @ (front - d.xpos[b]), R.T @ u, R.T @ ax, sign, close.threshold)
+
         K = len(self.plan)
         self.K = K
         turn = [s.mode in (TURN_ON, TURN_OFF) for s in self.plan]
-        self.obj_body = np.array([knob(s.obj)[0] if tr else body_of(s.obj) for s, tr in zip(self.plan, turn)], np.int32)
-        self.obj_pts = np.stack([knob_cloud(s.obj) if tr else cloud(s.obj)
-                                 for s, tr in zip(self.plan, turn)]).astype(np.float32)
+        push = [s.mode == PUSH_CLOSE for s in self.plan]
+        dr = [drawer(s.target) if ps else None for s, ps in zip(self.plan, push)]
+        self.is_push = np.array(push, bool)
+        self.push_qadr = np.array([x[1] if x else 0 for x in dr], np.int32)
+        self.push_front = np.array([x[2] if x else np.zeros(3) for x in dr], np.float32)
+        self.push_u = np.array([x[3] if x else np.array([1.0, 0, 0]) for x in dr], np.float32)
+        self.push_axis = np.array([x[4] if x else np.zeros(3) for x in dr], np.float32)
+        self.push_sign = np.array([x[5] if x else 1.0 for x in dr], np.float32)
+        self.push_thr = np.array([x[6] if x else 0.0 for x in dr], np.float32)
+        self.obj_body = np.array([knob(s.obj)[0] if tr else x[0] if x else body_of(s.obj)
+                                  for s, tr, x in zip(self.plan, turn, dr)], np.int32)
+        self.obj_pts = np.stack([knob_cloud(s.obj) if tr else np.zeros((_MAX_POINTS, 3)) + x[2] if x else cloud(s.obj)
+                                 for s, tr, x in zip(self.plan, turn, dr)]).astype(np.float32)
         self.grasp_mode = np.array([GRASP_BOWL_RIM if any(c in allobj[s.obj].category for c in ("bowl", "plate"))
                                     else GRASP_GENERIC
                                     for s in self.plan], np.int32)
@@ -399,7 +470,7 @@ class ScriptedExpert:
                         jnp.asarray(self.obst_pts)) + d.xpos[:, self.obst_body].astype(jnp.float32)[:, :, None]
         omask = jnp.asarray(self.obst_root)[None, :] != jnp.asarray(self.obj_root)[k][:, None]  # [N, B]
         omask = jnp.broadcast_to(omask[:, :, None], op.shape[:3]).reshape(n, -1)
-        return dict(obst=op.reshape(n, -1, 3), obst_mask=omask, k=k, opos=opos, pts=pts, bottom=bottom, top=top, txy=txy, surface=surface, clear=clear,
+        return dict(obst=op.reshape(n, -1, 3), obst_mask=omask, k=k, ob=ob, obody=opos, opos=opos, pts=pts, bottom=bottom, top=top, txy=txy, surface=surface, clear=clear,
                     grasp_mode=jnp.asarray(self.grasp_mode)[k])
 
     def _grasp(self, es, g):
@@ -468,6 +539,24 @@ class ScriptedExpert:
         held_far = jnp.linalg.norm(g["opos"] - eef, axis=-1) > 0.25
 
         hover_pt = gpt + jnp.stack([jnp.zeros(n), jnp.zeros(n), es.hover], -1)
+        # drawer push: the handle's live front centre, the open direction u, and where the handle
+        # front would be once the joint is past its close threshold
+        k = g["k"]
+        ar = jnp.arange(n)
+        is_push = jnp.asarray(self.is_push)[k]
+        dR = _quat_to_mat(d.xquat[ar, g["ob"]].astype(jnp.float32))
+        p_front = g["obody"] + jnp.einsum("nij,nj->ni", dR, jnp.asarray(self.push_front)[k])
+        p_u = jnp.einsum("nij,nj->ni", dR, jnp.asarray(self.push_u)[k])
+        p_ax = jnp.einsum("nij,nj->ni", dR, jnp.asarray(self.push_axis)[k])
+        p_q = d.qpos[ar, jnp.asarray(self.push_qadr)[k]].astype(jnp.float32)
+        p_sign, p_thr = jnp.asarray(self.push_sign)[k], jnp.asarray(self.push_thr)[k]
+        p_goal = p_thr + p_sign * _PUSH_OVERSHOOT
+        p_contact = p_front + jnp.array([0.0, 0.0, 0.009])  # grip site ~ fingertips at the handle's height
+        p_pre = p_contact + 0.04 * p_u
+        p_push = p_contact + p_ax * (p_goal - p_q)[:, None]
+        closed_ok = p_sign * (p_q - p_thr) > 0.0005
+        hover_pt = jnp.where(is_push[:, None], p_pre + jnp.stack([jnp.zeros(n), jnp.zeros(n), es.hover], -1), hover_pt)
+        gpt = jnp.where(is_push[:, None], p_pre, gpt)
         tgt = jnp.select(
             [(st == c)[:, None] for c in (APPROACH, DESCEND, CLOSE, LIFT, TRANSPORT, LOWER, RETRY)],
             [hover_pt, gpt, gpt,
@@ -477,32 +566,42 @@ class ScriptedExpert:
              jnp.concatenate([eef[:, :2], hover_pt[:, 2:]], -1)],
             es.hold)
         tgt = jnp.where((st == RETREAT)[:, None], es.hold + jnp.array([0.0, 0.0, 0.10]), tgt)
+        tgt = jnp.where((st == PUSH)[:, None], p_push, tgt)
+        # after a push, back off along u before rising (the drawer above overhangs the handle)
+        tgt = jnp.where(((st == RETREAT) & is_push)[:, None], es.hold + 0.06 * p_u + jnp.array([0.0, 0.0, 0.03]), tgt)
         # on the way to the hover point, do not cut low through the scene: rise first
         far_xy = jnp.linalg.norm(tgt[:, :2] - eef[:, :2], axis=-1)
         low = (st == APPROACH) & (eef[:, 2] < hover_pt[:, 2] - 0.03) & (far_xy > 0.03)
         tgt = jnp.where(low[:, None], jnp.concatenate([eef[:, :2] + 0.3 * (tgt[:, :2] - eef[:, :2]),
                                                         tgt[:, 2:]], -1), tgt)
         err = tgt - eef
-        k = g["k"]
         is_turn = jnp.asarray(self.is_turn)[k]
         kq = d.qpos[jnp.arange(n), jnp.asarray(self.knob_qadr)[k]].astype(jnp.float32)
         ksign = jnp.asarray(self.knob_sign)[k]
         knob_ok = ksign * (kq - jnp.asarray(self.knob_goal)[k]) >= 0
         yaw_t = jnp.where(st <= DESCEND, gyaw, es.yaw)
         yaw_t = jnp.where(st == TURN, es.yaw + ksign * jnp.minimum(0.15 * tm + 0.15, 1.3), yaw_t)
+        # push: fingers closing across u (their narrow side leads), leaning into the cabinet
+        yaw_t = jnp.where(is_push, _wrap_half(jnp.arctan2(p_u[:, 1], p_u[:, 0])) + es.yaw_noise, yaw_t)
         grip = jnp.where(((st >= CLOSE) & (st <= LOWER)) | (st == TURN), 1.0, -1.0)
+        grip = jnp.where(is_push & ((st <= DESCEND) | (st == PUSH)), 1.0, grip)
 
         # ---- transitions
         exy = jnp.linalg.norm(err[:, :2], axis=-1)
         enorm = jnp.linalg.norm(err, axis=-1)
         q_t = _quat_mul(jnp.stack([jnp.cos(yaw_t / 2), jnp.zeros(n), jnp.zeros(n), jnp.sin(yaw_t / 2)], -1),
                         jnp.broadcast_to(jnp.asarray(self.q_down), (n, 4)))
+        lean = jnp.cross(jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0]), p_u.shape), p_u)
+        lean = lean / jnp.maximum(jnp.linalg.norm(lean, axis=-1, keepdims=True), 1e-9)
+        q_lean = jnp.concatenate([jnp.full((n, 1), np.cos(_PUSH_PITCH / 2)), np.sin(_PUSH_PITCH / 2) * lean], -1)
+        q_t = jnp.where(is_push[:, None], _quat_mul(q_lean, q_t), q_t)
         rerr = _rotvec_err(q_t, qh)
         rnorm = jnp.linalg.norm(rerr, axis=-1)
         t1 = tm + 1
         nxt = st
         nxt = jnp.where((st == APPROACH) & (((exy < 0.01) & (jnp.abs(err[:, 2]) < 0.02) & (rnorm < 0.08)) | (t1 > 80)), DESCEND, nxt)
-        nxt = jnp.where((st == DESCEND) & ((enorm < 0.006) | (t1 > 35)), CLOSE, nxt)
+        nxt = jnp.where((st == DESCEND) & ((enorm < 0.006) | (t1 > 35)), jnp.where(is_push, PUSH, CLOSE), nxt)
+        nxt = jnp.where((st == PUSH) & ((closed_ok & (t1 > 3)) | (t1 > 80)), RETREAT, nxt)
         nxt = jnp.where((st == CLOSE) & (t1 >= 9), jnp.where(is_turn, TURN, LIFT), nxt)
         nxt = jnp.where((st == TURN) & (knob_ok | (t1 > 30)), RELEASE, nxt)
         lift_fail = (st == LIFT) & (eef[:, 2] > es.ref_eef_z + 0.05) & (lifted < 0.02)
@@ -518,7 +617,7 @@ class ScriptedExpert:
         nxt = jnp.where((st == RETRY) & ((jnp.abs(err[:, 2]) < 0.02) | (t1 > 15)) & (t1 >= 6), APPROACH, nxt)
         out_of_retries = (nxt == RETRY) & (st != RETRY) & (es.retries >= self.max_retries)
         last = es.plan_step >= self.K - 1
-        turn_again = retreat_done & is_turn & ~knob_ok & (es.retries < self.max_retries)
+        turn_again = retreat_done & ((is_turn & ~knob_ok) | (is_push & ~closed_ok)) & (es.retries < self.max_retries)
         plan_step = es.plan_step + (retreat_done & ~last & ~turn_again).astype(jnp.int32)
         nxt = jnp.where(retreat_done, jnp.where(last & ~turn_again, DONE, APPROACH), nxt)
         nxt = jnp.where(out_of_retries, DONE, nxt)  # give up: hold still with the gripper open

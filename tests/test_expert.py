@@ -13,8 +13,8 @@ import pytest
 from flax import struct
 
 import mjx_envs
-from mjx_envs.expert import (APPROACH, CLOSE, DESCEND, LIFT, RETRY, ScriptedExpert, expert_policy,
-                             supported)
+from mjx_envs.expert import (APPROACH, CLOSE, DESCEND, LIFT, PLACE_IN_SITE, PUSH, PUSH_CLOSE, RETREAT, RETRY,
+                             PickPlace, ScriptedExpert, expert_policy, plan_for_goal, supported)
 
 
 @struct.dataclass
@@ -111,10 +111,52 @@ def test_determinism_and_diversity(object_env):
     np.testing.assert_allclose(np.asarray(a[0]), np.asarray(a[1]), atol=1e-6)
 
 
+def test_plan_closes_a_drawer_after_filling_it():
+    region = "white_cabinet_1_bottom_region"
+    goal = (("close", region), ("in", "akita_black_bowl_1", region))  # libero_10 task 3, in BDDL order
+    args = ({"akita_black_bowl_1"}, {region: "white_cabinet_1"}, {"white_cabinet_1": "white_cabinet"})
+    assert plan_for_goal(goal, *args, open_at_start={region}) == [
+        PickPlace("akita_black_bowl_1", region, PLACE_IN_SITE), PickPlace("white_cabinet_1", region, PUSH_CLOSE)]
+    with pytest.raises(ValueError, match="closed at the start"):
+        plan_for_goal(goal, *args)  # the drawer would have to be opened first
+    with pytest.raises(ValueError, match="opening a drawer"):
+        plan_for_goal((("open", region),), *args)
+    mw = ({"mug"}, {"microwave_1_heating_region": "microwave_1"}, {"microwave_1": "microwave"})
+    with pytest.raises(ValueError, match="sideways insertion"):
+        plan_for_goal((("in", "mug", "microwave_1_heating_region"),), *mw, open_at_start={"microwave_1"})
+    with pytest.raises(ValueError, match="hinged door"):
+        plan_for_goal((("close", "microwave_1"),), *mw)
+
+
+def test_drawer_push_stages():
+    """libero_10 task 3's second plan step: closed gripper leaning into the cabinet, a push toward
+    the closed position, and RETREAT once the slide joint passes LIBERO's close threshold."""
+    env = mjx_envs.make("libero_10", 3, num_worlds=2, render=False)
+    ex = ScriptedExpert(env, noise=0.0)
+    assert [s.mode for s in ex.plan] == [PLACE_IN_SITE, PUSH_CLOSE]
+    state = _fake_state(env, 2)
+    qadr = int(ex.push_qadr[1])
+    assert float(state.data.qpos[0, qadr]) < -0.14  # the bottom drawer starts open
+    es = ex.init(state, jax.random.PRNGKey(0)).replace(plan_step=jnp.ones(2, jnp.int32))
+    act = jax.jit(ex.act)
+    a, es1 = act(es, state)
+    assert es1.stage.tolist() == [APPROACH, APPROACH] and bool(jnp.all(a[:, 6] == 1.0))  # fingers closed
+    pushing = es.replace(stage=jnp.full(2, PUSH, jnp.int32))
+    a, es2 = act(pushing, state)
+    u = np.asarray(ex.push_u[1])  # open direction (this cabinet: -y); the push goes against it
+    assert es2.stage.tolist() == [PUSH, PUSH] and float(np.asarray(a[0, :3]) @ u) < -0.3
+    closed = _State(state.data.replace(qpos=state.data.qpos.at[:, qadr].set(0.002)))
+    es3 = pushing.replace(timer=jnp.full(2, 5, jnp.int32))
+    _, es4 = act(es3, closed)
+    assert es4.stage.tolist() == [RETREAT, RETREAT]
+
+
 def test_supported_and_unsupported_error():
     assert supported("libero_object", 0) and supported("libero_spatial", 0)
     assert supported("libero_10", 0)  # two pick-places into the basket
+    assert supported("libero_10", 3)  # bowl into the open drawer, then push it closed
     assert not supported("libero_goal", 0)  # open the drawer: no primitive yet
+    assert not supported("libero_10", 9)  # into the microwave: no sideways insertion yet
     env = mjx_envs.make("libero_goal", 0, num_worlds=1, render=False)
     with pytest.raises(ValueError, match=r"libero_goal 0 .*open the middle drawer.*not supported"):
         ScriptedExpert(env)
@@ -136,6 +178,20 @@ def test_expert_solves_libero_object_task0():
 @pytest.mark.slow
 def test_expert_solves_libero_spatial_task0():
     assert _success("libero_spatial", 0) >= 0.5
+
+
+@pytest.mark.slow
+def test_expert_pushes_the_drawer_closed_libero_10_task3():
+    """The push step alone (plan step 1) in MJX: the open bottom drawer ends closed."""
+    env = mjx_envs.make("libero_10", 3, num_worlds=2, render=False)
+    ex = ScriptedExpert(env)
+    act = jax.jit(ex.act)
+    state, _ = env.reset(0, np.arange(2))
+    es = ex.init(state, jax.random.PRNGKey(0)).replace(plan_step=jnp.ones(2, jnp.int32))
+    for _ in range(120):
+        a, es = act(es, state)
+        state, _ = env.step(state, a)
+    assert bool(jnp.all(state.data.qpos[:, int(ex.push_qadr[1])] > 0.0))
 
 
 @pytest.mark.slow
