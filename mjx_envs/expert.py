@@ -128,8 +128,8 @@ _KNOB_CATEGORIES = ("flat_stove", "yellow_stove")
 _DRAWER_CATEGORIES = ("wooden_cabinet", "white_cabinet", "yellow_cabinet")
 _PUSH_PITCH = 0.5  # rad the fingers lean into the cabinet while pushing, so the hand clears the drawer above
 _PUSH_OVERSHOOT = 0.012  # push the handle to where it would be this far past the close threshold
-# fixtures whose regions are inside a door/drawer (closed at the start): 'in' there needs an
-# 'open' primitive, which does not exist yet
+# fixtures whose regions are inside a door/drawer: 'in' there is planned only for a drawer that the
+# BDDL init declares open (there is no 'open' primitive, nor a sideways insertion through a door)
 _CONTAINER_CATEGORIES = ("wooden_cabinet", "white_cabinet", "yellow_cabinet", "microwave", "short_cabinet",
                          "short_fridge")
 
@@ -470,7 +470,7 @@ class ScriptedExpert:
                         jnp.asarray(self.obst_pts)) + d.xpos[:, self.obst_body].astype(jnp.float32)[:, :, None]
         omask = jnp.asarray(self.obst_root)[None, :] != jnp.asarray(self.obj_root)[k][:, None]  # [N, B]
         omask = jnp.broadcast_to(omask[:, :, None], op.shape[:3]).reshape(n, -1)
-        return dict(obst=op.reshape(n, -1, 3), obst_mask=omask, k=k, ob=ob, obody=opos, opos=opos, pts=pts, bottom=bottom, top=top, txy=txy, surface=surface, clear=clear,
+        return dict(obst=op.reshape(n, -1, 3), obst_mask=omask, k=k, opos=opos, oR=oR, pts=pts, bottom=bottom, top=top, txy=txy, surface=surface, clear=clear,
                     grasp_mode=jnp.asarray(self.grasp_mode)[k])
 
     def _grasp(self, es, g):
@@ -538,14 +538,13 @@ class ScriptedExpert:
         lifted = bottom - es.ref_bottom
         held_far = jnp.linalg.norm(g["opos"] - eef, axis=-1) > 0.25
 
-        hover_pt = gpt + jnp.stack([jnp.zeros(n), jnp.zeros(n), es.hover], -1)
         # drawer push: the handle's live front centre, the open direction u, and where the handle
         # front would be once the joint is past its close threshold
         k = g["k"]
         ar = jnp.arange(n)
         is_push = jnp.asarray(self.is_push)[k]
-        dR = _quat_to_mat(d.xquat[ar, g["ob"]].astype(jnp.float32))
-        p_front = g["obody"] + jnp.einsum("nij,nj->ni", dR, jnp.asarray(self.push_front)[k])
+        dR = g["oR"]  # the drawer body's rotation (a push step's object is its drawer)
+        p_front = g["opos"] + jnp.einsum("nij,nj->ni", dR, jnp.asarray(self.push_front)[k])
         p_u = jnp.einsum("nij,nj->ni", dR, jnp.asarray(self.push_u)[k])
         p_ax = jnp.einsum("nij,nj->ni", dR, jnp.asarray(self.push_axis)[k])
         p_q = d.qpos[ar, jnp.asarray(self.push_qadr)[k]].astype(jnp.float32)
@@ -555,8 +554,8 @@ class ScriptedExpert:
         p_pre = p_contact + 0.04 * p_u
         p_push = p_contact + p_ax * (p_goal - p_q)[:, None]
         closed_ok = p_sign * (p_q - p_thr) > 0.0005
-        hover_pt = jnp.where(is_push[:, None], p_pre + jnp.stack([jnp.zeros(n), jnp.zeros(n), es.hover], -1), hover_pt)
-        gpt = jnp.where(is_push[:, None], p_pre, gpt)
+        gpt = jnp.where(is_push[:, None], p_pre, gpt)  # a push approaches and descends to p_pre
+        hover_pt = gpt + jnp.stack([jnp.zeros(n), jnp.zeros(n), es.hover], -1)
         tgt = jnp.select(
             [(st == c)[:, None] for c in (APPROACH, DESCEND, CLOSE, LIFT, TRANSPORT, LOWER, RETRY)],
             [hover_pt, gpt, gpt,
@@ -576,7 +575,7 @@ class ScriptedExpert:
                                                         tgt[:, 2:]], -1), tgt)
         err = tgt - eef
         is_turn = jnp.asarray(self.is_turn)[k]
-        kq = d.qpos[jnp.arange(n), jnp.asarray(self.knob_qadr)[k]].astype(jnp.float32)
+        kq = d.qpos[ar, jnp.asarray(self.knob_qadr)[k]].astype(jnp.float32)
         ksign = jnp.asarray(self.knob_sign)[k]
         knob_ok = ksign * (kq - jnp.asarray(self.knob_goal)[k]) >= 0
         yaw_t = jnp.where(st <= DESCEND, gyaw, es.yaw)
@@ -617,9 +616,10 @@ class ScriptedExpert:
         nxt = jnp.where((st == RETRY) & ((jnp.abs(err[:, 2]) < 0.02) | (t1 > 15)) & (t1 >= 6), APPROACH, nxt)
         out_of_retries = (nxt == RETRY) & (st != RETRY) & (es.retries >= self.max_retries)
         last = es.plan_step >= self.K - 1
-        turn_again = retreat_done & ((is_turn & ~knob_ok) | (is_push & ~closed_ok)) & (es.retries < self.max_retries)
-        plan_step = es.plan_step + (retreat_done & ~last & ~turn_again).astype(jnp.int32)
-        nxt = jnp.where(retreat_done, jnp.where(last & ~turn_again, DONE, APPROACH), nxt)
+        # a knob short of its goal or a drawer still open: the same step again (counts as a retry)
+        redo = retreat_done & ((is_turn & ~knob_ok) | (is_push & ~closed_ok)) & (es.retries < self.max_retries)
+        plan_step = es.plan_step + (retreat_done & ~last & ~redo).astype(jnp.int32)
+        nxt = jnp.where(retreat_done, jnp.where(last & ~redo, DONE, APPROACH), nxt)
         nxt = jnp.where(out_of_retries, DONE, nxt)  # give up: hold still with the gripper open
         changed = nxt != st
         timer = jnp.where(changed, 0, t1)
@@ -636,7 +636,7 @@ class ScriptedExpert:
         retry_now = enter(RETRY)
         grasp_off = jnp.where(retry_now[:, None], re["grasp_off"][:, 0], es.grasp_off)
         depth = jnp.where(retry_now, re["depth"][:, 0], es.depth)
-        retries = es.retries + (retry_now | out_of_retries).astype(jnp.int32) + turn_again.astype(jnp.int32)
+        retries = es.retries + (retry_now | out_of_retries).astype(jnp.int32) + redo.astype(jnp.int32)
 
         # ---- actions
         a_pos = err / 0.05 * es.gain[:, None]
