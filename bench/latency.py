@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import sys
@@ -111,11 +112,12 @@ def main(argv=None):
 
     dev = jax.devices()[0]
     device = f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
-    print(f"device {device}  jax {jax.__version__}  preset {args.preset}", flush=True)
+    print(f"device {device}  jax {jax.__version__}  preset {args.preset}  XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}",
+          flush=True)
     params32 = init_params(get_config(args.preset), jax.random.key(0))
     rows = []
     cols = ["dtype", "batch", "attention", "unroll", "vae_encode_ms", "prefill_ms", "denoise_step_ms", "policy_10step_ms",
-            "policy_2step_ms", "policy_10step_chunks_per_s", "max_abs_diff_vs_first"]
+            "policy_2step_ms", "policy_10step_chunks_per_s", "policy_10step_first_ms", "max_abs_diff_vs_first"]
     print(" | ".join(f"{c:>14}" for c in cols), flush=True)
     reference = {}
     for dtype in args.dtype:
@@ -127,11 +129,19 @@ def main(argv=None):
                     rows.append(row)
                     print(" | ".join(f"{row[c]:>14.4g}" if isinstance(row[c], float) else f"{row[c]:>14}"
                                      for c in cols), flush=True)
-    out = {"device": device, "host": platform.node(), "jax": jax.__version__, "preset": args.preset,
-           "warmup": args.warmup, "repeats": args.repeats, "rows": rows}
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=2))
+                    # Written after every row: a run cut by a time limit keeps the rows it finished.
+                    write(args, device, rows)
     print(f"wrote {args.out}")
+
+
+def write(args, device: str, rows: list) -> None:
+    out = {"device": device, "host": platform.node(), "jax": jax.__version__, "preset": args.preset,
+           "warmup": args.warmup, "repeats": args.repeats, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+           "rows": rows}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(args.out).with_suffix(".tmp")
+    tmp.write_text(json.dumps(out, indent=2))
+    tmp.replace(args.out)
 
 
 if __name__ == "__main__":
