@@ -56,7 +56,9 @@ Grasp geometry (from the model, once, at ``__init__``)
 Plans from goal predicates (``env.info.goal``)
     ('in', A, R)  R a region site (basket, drawer, caddy...): A's origin over the site centre,
                   release with A's bottom ~1.5 cm above the region's floor; carry height clears the
-                  region's top.
+                  region's top. In an open cabinet drawer the drawer's rear part lies under the face
+                  above it (the next drawer's front and handle), so along the open direction A's
+                  extent is centred between that face and the drawer's front wall instead.
     ('on', A, B)  B an object (plate, bowl): A's origin over B's origin, release with A's bottom
                   ~1 cm above B's top.
     ('on', A, R)  R a region site (stove cook region, cabinet top, rack, table zone): A's origin over
@@ -363,6 +365,35 @@ class ScriptedExpert:
             sign = 1.0 if close.cmp == "gt" else -1.0
             return (b, qadr, R.T @ (front - d.xpos[b]), R.T @ u, R.T @ ax, sign, close.threshold)
 
+        def drawer_face(site, cat):
+            """(cabinet root body, a point on the face above the drawer and the drawer's horizontal open
+            direction u, both in the root body's frame) for the drawer holding region `site`. The face
+            is the largest u reached by the cabinet's other collision geoms above the drawer's top,
+            within the region's lateral extent."""
+            b = int(m.site_bodyid[site])
+            root = int(m.body_rootid[b])
+            js = [j for j in range(m.njnt) if int(m.jnt_bodyid[j]) == b and m.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE]
+            if not js:
+                return None
+            ax = d.xmat[b].reshape(3, 3) @ m.jnt_axis[js[0]]
+            u = -ax if ARTICULATION[cat]["open"][0] == "lt" else ax
+            u = np.array([u[0], u[1], 0.0]) / max(np.linalg.norm(u[:2]), 1e-9)
+            lat = np.array([-u[1], u[0], 0.0])
+            own = np.concatenate([_geom_points(m, d, g) for g in range(m.ngeom) if int(m.geom_bodyid[g]) == b
+                                  and (m.geom_contype[g] or m.geom_conaffinity[g])])
+            half = np.abs(d.site_xmat[site].reshape(3, 3) @ m.site_size[site])
+            c, w = d.site_xpos[site] @ lat, half @ np.abs(lat)
+            pts = [_geom_points(m, d, g) for g in range(m.ngeom)
+                   if int(m.geom_bodyid[g]) != b and int(m.body_rootid[m.geom_bodyid[g]]) == root
+                   and (m.geom_contype[g] or m.geom_conaffinity[g])]
+            pts = np.concatenate(pts) if pts else np.zeros((0, 3))
+            pts = pts[(pts[:, 2] > own[:, 2].max() - 0.005) & (np.abs(pts @ lat - c) < w)]
+            if not len(pts):
+                return None
+            face = pts[np.argmax(pts @ u)]
+            Rr = d.xmat[root].reshape(3, 3)
+            return root, Rr.T @ (face - d.xpos[root]), Rr.T @ u
+
         K = len(self.plan)
         self.K = K
         turn = [s.mode in (TURN_ON, TURN_OFF) for s in self.plan]
@@ -396,6 +427,17 @@ class ScriptedExpert:
         self.tgt_site = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, zone_sites[s.target].site)
                                   if s.mode in (PLACE_IN_SITE, PLACE_ON_SITE) else 0 for s in self.plan], np.int32)
         self.tgt_site_size = np.stack([m.site_size[i] for i in self.tgt_site]).astype(np.float32)
+        # 'in' an open drawer: the cabinet's face above the drawer (the next drawer's front) overhangs
+        # the drawer's rear part, so the object is centred on the exposed part of the drawer, between
+        # that face and the drawer's front wall, not on the region's centre
+        fixture_cat = [allobj[zone_sites[s.target].target].category if s.mode == PLACE_IN_SITE
+                       and zone_sites[s.target].target in allobj else None for s in self.plan]
+        dp = [drawer_face(int(self.tgt_site[k]), c) if c in _DRAWER_CATEGORIES else None
+              for k, c in enumerate(fixture_cat)]
+        self.in_drawer = np.array([x is not None for x in dp], bool)
+        self.face_root = np.array([x[0] if x else 0 for x in dp], np.int32)
+        self.face_pt = np.array([x[1] if x else np.zeros(3) for x in dp], np.float32)
+        self.face_u = np.array([x[2] if x else np.array([1.0, 0, 0]) for x in dp], np.float32)
         # obstacle clouds (every non-robot body with collision geoms), for choosing the rim-grasp side
         robot_root = int(m.body_rootid[self.hand])
         by_body: dict[int, list[int]] = {}
@@ -463,6 +505,19 @@ class ScriptedExpert:
         on_obj = mode == PLACE_ON_OBJECT
         in_site = mode == PLACE_IN_SITE
         txy = jnp.where(on_obj[:, None], tpos[:, :2], spos[:, :2])
+        # in an open drawer: along u, the object's extent centred between the face above the drawer
+        # and the region's far end (the drawer's front wall)
+        fr = jnp.asarray(self.face_root)[k]
+        fR = _quat_to_mat(d.xquat[ar, fr].astype(jnp.float32))
+        fu = jnp.einsum("nij,nj->ni", fR, jnp.asarray(self.face_u)[k])
+        face = jnp.einsum("ni,ni->n", d.xpos[ar, fr].astype(jnp.float32)
+                          + jnp.einsum("nij,nj->ni", fR, jnp.asarray(self.face_pt)[k]), fu)
+        s_u = jnp.einsum("ni,ni->n", spos, fu)
+        s_half = jnp.einsum("ni,ni->n", h, jnp.abs(fu))
+        rel_u = jnp.einsum("npi,ni->np", pts - opos[:, None], fu)
+        centre_u = (jnp.maximum(face, s_u - s_half) + s_u + s_half) / 2 - (rel_u.min(-1) + rel_u.max(-1)) / 2
+        shifted = spos[:, :2] + fu[:, :2] * (centre_u - s_u)[:, None]
+        txy = jnp.where(jnp.asarray(self.in_drawer)[k][:, None], shifted, txy)
         obj_top = tpts[..., 2].max(-1)
         surface = jnp.where(on_obj, obj_top, jnp.where(in_site, spos[:, 2] - h[:, 2] + 0.005, spos[:, 2] + h[:, 2]))
         clear = jnp.where(on_obj, obj_top, jnp.where(in_site, spos[:, 2] + h[:, 2], spos[:, 2] + h[:, 2]))
