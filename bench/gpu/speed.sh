@@ -1,0 +1,22 @@
+# bash bench/gpu/speed.sh [NAMES...] : the queued speed experiments of bench/NOTES.md (JAX only: a bare
+# device machine runs them, no MuJoCo bring-up). Each variant is its own process (XLA_FLAGS are
+# per process) with its own time limit, and writes $OUT/<name>.json (bench/latency.py writes after
+# every row). No names: all, in the order below. Times include compilation: the first calls are slow.
+export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache PYTHONPATH=$PWD
+O=${OUT:-bench/results}
+CB=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL
+LAT=(python3 bench/latency.py --preset wan2.1-1.3b --batch 1 --dtype bfloat16 --repeats 20)
+declare -A T=([lat_b1_xla_u1]=150 [lat_b1_xla_u1_cmdbuf]=150 [train_wan_b4_blocks]=200 [lat_b1_cudnn_u30]=300)
+declare -A C=(
+  [lat_b1_xla_u1]="${LAT[*]} --attention xla --unroll 1"
+  [lat_b1_xla_u1_cmdbuf]="env XLA_FLAGS=$CB ${LAT[*]} --attention xla --unroll 1"
+  [train_wan_b4_blocks]="python3 bench/train_step.py --preset wan2.1-1.3b --batch 4 --bf16 --remat blocks --repeats 3"
+  [lat_b1_cudnn_u30]="${LAT[*]} --attention cudnn --unroll 30")
+names=("$@"); [ ${#names[@]} -gt 0 ] || names=(lat_b1_xla_u1 lat_b1_xla_u1_cmdbuf train_wan_b4_blocks lat_b1_cudnn_u30)
+nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null
+for n in "${names[@]}"; do
+  [ -n "${C[$n]:-}" ] || { echo "[speed] unknown experiment $n (known: ${!C[*]})"; continue; }
+  echo "[speed] $n (limit ${T[$n]} s): ${C[$n]}"
+  timeout "${T[$n]}" ${C[$n]} --out "$O/$n.json" 2>&1 | grep -v -i "warn\|cuda_timer\|absl" | tail -5
+  echo "[speed] $n ended at ${SECONDS}s"
+done
