@@ -47,11 +47,13 @@ Grasp geometry (from the model, once, at ``__init__``)
     for yawing far, so cylinders are grasped without rotation), at the centre of the cloud's
     footprint, ``depth`` (~3 cm) below the top but at least 1 cm above the bottom. Bowls and plates
     (category contains 'bowl' / 'plate'; wider than the 8 cm gripper) are pinched at the rim wall,
-    fingers closing radially, ~1.8 cm below the rim, on the side (of 8 radial directions) whose hand
-    footprint (a +-9 cm segment along the closing direction) is farthest from every other body's
-    collision points above the fingertips (per-body farthest-point clouds, posed live; ties prefer
-    the +y side, i.e. no hand yaw). This keeps the hand out from under the cabinet top for a bowl in
-    an open drawer and away from neighbouring ramekins / boxes.
+    fingers closing radially, ~1.8 cm below the rim, approached with the fingers half open (5 cm).
+    The side (of 8 radial directions) is the one farthest from every other body's collision points
+    (per-body farthest-point clouds, posed live; ties prefer the +y side, i.e. no hand yaw), measured
+    against two zones about the grasp point: the fingers (+-3.7 x +-1.2 cm, from just below the
+    grip site to the hand's underside 4.5 cm above it) and the hand (+-10.5 x +-3.5 cm, above that).
+    A drawer wall at the rim's height then blocks only a side where a finger would land on it, and
+    the hand stays out from under the cabinet top and away from neighbouring ramekins / boxes.
 
 Plans from goal predicates (``env.info.goal``)
     ('in', A, R)  R a region site (basket, drawer, caddy...): A's origin over the site centre,
@@ -112,7 +114,9 @@ PLACE_IN_SITE, PLACE_ON_OBJECT, PLACE_ON_SITE = 0, 1, 2
 GRASP_GENERIC, GRASP_BOWL_RIM = 0, 1
 _N_YAW = 18
 _MAX_POINTS = 160
-_OBST_POINTS = 96
+_OBST_POINTS = 192
+_FINGER_LEN = 0.045  # grip site to the hand's underside (m)
+_RIM_OPEN = 0.25  # gripper current_action for a rim pinch's approach: 2.5 cm per finger
 _N_RIM = 8
 
 
@@ -552,18 +556,27 @@ class ScriptedExpert:
         c = (pts[..., :2].min(1) + pts[..., :2].max(1)) / 2
         r = jnp.max(jnp.linalg.norm(pts[..., :2] - c[:, None], axis=-1), -1)
         bz = jnp.maximum(g["top"] - 0.018 - (es.depth - 0.03) * 0.5, g["bottom"] + 0.009)
-        # rim side: of 8 radial directions, the one whose hand footprint (a +-9 cm segment along the
-        # closing direction through the grasp point) is farthest from obstacles above the fingertips
+        # rim side: of 8 radial directions, the one whose fingers and hand are farthest from every
+        # other body's collision points. Seen from above, a rim pinch is two zones about the grasp
+        # point, long along the closing (radial) direction: the half-open fingers (+-3.7 cm by
+        # +-1.2 cm) from just above the fingertips to the hand's underside, and the hand itself
+        # (+-10.5 cm by +-3.5 cm) above that. Clearance: the smallest distance of a point outside its
+        # zone's rectangle (negative inside).
         th = jnp.arange(_N_RIM) * (2 * jnp.pi / _N_RIM) + jnp.pi / 2
         rd = jnp.stack([jnp.cos(th), jnp.sin(th)], -1)  # [R, 2]
+        rp = jnp.stack([-rd[:, 1], rd[:, 0]], -1)
         cand = c[:, None] + rd[None] * (r - 0.009)[:, None, None]  # [N, R, 2]
         ob = g["obst"]  # [N, Q, 3]
-        valid = g["obst_mask"] & (ob[..., 2] > bz[:, None] - 0.005)  # [N, Q]
         rel = ob[:, None, :, :2] - cand[:, :, None]  # [N, R, Q, 2]
-        along = jnp.clip(jnp.einsum("nrqj,rj->nrq", rel, rd), -0.09, 0.09)
-        dist = jnp.linalg.norm(rel - along[..., None] * rd[None, :, None], axis=-1)
-        clear = jnp.min(jnp.where(valid[:, None], dist, 1.0), -1)  # [N, R]
-        score = jnp.minimum(clear, 0.06) + 0.004 * rd[None, :, 1]  # ties: prefer +y (no hand yaw)
+        along = jnp.abs(jnp.einsum("nrqj,rj->nrq", rel, rd))
+        across = jnp.abs(jnp.einsum("nrqj,rj->nrq", rel, rp))
+        dz = (ob[..., 2] - bz[:, None])[:, None]  # [N, 1, Q]
+        d_fing = jnp.maximum(along - 0.037, across - 0.012)
+        d_hand = jnp.maximum(along - 0.105, across - 0.035)
+        d = jnp.where((dz > -0.005) & (dz < _FINGER_LEN), d_fing,
+                      jnp.where((dz >= _FINGER_LEN) & (dz < 0.2), d_hand, 1.0))
+        clear = jnp.min(jnp.where(g["obst_mask"][:, None], d, 1.0), -1)  # [N, R]
+        score = jnp.minimum(clear, 0.04) + 0.004 * rd[None, :, 1]  # ties: prefer +y (no hand yaw)
         ri = jnp.argmax(score, -1)
         rdir = rd[ri]  # [N, 2]
         perp = jnp.stack([-rdir[:, 1], rdir[:, 0]], -1)
@@ -639,6 +652,13 @@ class ScriptedExpert:
         yaw_t = jnp.where(is_push, _wrap_half(jnp.arctan2(p_u[:, 1], p_u[:, 0])) + es.yaw_noise, yaw_t)
         grip = jnp.where(((st >= CLOSE) & (st <= LOWER)) | (st == TURN), 1.0, -1.0)
         grip = jnp.where(is_push & ((st <= DESCEND) | (st == PUSH)), 1.0, grip)
+        # a rim pinch approaches with the fingers half open (5 cm, not 8): the outer finger then stays
+        # clear of the walls of a drawer or basket that rise to the rim's height. robosuite's gripper
+        # ramps by sign(a6) only, so 0 holds the opening.
+        g_open = state.ctrl.gripper[:, 0].astype(jnp.float32)  # +1 open .. -1 closed
+        narrow = (g["grasp_mode"] == GRASP_BOWL_RIM) & ((st == APPROACH) | (st == DESCEND))
+        grip = jnp.where(narrow, jnp.where(g_open > _RIM_OPEN + 0.01, 1.0,
+                                           jnp.where(g_open < _RIM_OPEN - 0.01, -1.0, 0.0)), grip)
 
         # ---- transitions
         exy = jnp.linalg.norm(err[:, :2], axis=-1)

@@ -27,8 +27,14 @@ class _Data:
 
 
 @struct.dataclass
+class _Ctrl:
+    gripper: jax.Array  # [N, 2] PandaGripper current_action (+1 open .. -1 closed in column 0)
+
+
+@struct.dataclass
 class _State:
     data: _Data
+    ctrl: _Ctrl
 
 
 def _fake_state(env, n, init_id=0):
@@ -37,12 +43,13 @@ def _fake_state(env, n, init_id=0):
     d.qpos[:] = np.asarray(env.params.init_qpos[init_id])
     mujoco.mj_forward(m, d)
     t = lambda x: jnp.asarray(np.broadcast_to(x, (n,) + x.shape).copy(), jnp.float32)  # noqa: E731
-    return _State(_Data(t(d.xpos), t(d.xquat), t(d.site_xpos), t(d.site_xmat), t(d.qpos)))
+    return _State(_Data(t(d.xpos), t(d.xquat), t(d.site_xpos), t(d.site_xmat), t(d.qpos)),
+                  _Ctrl(jnp.zeros((n, 2), jnp.float32)))
 
 
 def _with_eef(ex, state, pos, quat):
     d = state.data
-    return _State(d.replace(site_xpos=d.site_xpos.at[:, ex.site].set(pos), xquat=d.xquat.at[:, ex.hand].set(quat)))
+    return state.replace(data=d.replace(site_xpos=d.site_xpos.at[:, ex.site].set(pos), xquat=d.xquat.at[:, ex.hand].set(quat)))
 
 
 @pytest.fixture(scope="module")
@@ -111,6 +118,23 @@ def test_determinism_and_diversity(object_env):
     np.testing.assert_allclose(np.asarray(a[0]), np.asarray(a[1]), atol=1e-6)
 
 
+def test_rim_pinch_approaches_half_open_and_other_grasps_fully_open(object_env):
+    """A bowl's rim pinch drives the gripper to current_action 0.25 (5 cm) and holds it there with
+    a6 = 0 (robosuite ramps by sign only); a generic grasp approaches fully open."""
+    env = mjx_envs.make("libero_spatial", 0, num_worlds=3, render=False)
+    ex = ScriptedExpert(env, noise=0.0)
+    state = _fake_state(env, 3)
+    state = state.replace(ctrl=_Ctrl(jnp.array([[1.0, -1.0], [0.25, -0.25], [-1.0, 1.0]], jnp.float32)))
+    es = ex.init(state, jax.random.PRNGKey(0))
+    a, es1 = jax.jit(ex.act)(es, state)
+    assert es1.stage.tolist() == [APPROACH] * 3
+    assert a[:, 6].tolist() == [1.0, 0.0, -1.0]  # fully open: close a little; at 0.25: hold; closed: open
+    generic = ScriptedExpert(object_env, noise=0.0)
+    st1 = _fake_state(object_env, 1).replace(ctrl=_Ctrl(jnp.array([[1.0, -1.0]], jnp.float32)))
+    a_obj, _ = jax.jit(generic.act)(generic.init(st1, jax.random.PRNGKey(0)), st1)
+    assert float(a_obj[0, 6]) == -1.0  # already fully open: keeps opening
+
+
 def test_plan_closes_a_drawer_after_filling_it():
     region = "white_cabinet_1_bottom_region"
     goal = (("close", region), ("in", "akita_black_bowl_1", region))  # libero_10 task 3, in BDDL order
@@ -145,7 +169,7 @@ def test_drawer_push_stages():
     a, es2 = act(pushing, state)
     u = np.asarray(ex.push_u[1])  # open direction (this cabinet: -y); the push goes against it
     assert es2.stage.tolist() == [PUSH, PUSH] and float(np.asarray(a[0, :3]) @ u) < -0.3
-    closed = _State(state.data.replace(qpos=state.data.qpos.at[:, qadr].set(0.002)))
+    closed = state.replace(data=state.data.replace(qpos=state.data.qpos.at[:, qadr].set(0.002)))
     es3 = pushing.replace(timer=jnp.full(2, 5, jnp.int32))
     _, es4 = act(es3, closed)
     assert es4.stage.tolist() == [RETREAT, RETREAT]
