@@ -219,5 +219,11 @@ def test_expert_pushes_the_drawer_closed_libero_10_task3():
 
 
 @pytest.mark.slow
+def test_expert_puts_the_bowl_in_the_drawer_and_closes_it_libero_10_task3():
+    """The whole task: the bowl centred in the open drawer clear of the face above it, then the push."""
+    assert _success("libero_10", 3) >= 0.5
+
+
+@pytest.mark.slow
 def test_expert_turns_on_the_stove_libero_goal_task7():
     assert _success("libero_goal", 7) >= 0.5
