@@ -349,6 +349,14 @@ class ScriptedExpert:
             gs = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, g) for g in allobj[name].contact_geoms]
             return _object_cloud(m, d, [g for g in gs if g >= 0 and m.geom_bodyid[g] == b], b, rng)
 
+        def collides(g):
+            return bool(m.geom_contype[g] or m.geom_conaffinity[g])
+
+        def open_direction(j, category):
+            """(world axis of slide joint j, the direction its drawer opens by LIBERO's open test)."""
+            ax = d.xmat[int(m.jnt_bodyid[j])].reshape(3, 3) @ m.jnt_axis[j]
+            return ax, (-ax if ARTICULATION[category]["open"][0] == "lt" else ax)
+
         def drawer(region):
             """(drawer body, qpos address, handle front centre [3] and open direction u [3] and joint
             axis [3], all in the drawer body's frame; close test sign and threshold). The handle is
@@ -358,11 +366,8 @@ class ScriptedExpert:
             j = int(np.flatnonzero(m.jnt_qposadr == qadr)[0])
             b = int(m.jnt_bodyid[j])
             R = d.xmat[b].reshape(3, 3)
-            ax = R @ m.jnt_axis[j]
-            opens_lt = ARTICULATION[allobj[zone_sites[region].target].category]["open"][0] == "lt"
-            u = -ax if opens_lt else ax
-            gs = [g for g in range(m.ngeom) if int(m.geom_bodyid[g]) == b
-                  and (m.geom_contype[g] or m.geom_conaffinity[g])]
+            ax, u = open_direction(j, allobj[zone_sites[region].target].category)
+            gs = [g for g in range(m.ngeom) if int(m.geom_bodyid[g]) == b and collides(g)]
             bar = max(gs, key=lambda g: float((_geom_points(m, d, g) @ u).max()))
             bp = _geom_points(m, d, bar)
             front = bp.mean(0) + u * ((bp @ u).max() - bp.mean(0) @ u)
@@ -379,17 +384,15 @@ class ScriptedExpert:
             js = [j for j in range(m.njnt) if int(m.jnt_bodyid[j]) == b and m.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE]
             if not js:
                 return None
-            ax = d.xmat[b].reshape(3, 3) @ m.jnt_axis[js[0]]
-            u = -ax if ARTICULATION[cat]["open"][0] == "lt" else ax
+            _, u = open_direction(js[0], cat)
             u = np.array([u[0], u[1], 0.0]) / max(np.linalg.norm(u[:2]), 1e-9)
             lat = np.array([-u[1], u[0], 0.0])
-            own = np.concatenate([_geom_points(m, d, g) for g in range(m.ngeom) if int(m.geom_bodyid[g]) == b
-                                  and (m.geom_contype[g] or m.geom_conaffinity[g])])
+            own = np.concatenate([_geom_points(m, d, g) for g in range(m.ngeom)
+                                  if int(m.geom_bodyid[g]) == b and collides(g)])
             half = np.abs(d.site_xmat[site].reshape(3, 3) @ m.site_size[site])
             c, w = d.site_xpos[site] @ lat, half @ np.abs(lat)
             pts = [_geom_points(m, d, g) for g in range(m.ngeom)
-                   if int(m.geom_bodyid[g]) != b and int(m.body_rootid[m.geom_bodyid[g]]) == root
-                   and (m.geom_contype[g] or m.geom_conaffinity[g])]
+                   if int(m.geom_bodyid[g]) != b and int(m.body_rootid[m.geom_bodyid[g]]) == root and collides(g)]
             pts = np.concatenate(pts) if pts else np.zeros((0, 3))
             pts = pts[(pts[:, 2] > own[:, 2].max() - 0.005) & (np.abs(pts @ lat - c) < w)]
             if not len(pts):
@@ -510,7 +513,24 @@ class ScriptedExpert:
         in_site = mode == PLACE_IN_SITE
         txy = jnp.where(on_obj[:, None], tpos[:, :2], spos[:, :2])
         # in an open drawer: along u, the object's extent centred between the face above the drawer
-        # and the region's far end (the drawer's front wall)
+        # and the region's far end (the drawer's front wall); traced only for plans that have one
+        if self.in_drawer.any():
+            txy = self._drawer_place_xy(k, d, spos, h, pts, opos, txy)
+        obj_top = tpts[..., 2].max(-1)
+        surface = jnp.where(on_obj, obj_top, jnp.where(in_site, spos[:, 2] - h[:, 2] + 0.005, spos[:, 2] + h[:, 2]))
+        clear = jnp.where(on_obj, obj_top, jnp.where(in_site, spos[:, 2] + h[:, 2], spos[:, 2] + h[:, 2]))
+        op = jnp.einsum("nbij,bpj->nbpi", _quat_to_mat(d.xquat[:, self.obst_body].astype(jnp.float32)),
+                        jnp.asarray(self.obst_pts)) + d.xpos[:, self.obst_body].astype(jnp.float32)[:, :, None]
+        omask = jnp.asarray(self.obst_root)[None, :] != jnp.asarray(self.obj_root)[k][:, None]  # [N, B]
+        omask = jnp.broadcast_to(omask[:, :, None], op.shape[:3]).reshape(n, -1)
+        return dict(obst=op.reshape(n, -1, 3), obst_mask=omask, k=k, opos=opos, oR=oR, pts=pts, bottom=bottom, top=top, txy=txy, surface=surface, clear=clear,
+                    grasp_mode=jnp.asarray(self.grasp_mode)[k])
+
+    def _drawer_place_xy(self, k, d, spos, h, pts, opos, txy):
+        """Target xy [N, 2] for plan steps into an open drawer (others keep txy): along the drawer's
+        open direction u, the object's extent (live points pts [N, P, 3] about opos) centred between
+        the face above the drawer and the region's far end. spos/h: region centre / half extents."""
+        ar = jnp.arange(k.shape[0])
         fr = jnp.asarray(self.face_root)[k]
         fR = _quat_to_mat(d.xquat[ar, fr].astype(jnp.float32))
         fu = jnp.einsum("nij,nj->ni", fR, jnp.asarray(self.face_u)[k])
@@ -521,16 +541,7 @@ class ScriptedExpert:
         rel_u = jnp.einsum("npi,ni->np", pts - opos[:, None], fu)
         centre_u = (jnp.maximum(face, s_u - s_half) + s_u + s_half) / 2 - (rel_u.min(-1) + rel_u.max(-1)) / 2
         shifted = spos[:, :2] + fu[:, :2] * (centre_u - s_u)[:, None]
-        txy = jnp.where(jnp.asarray(self.in_drawer)[k][:, None], shifted, txy)
-        obj_top = tpts[..., 2].max(-1)
-        surface = jnp.where(on_obj, obj_top, jnp.where(in_site, spos[:, 2] - h[:, 2] + 0.005, spos[:, 2] + h[:, 2]))
-        clear = jnp.where(on_obj, obj_top, jnp.where(in_site, spos[:, 2] + h[:, 2], spos[:, 2] + h[:, 2]))
-        op = jnp.einsum("nbij,bpj->nbpi", _quat_to_mat(d.xquat[:, self.obst_body].astype(jnp.float32)),
-                        jnp.asarray(self.obst_pts)) + d.xpos[:, self.obst_body].astype(jnp.float32)[:, :, None]
-        omask = jnp.asarray(self.obst_root)[None, :] != jnp.asarray(self.obj_root)[k][:, None]  # [N, B]
-        omask = jnp.broadcast_to(omask[:, :, None], op.shape[:3]).reshape(n, -1)
-        return dict(obst=op.reshape(n, -1, 3), obst_mask=omask, k=k, opos=opos, oR=oR, pts=pts, bottom=bottom, top=top, txy=txy, surface=surface, clear=clear,
-                    grasp_mode=jnp.asarray(self.grasp_mode)[k])
+        return jnp.where(jnp.asarray(self.in_drawer)[k][:, None], shifted, txy)
 
     def _grasp(self, es, g):
         """Grasp point [N, 3] and hand yaw [N] from the object's live point cloud."""
