@@ -34,6 +34,18 @@ Primitives (one per-world stage machine; every stage has a timeout)
     11 PUSH: drive the contact point to where the handle would be 1.2 cm past the close threshold,
     until the joint passes it; RETREAT: back off 6 cm along u and up 3 cm, then rise. A drawer that
     is not closed after the retreat is pushed again (counts as a retry).
+    drawer pull ('open' a drawer region, or 'in' a drawer that is closed at the start): the hand
+    turns a quarter turn so that the fingers point into the cabinet (along -u) and close along world
+    z; APPROACH to 7 cm in front of the handle at its height, half open (5 cm), DESCEND (straight
+    along -u) until the fingertips are in the gap behind the handle (the grip site 1 mm in front of
+    the handle's back face), CLOSE: the pads pinch the handle's top and bottom faces over its whole
+    depth; 12 PULL: drive the grip to where it would be with the joint past its goal, until it
+    passes it (the handle leaving the fingers by 3 cm ends the pull early); RELEASE; RETREAT 6 cm
+    along u and 8 cm up. A drawer not open after the retreat is pulled again (a retry). The goal is
+    LIBERO's open threshold (q < -0.14) for an 'open' atom; a drawer opened only to put something in
+    is opened just far enough that its exposed part (between the face above and its front wall) is
+    the widest object's width + 2 cm. The next step turns the hand back down while it travels,
+    without descending until it has turned, and keeps its height until it is over its hover point.
     Position control is a saturated P-controller: a[0:3] = err / 0.05 * gain, scaled to a per-world
     maximum speed. Orientation: the hand is kept pointing straight down (robosuite's initial
     orientation, with its ~3 degree tilt removed) with a yaw about world z; a[3:6] is the axis-angle
@@ -41,7 +53,7 @@ Primitives (one per-world stage machine; every stage has a timeout)
 
 Grasp geometry (from the model, once, at ``__init__``)
     Each object's collision geoms (group 0) are turned into a point cloud in its root-body frame
-    (mesh vertices; box/cylinder/sphere/capsule surface points). Live, in world: bottom/top z, the
+    (mesh vertices; boxes: a grid on each face, 1.5 cm apart; cylinder/sphere/capsule surface points). Live, in world: bottom/top z, the
     horizontal width along 18 candidate closing directions. Generic objects are grasped across the
     narrowest horizontal direction (the Panda closes along the hand's y axis; with a small penalty
     for yawing far, so cylinders are grasped without rotation), at the centre of the cloud's
@@ -67,15 +79,12 @@ Plans from goal predicates (``env.info.goal``)
                   the site, bottom ~1 cm above the site's top face.
     ('turnon' | 'turnoff', stove)  knob turn.
     ('close', R)  R a drawer region of a wooden/white/yellow cabinet: drawer push.
-    A goal of several atoms becomes a sequence of these steps in goal order, with drawer pushes
-    last (a drawer closes after what goes into it). ('in', A, R) into a drawer needs the drawer open
-    in the BDDL init. No plan yet (:func:`supported` is False, the constructor raises ValueError
-    naming the task and the atom): ('open', X), and ('close', X) of a hinged door (libero_goal 0: the
-    middle drawer's handle lies under the top drawer's handle, so only a sideways grasp reaches it,
-    and the hand is then too tall for the plate in front of the cabinet; libero_goal 3: the
-    top-down pinch of the handle's top edge moves the drawer ~3 cm before it slips, since the
-    finger's 1.4-1.8 cm tip does not fit the 1.6 cm gap behind the handle), and ('in', A, R) into a
-    microwave (a sideways insertion through the door; libero_10 9).
+    ('open', R)   R a drawer region: drawer pull.
+    A goal of several atoms becomes a sequence of these steps in goal order, with drawer pulls first
+    (what goes into a drawer needs it open) and drawer pushes last (a drawer closes after what goes
+    into it). No plan yet (:func:`supported` is False, the constructor raises ValueError naming the
+    task and the atom): ('open' | 'close', X) of a hinged door, and ('in', A, R) into a microwave (a
+    sideways insertion through the door; libero_10 9).
 
 Noise model (per world, from the ``init`` key; ``noise`` scales all of it, 0 = deterministic plan)
     grasp offset along the object's long horizontal axis (+-6 mm) and across (+-2 mm), grasp depth
@@ -84,7 +93,9 @@ Noise model (per world, from the ``init`` key; ``noise`` scales all of it, 0 = d
     noise on the position/rotation channels (sigma 0.05 * noise per step, keyed per world and step).
     A retry resamples the grasp offset/depth. Same key -> same actions (the expert is pure).
 
-Caveats: pick-place, knob turn and drawer push only (no opening, no hinged doors); no path planning beyond
+Caveats: pick-place, knob turn, drawer push and pull only (no hinged doors); an opened drawer
+reaches over the table in front of its cabinet, so an object standing under it can be hard to grasp
+(the rim-side scoring sees the drawer, but every side may be blocked); no path planning beyond
 the carry height (objects are carried at max(target top, own start + 6 cm) + clearance; the move to
 the hover point rises before it travels); generic grasps ignore neighbouring objects; tall bottles
 are grasped ~3 cm below their top (the cap/neck), so a long bottle can swing while carried; the
@@ -107,8 +118,8 @@ from mjx_envs.tasks import get_task
 __all__ = ["ScriptedExpert", "ExpertState", "supported", "expert_policy", "plan_for_goal", "STAGES"]
 
 STAGES = ("approach", "descend", "close", "lift", "transport", "lower", "release", "retreat", "retry", "done", "turn",
-          "push")
-APPROACH, DESCEND, CLOSE, LIFT, TRANSPORT, LOWER, RELEASE, RETREAT, RETRY, DONE, TURN, PUSH = range(12)
+          "push", "pull")
+APPROACH, DESCEND, CLOSE, LIFT, TRANSPORT, LOWER, RELEASE, RETREAT, RETRY, DONE, TURN, PUSH, PULL = range(13)
 
 PLACE_IN_SITE, PLACE_ON_OBJECT, PLACE_ON_SITE = 0, 1, 2
 GRASP_GENERIC, GRASP_BOWL_RIM = 0, 1
@@ -118,6 +129,7 @@ _OBST_POINTS = 192
 _FINGER_LEN = 0.045  # grip site to the hand's underside (m)
 _RIM_OPEN = 0.25  # gripper current_action for a rim pinch's approach: 2.5 cm per finger
 _N_RIM = 8
+_BOX_STEP = 0.015  # spacing of the points sampled on box faces (m)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,11 +141,15 @@ class PickPlace:
 
 TURN_ON, TURN_OFF = 10, 11
 PUSH_CLOSE = 12
+PULL_OPEN = 13
 _KNOB_CATEGORIES = ("flat_stove", "yellow_stove")
 # fixtures whose regions are drawers on slide joints (pushed closed at their handle)
 _DRAWER_CATEGORIES = ("wooden_cabinet", "white_cabinet", "yellow_cabinet")
 _PUSH_PITCH = 0.5  # rad the fingers lean into the cabinet while pushing, so the hand clears the drawer above
 _PUSH_OVERSHOOT = 0.012  # push the handle to where it would be this far past the close threshold
+_PULL_OVERSHOOT = 0.012  # pull the handle to where it would be this far past the open threshold
+_PULL_PRE = 0.07  # the pull's pre-grasp point: this far in front of the grip point, along u
+_PULL_ROOM = 0.02  # a drawer opened to put something in: exposed length = the object's width + this
 # fixtures whose regions are inside a door/drawer: 'in' there is planned only for a drawer that the
 # BDDL init declares open (there is no 'open' primitive, nor a sideways insertion through a door)
 _CONTAINER_CATEGORIES = ("wooden_cabinet", "white_cabinet", "yellow_cabinet", "microwave", "short_cabinet",
@@ -142,25 +158,35 @@ _CONTAINER_CATEGORIES = ("wooden_cabinet", "white_cabinet", "yellow_cabinet", "m
 
 def plan_for_goal(goal, movable: set[str], regions: dict[str, str | None], categories: dict[str, str],
                   open_at_start: set[str] = frozenset()) -> list[PickPlace]:
-    """Goal atoms -> plan steps: pick-places and knob turns in goal order, then drawer closes (a
-    drawer is closed after everything that goes into it).
+    """Goal atoms -> plan steps: drawer opens first (what goes into a drawer needs it open), then
+    pick-places and knob turns in goal order, then drawer closes (a drawer is closed after
+    everything that goes into it).
 
     movable: movable object names; regions: region name -> target (object/fixture or None);
     categories: object/fixture name -> category; open_at_start: regions / fixtures the BDDL init
     declares ``(open X)``. ValueError naming the atom if it has no primitive."""
-    steps, closes = [], []
+    opens, steps, closes = [], [], []
+
+    def drawer(region):
+        return categories.get(regions.get(region)) in _DRAWER_CATEGORIES
+
+    def pull(region):
+        if all(s.target != region for s in opens):
+            opens.append(PickPlace(regions[region], region, PULL_OPEN))
+
     for atom in goal:
         pred = atom[0].lower()
         if pred in ("turnon", "turnoff") and categories.get(atom[1]) in _KNOB_CATEGORIES:
             steps.append(PickPlace(atom[1], atom[1], TURN_ON if pred == "turnon" else TURN_OFF))
             continue
-        if pred == "close" and len(atom) == 2 and categories.get(regions.get(atom[1])) in _DRAWER_CATEGORIES:
+        if pred == "close" and len(atom) == 2 and drawer(atom[1]):
             closes.append(PickPlace(regions[atom[1]], atom[1], PUSH_CLOSE))
             continue
+        if pred == "open" and len(atom) == 2 and drawer(atom[1]):
+            pull(atom[1])
+            continue
         if pred in ("open", "close"):
-            what = "opening a drawer or door (its handle is too close to the drawer front for the Panda's " \
-                   "fingertips to grasp from above)" if pred == "open" else "closing a hinged door"
-            raise ValueError(f"goal atom {atom}: {what} has no scripted primitive yet")
+            raise ValueError(f"goal atom {atom}: {pred} of a hinged door has no scripted primitive yet")
         if pred not in ("in", "on") or len(atom) != 3 or atom[1] not in movable:
             raise ValueError(f"no scripted primitive for goal atom {atom}")
         if atom[2] in movable and pred == "on":
@@ -173,12 +199,11 @@ def plan_for_goal(goal, movable: set[str], regions: dict[str, str | None], categ
                     raise ValueError(f"goal atom {atom}: putting things inside a {cat} needs a sideways "
                                      "insertion through its door (not implemented)")
                 if atom[2] not in open_at_start:
-                    raise ValueError(f"goal atom {atom}: the drawer is closed at the start and opening it has "
-                                     "no scripted primitive yet")
+                    pull(atom[2])
             steps.append(PickPlace(atom[1], atom[2], PLACE_IN_SITE if pred == "in" else PLACE_ON_SITE))
         else:
             raise ValueError(f"no scripted primitive for goal atom {atom}")
-    return steps + closes
+    return opens + steps + closes
 
 
 def _opened(init) -> set[str]:
@@ -231,7 +256,18 @@ def _geom_points(m: mujoco.MjModel, d: mujoco.MjData, g: int) -> np.ndarray:
         a, n = int(m.mesh_vertadr[mid]), int(m.mesh_vertnum[mid])
         loc = m.mesh_vert[a:a + n].astype(np.float64)
     elif t == T.mjGEOM_BOX or t == T.mjGEOM_ELLIPSOID:
-        loc = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float) * s
+        # a grid on each face, about 1.5 cm apart (corners alone miss the middle of a panel)
+        ax = [np.linspace(-1.0, 1.0, max(2, int(np.ceil(2 * s[i] / _BOX_STEP)) + 1)) for i in range(3)]
+        faces = []
+        for i in range(3):
+            a, b = [ax[j] for j in range(3) if j != i]
+            g2 = np.stack(np.meshgrid(a, b, indexing="ij"), -1).reshape(-1, 2)
+            for side in (-1.0, 1.0):
+                f = np.empty((len(g2), 3))
+                f[:, i] = side
+                f[:, [j for j in range(3) if j != i]] = g2
+                faces.append(f)
+        loc = np.unique(np.concatenate(faces), axis=0) * s
     elif t in (T.mjGEOM_CYLINDER, T.mjGEOM_CAPSULE):
         ang = np.linspace(0, 2 * np.pi, 16, endpoint=False)
         hz = s[1] + (s[0] if t == T.mjGEOM_CAPSULE else 0.0)
@@ -357,22 +393,29 @@ class ScriptedExpert:
             ax = d.xmat[int(m.jnt_bodyid[j])].reshape(3, 3) @ m.jnt_axis[j]
             return ax, (-ax if ARTICULATION[category]["open"][0] == "lt" else ax)
 
-        def drawer(region):
-            """(drawer body, qpos address, handle front centre [3] and open direction u [3] and joint
-            axis [3], all in the drawer body's frame; close test sign and threshold). The handle is
-            the drawer's collision geom reaching farthest along u."""
-            close = next(a for a in env.preds.atoms if a.atom == ("close", region))
-            qadr = close.qpos[0]
-            j = int(np.flatnonzero(m.jnt_qposadr == qadr)[0])
-            b = int(m.jnt_bodyid[j])
+        def drawer(region, test):
+            """(drawer body, qpos address, handle front centre [3], open direction u [3], joint axis [3]
+            and the pull's grip point [3], all in the drawer body's frame; LIBERO's `test` ('open' /
+            'close') as sign and threshold). The drawer is the body holding the region's site, the
+            handle its collision geom reaching farthest along u. The grip point is the handle's centre,
+            moved along u to 1 mm in front of the handle's back face: a sideways pinch there puts the
+            fingertips in the gap behind the handle and the pads over the handle's whole depth."""
+            site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, zone_sites[region].site)
+            b = int(m.site_bodyid[site])
+            j = next(j for j in range(m.njnt) if int(m.jnt_bodyid[j]) == b and m.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE)
+            cat = allobj[zone_sites[region].target].category
             R = d.xmat[b].reshape(3, 3)
-            ax, u = open_direction(j, allobj[zone_sites[region].target].category)
+            ax, u = open_direction(j, cat)
             gs = [g for g in range(m.ngeom) if int(m.geom_bodyid[g]) == b and collides(g)]
             bar = max(gs, key=lambda g: float((_geom_points(m, d, g) @ u).max()))
             bp = _geom_points(m, d, bar)
             front = bp.mean(0) + u * ((bp @ u).max() - bp.mean(0) @ u)
-            sign = 1.0 if close.cmp == "gt" else -1.0
-            return (b, qadr, R.T @ (front - d.xpos[b]), R.T @ u, R.T @ ax, sign, close.threshold)
+            mid = (bp.min(0) + bp.max(0)) / 2
+            grip = mid + u * ((bp @ u).min() + 0.001 - mid @ u)
+            cmp, thr = ARTICULATION[cat][test]
+            sign = 1.0 if cmp in ("gt", "ge") else -1.0
+            return (b, int(m.jnt_qposadr[j]), R.T @ (front - d.xpos[b]), R.T @ u, R.T @ ax, sign, thr,
+                    R.T @ (grip - d.xpos[b]))
 
         def drawer_face(site, cat):
             """(cabinet root body, a point on the face above the drawer and the drawer's horizontal open
@@ -405,8 +448,13 @@ class ScriptedExpert:
         self.K = K
         turn = [s.mode in (TURN_ON, TURN_OFF) for s in self.plan]
         push = [s.mode == PUSH_CLOSE for s in self.plan]
-        dr = [drawer(s.target) if ps else None for s, ps in zip(self.plan, push)]
+        pull = [s.mode == PULL_OPEN for s in self.plan]
+        # a push or pull step's "object" is its drawer (arrays named push_* serve both)
+        dr = [drawer(s.target, "close") if ps else drawer(s.target, "open") if pl else None
+              for s, ps, pl in zip(self.plan, push, pull)]
         self.is_push = np.array(push, bool)
+        self.is_pull = np.array(pull, bool)
+        self.pull_grip = np.array([x[7] if x else np.zeros(3) for x in dr], np.float32)
         self.push_qadr = np.array([x[1] if x else 0 for x in dr], np.int32)
         self.push_front = np.array([x[2] if x else np.zeros(3) for x in dr], np.float32)
         self.push_u = np.array([x[3] if x else np.array([1.0, 0, 0]) for x in dr], np.float32)
@@ -445,6 +493,33 @@ class ScriptedExpert:
         self.face_root = np.array([x[0] if x else 0 for x in dp], np.int32)
         self.face_pt = np.array([x[1] if x else np.zeros(3) for x in dp], np.float32)
         self.face_u = np.array([x[2] if x else np.array([1.0, 0, 0]) for x in dp], np.float32)
+        # a pull that only makes room for what goes in (no 'open' atom in the goal) opens the drawer
+        # just far enough: the exposed part (between the face above and the front wall) as long as
+        # the widest object put in plus _PULL_ROOM. Fully open, the drawer reaches over the table
+        # next to the cabinet, where it blocks the hand's way down to objects standing there.
+        goal_atoms = {tuple(a) for a in info.goal}
+        self.pull_over = np.full(K, _PULL_OVERSHOOT, np.float32)
+        for kp, sp in enumerate(self.plan):
+            if sp.mode != PULL_OPEN or ("open", sp.target) in goal_atoms:
+                continue
+            ins = [k for k, s in enumerate(self.plan) if s.mode == PLACE_IN_SITE and s.target == sp.target and dp[k]]
+            if not ins:
+                continue
+            site = int(self.tgt_site[ins[0]])
+            root, face_pt, fu = dp[ins[0]]
+            face = (d.xmat[root].reshape(3, 3) @ face_pt + d.xpos[root]) @ (d.xmat[root].reshape(3, 3) @ fu)
+            fu_w = d.xmat[root].reshape(3, 3) @ fu
+            far = d.site_xpos[site] @ fu_w + np.abs(d.site_xmat[site].reshape(3, 3) @ m.site_size[site]) @ np.abs(fu_w)
+            ang = np.arange(_N_YAW) * np.pi / _N_YAW
+            width = max(float(np.ptp(self.obj_pts[k][:, :2] @ np.stack([np.cos(ang), np.sin(ang)]), axis=0).max())
+                        for k in ins)
+            disp = width + _PULL_ROOM - (far - face)  # how far the front wall must move out
+            j = int(np.flatnonzero(m.jnt_qposadr == self.push_qadr[kp])[0])
+            q0 = float(d.qpos[self.push_qadr[kp]])
+            lo, hi = m.jnt_range[j]
+            q_need = q0 + self.push_sign[kp] * disp
+            self.push_thr[kp] = float(np.clip(q_need, lo + 0.004, hi - 0.004))
+            self.pull_over[kp] = 0.004
         # obstacle clouds (every non-robot body with collision geoms), for choosing the rim-grasp side
         robot_root = int(m.body_rootid[self.hand])
         by_body: dict[int, list[int]] = {}
@@ -622,19 +697,32 @@ class ScriptedExpert:
         k = g["k"]
         ar = jnp.arange(n)
         is_push = jnp.asarray(self.is_push)[k]
-        dR = g["oR"]  # the drawer body's rotation (a push step's object is its drawer)
+        is_pull = jnp.asarray(self.is_pull)[k]
+        dR = g["oR"]  # the drawer body's rotation (a push or pull step's object is its drawer)
         p_front = g["opos"] + jnp.einsum("nij,nj->ni", dR, jnp.asarray(self.push_front)[k])
         p_u = jnp.einsum("nij,nj->ni", dR, jnp.asarray(self.push_u)[k])
         p_ax = jnp.einsum("nij,nj->ni", dR, jnp.asarray(self.push_axis)[k])
         p_q = d.qpos[ar, jnp.asarray(self.push_qadr)[k]].astype(jnp.float32)
         p_sign, p_thr = jnp.asarray(self.push_sign)[k], jnp.asarray(self.push_thr)[k]
-        p_goal = p_thr + p_sign * _PUSH_OVERSHOOT
+        p_goal = p_thr + p_sign * jnp.where(is_pull, jnp.asarray(self.pull_over)[k], _PUSH_OVERSHOOT)
         p_contact = p_front + jnp.array([0.0, 0.0, 0.009])  # grip site ~ fingertips at the handle's height
         p_pre = p_contact + 0.04 * p_u
         p_push = p_contact + p_ax * (p_goal - p_q)[:, None]
-        closed_ok = p_sign * (p_q - p_thr) > 0.0005
+        art_ok = p_sign * (p_q - p_thr) > 0.0005  # the drawer passes LIBERO's close (push) / open (pull) test
         gpt = jnp.where(is_push[:, None], p_pre, gpt)  # a push approaches and descends to p_pre
         hover_pt = gpt + jnp.stack([jnp.zeros(n), jnp.zeros(n), es.hover], -1)
+        # drawer pull: a sideways pinch of the handle (fingers pointing into the cabinet, closing
+        # vertically), approached straight along u from _PULL_PRE in front; then the grip is driven to
+        # where it would be with the joint past its open threshold. Noise: +-2 mm in z, +-6 mm along
+        # the handle.
+        lat = jnp.stack([-p_u[:, 1], p_u[:, 0], jnp.zeros(n)], -1)
+        lat = lat / jnp.maximum(jnp.linalg.norm(lat, axis=-1, keepdims=True), 1e-9)
+        p_grip = (g["opos"] + jnp.einsum("nij,nj->ni", dR, jnp.asarray(self.pull_grip)[k]) + lat * es.grasp_off[:, 1:2]
+                  + jnp.array([0.0, 0.0, 1.0]) * es.grasp_off[:, 0:1])
+        p_pull = p_grip + p_ax * (p_goal - p_q)[:, None]
+        slipped = jnp.linalg.norm(p_grip - eef, axis=-1) > 0.03
+        gpt = jnp.where(is_pull[:, None], p_grip, gpt)
+        hover_pt = jnp.where(is_pull[:, None], p_grip + _PULL_PRE * p_u, hover_pt)
         tgt = jnp.select(
             [(st == c)[:, None] for c in (APPROACH, DESCEND, CLOSE, LIFT, TRANSPORT, LOWER, RETRY)],
             [hover_pt, gpt, gpt,
@@ -645,13 +733,22 @@ class ScriptedExpert:
             es.hold)
         tgt = jnp.where((st == RETREAT)[:, None], es.hold + jnp.array([0.0, 0.0, 0.10]), tgt)
         tgt = jnp.where((st == PUSH)[:, None], p_push, tgt)
-        # after a push, back off along u before rising (the drawer above overhangs the handle)
+        tgt = jnp.where((st == PULL)[:, None], p_pull, tgt)
+        # after a push, back off along u before rising (the drawer above overhangs the handle); after
+        # a pull, also up 8 cm: the sideways hand reaches 10 cm below the grip, and turning it back
+        # down swings that end out to the side
         tgt = jnp.where(((st == RETREAT) & is_push)[:, None], es.hold + 0.06 * p_u + jnp.array([0.0, 0.0, 0.03]), tgt)
+        tgt = jnp.where(((st == RETREAT) & is_pull)[:, None], es.hold + 0.06 * p_u + jnp.array([0.0, 0.0, 0.08]), tgt)
         # on the way to the hover point, do not cut low through the scene: rise first
         far_xy = jnp.linalg.norm(tgt[:, :2] - eef[:, :2], axis=-1)
         low = (st == APPROACH) & (eef[:, 2] < hover_pt[:, 2] - 0.03) & (far_xy > 0.03)
         tgt = jnp.where(low[:, None], jnp.concatenate([eef[:, :2] + 0.3 * (tgt[:, :2] - eef[:, :2]),
                                                         tgt[:, 2:]], -1), tgt)
+        # after a pull the hand starts above the open drawer: keep its height until over the hover
+        # point (a straight line down to it would sweep the hand across the drawer's walls)
+        after_pull = (k > 0) & jnp.asarray(self.is_pull)[jnp.maximum(k - 1, 0)]
+        high = (st == APPROACH) & after_pull & (far_xy > 0.02) & (eef[:, 2] > tgt[:, 2])
+        tgt = jnp.where(high[:, None], jnp.concatenate([tgt[:, :2], eef[:, 2:]], -1), tgt)
         err = tgt - eef
         is_turn = jnp.asarray(self.is_turn)[k]
         kq = d.qpos[ar, jnp.asarray(self.knob_qadr)[k]].astype(jnp.float32)
@@ -663,11 +760,12 @@ class ScriptedExpert:
         yaw_t = jnp.where(is_push, _wrap_half(jnp.arctan2(p_u[:, 1], p_u[:, 0])) + es.yaw_noise, yaw_t)
         grip = jnp.where(((st >= CLOSE) & (st <= LOWER)) | (st == TURN), 1.0, -1.0)
         grip = jnp.where(is_push & ((st <= DESCEND) | (st == PUSH)), 1.0, grip)
+        grip = jnp.where(is_pull & (st == PULL), 1.0, grip)
         # a rim pinch approaches with the fingers half open (5 cm, not 8): the outer finger then stays
         # clear of the walls of a drawer or basket that rise to the rim's height. robosuite's gripper
         # ramps by sign(a6) only, so 0 holds the opening.
         g_open = state.ctrl.gripper[:, 0].astype(jnp.float32)  # +1 open .. -1 closed
-        narrow = (g["grasp_mode"] == GRASP_BOWL_RIM) & ((st == APPROACH) | (st == DESCEND))
+        narrow = ((g["grasp_mode"] == GRASP_BOWL_RIM) | is_pull) & ((st == APPROACH) | (st == DESCEND))
         grip = jnp.where(narrow, jnp.where(g_open > _RIM_OPEN + 0.01, 1.0,
                                            jnp.where(g_open < _RIM_OPEN - 0.01, -1.0, 0.0)), grip)
 
@@ -680,14 +778,28 @@ class ScriptedExpert:
         lean = lean / jnp.maximum(jnp.linalg.norm(lean, axis=-1, keepdims=True), 1e-9)
         q_lean = jnp.concatenate([jnp.full((n, 1), np.cos(_PUSH_PITCH / 2)), np.sin(_PUSH_PITCH / 2) * lean], -1)
         q_t = jnp.where(is_push[:, None], _quat_mul(q_lean, q_t), q_t)
+        # pull: the hand turned 90 deg about the horizontal axis across u, fingers pointing along -u
+        # and closing along world z (yaw psi about z of a quarter turn about x)
+        psi = jnp.arctan2(p_u[:, 1], p_u[:, 0]) - jnp.pi / 2 + 0.5 * es.yaw_noise
+        q_side = _quat_mul(jnp.stack([jnp.cos(psi / 2), jnp.zeros(n), jnp.zeros(n), jnp.sin(psi / 2)], -1),
+                           jnp.broadcast_to(jnp.array([np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0]), (n, 4)))
+        q_t = jnp.where(is_pull[:, None], q_side, q_t)
         rerr = _rotvec_err(q_t, qh)
         rnorm = jnp.linalg.norm(rerr, axis=-1)
+        # the hand far from its target tilt (after a pull it points sideways, its lower end 10 cm
+        # below the grip): no descent until it has turned. (It travels while turning: turning in
+        # place beside the drawer drives the Panda's elbow straight, into its joint limit.)
+        tilt = jnp.arccos(jnp.clip(jnp.einsum("ni,ni->n", _quat_to_mat(qh)[:, :, 2], _quat_to_mat(q_t)[:, :, 2]), -1.0, 1.0))
+        turning = (st == APPROACH) & (tilt > 0.35) & ~is_pull
+        err = jnp.where(turning[:, None], jnp.concatenate([err[:, :2], jnp.maximum(err[:, 2:], 0.0)], -1), err)
         t1 = tm + 1
         nxt = st
         nxt = jnp.where((st == APPROACH) & (((exy < 0.01) & (jnp.abs(err[:, 2]) < 0.02) & (rnorm < 0.08)) | (t1 > 80)), DESCEND, nxt)
         nxt = jnp.where((st == DESCEND) & ((enorm < 0.006) | (t1 > 35)), jnp.where(is_push, PUSH, CLOSE), nxt)
-        nxt = jnp.where((st == PUSH) & ((closed_ok & (t1 > 3)) | (t1 > 80)), RETREAT, nxt)
-        nxt = jnp.where((st == CLOSE) & (t1 >= 9), jnp.where(is_turn, TURN, LIFT), nxt)
+        nxt = jnp.where((st == PUSH) & ((art_ok & (t1 > 3)) | (t1 > 80)), RETREAT, nxt)
+        nxt = jnp.where((st == CLOSE) & (t1 >= 9), jnp.where(is_turn, TURN, jnp.where(is_pull, PULL, LIFT)), nxt)
+        # the pull ends open, or when the handle left the fingers (slipped), or at its timeout
+        nxt = jnp.where((st == PULL) & ((art_ok & (t1 > 3)) | (slipped & (t1 > 3)) | (t1 > 60)), RELEASE, nxt)
         nxt = jnp.where((st == TURN) & (knob_ok | (t1 > 30)), RELEASE, nxt)
         lift_fail = (st == LIFT) & (eef[:, 2] > es.ref_eef_z + 0.05) & (lifted < 0.02)
         nxt = jnp.where((st == LIFT) & ((jnp.abs(err[:, 2]) < 0.02) | (t1 > 60)), TRANSPORT, nxt)
@@ -698,12 +810,12 @@ class ScriptedExpert:
         nxt = jnp.where(dropped, RETRY, nxt)
         nxt = jnp.where((st == LOWER) & ((jnp.abs(err[:, 2]) < 0.006) | (t1 > 40)), RELEASE, nxt)
         nxt = jnp.where((st == RELEASE) & (t1 >= 7), RETREAT, nxt)
-        retreat_done = (st == RETREAT) & ((enorm < 0.02) | (t1 > 15))
+        retreat_done = (st == RETREAT) & ((enorm < 0.02) | (t1 > jnp.where(is_pull, 20, 15)))
         nxt = jnp.where((st == RETRY) & ((jnp.abs(err[:, 2]) < 0.02) | (t1 > 15)) & (t1 >= 6), APPROACH, nxt)
         out_of_retries = (nxt == RETRY) & (st != RETRY) & (es.retries >= self.max_retries)
         last = es.plan_step >= self.K - 1
-        # a knob short of its goal or a drawer still open: the same step again (counts as a retry)
-        redo = retreat_done & ((is_turn & ~knob_ok) | (is_push & ~closed_ok)) & (es.retries < self.max_retries)
+        # a knob short of its goal or a drawer not yet closed / open: the same step again (a retry)
+        redo = retreat_done & ((is_turn & ~knob_ok) | ((is_push | is_pull) & ~art_ok)) & (es.retries < self.max_retries)
         plan_step = es.plan_step + (retreat_done & ~last & ~redo).astype(jnp.int32)
         nxt = jnp.where(retreat_done, jnp.where(last & ~redo, DONE, APPROACH), nxt)
         nxt = jnp.where(out_of_retries, DONE, nxt)  # give up: hold still with the gripper open

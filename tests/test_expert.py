@@ -13,8 +13,9 @@ import pytest
 from flax import struct
 
 import mjx_envs
-from mjx_envs.expert import (APPROACH, CLOSE, DESCEND, LIFT, PLACE_IN_SITE, PUSH, PUSH_CLOSE, RETREAT, RETRY,
-                             PickPlace, ScriptedExpert, expert_policy, plan_for_goal, supported)
+from mjx_envs.expert import (APPROACH, CLOSE, DESCEND, LIFT, PLACE_IN_SITE, PULL, PULL_OPEN, PUSH, PUSH_CLOSE, RELEASE,
+                             RETREAT, RETRY, PickPlace, ScriptedExpert, _geom_points, expert_policy, plan_for_goal,
+                             supported)
 
 
 @struct.dataclass
@@ -141,15 +142,89 @@ def test_plan_closes_a_drawer_after_filling_it():
     args = ({"akita_black_bowl_1"}, {region: "white_cabinet_1"}, {"white_cabinet_1": "white_cabinet"})
     assert plan_for_goal(goal, *args, open_at_start={region}) == [
         PickPlace("akita_black_bowl_1", region, PLACE_IN_SITE), PickPlace("white_cabinet_1", region, PUSH_CLOSE)]
-    with pytest.raises(ValueError, match="closed at the start"):
-        plan_for_goal(goal, *args)  # the drawer would have to be opened first
-    with pytest.raises(ValueError, match="opening a drawer"):
-        plan_for_goal((("open", region),), *args)
+    # closed at the start: pulled open first, then filled, then closed
+    assert plan_for_goal(goal, *args) == [
+        PickPlace("white_cabinet_1", region, PULL_OPEN), PickPlace("akita_black_bowl_1", region, PLACE_IN_SITE),
+        PickPlace("white_cabinet_1", region, PUSH_CLOSE)]
+    # an explicit open and an 'in' of the same drawer pull it once, before the pick-place
+    assert plan_for_goal((("in", "akita_black_bowl_1", region), ("open", region)), *args) == [
+        PickPlace("white_cabinet_1", region, PULL_OPEN), PickPlace("akita_black_bowl_1", region, PLACE_IN_SITE)]
     mw = ({"mug"}, {"microwave_1_heating_region": "microwave_1"}, {"microwave_1": "microwave"})
     with pytest.raises(ValueError, match="sideways insertion"):
         plan_for_goal((("in", "mug", "microwave_1_heating_region"),), *mw, open_at_start={"microwave_1"})
     with pytest.raises(ValueError, match="hinged door"):
         plan_for_goal((("close", "microwave_1"),), *mw)
+    with pytest.raises(ValueError, match="hinged door"):
+        plan_for_goal((("open", "microwave_1"),), *mw)
+
+
+def test_box_points_cover_the_faces():
+    """A box geom's points lie on its faces about 1.5 cm apart, not only at its 8 corners (a
+    drawer's 22 cm front panel seen as corners alone hides its middle from the rim-side scoring)."""
+    m = mujoco.MjModel.from_xml_string(
+        '<mujoco><worldbody><geom type="box" size="0.11 0.0025 0.035" pos="0.1 0.2 0.3"/></worldbody></mujoco>')
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    p = _geom_points(m, d, 0) - np.array([0.1, 0.2, 0.3])
+    np.testing.assert_allclose(np.abs(p).max(0), [0.11, 0.0025, 0.035], atol=1e-9)
+    on_face = np.isclose(np.abs(p), [0.11, 0.0025, 0.035]).any(1)
+    assert on_face.all()
+    front = p[np.isclose(p[:, 1], 0.0025)]  # the large face: a grid, at most 1.5 cm apart
+    assert np.diff(np.unique(np.round(front[:, 0], 6))).max() <= 0.015 + 1e-9
+    assert np.abs(front[:, 0]).min() < 0.008  # a point near the middle of the panel
+
+
+def test_drawer_pull_stages():
+    """libero_goal 0 (open the middle drawer): the hand turns to point into the cabinet with the
+    fingers closing vertically, approaches the handle from the front, pinches it, pulls along the
+    open direction, and releases once the joint passes LIBERO's open threshold (q < -0.14)."""
+    env = mjx_envs.make("libero_goal", 0, num_worlds=2, render=False)
+    ex = ScriptedExpert(env, noise=0.0)
+    assert [s.mode for s in ex.plan] == [PULL_OPEN] and abs(float(ex.push_thr[0]) + 0.14) < 1e-6
+    state = _fake_state(env, 2)
+    act = jax.jit(ex.act)
+    es = ex.init(state, jax.random.PRNGKey(0))
+    a, es1 = act(es, state)
+    assert es1.stage.tolist() == [APPROACH, APPROACH]
+    g = ex._geometry(es, state.data)
+    u = np.asarray(g["oR"][0]) @ np.asarray(ex.push_u[0])  # the open direction, in world
+    assert float(u @ np.array([0.0, 1.0, 0.0])) > 0.99  # this cabinet opens along +y
+    # from pointing down, the hand turns a quarter turn about world x (fingers toward -y)
+    assert float(a[0, 3]) < -0.9 and abs(float(a[0, 4])) < 0.3
+    # pointing into the cabinet (hand quat: a quarter turn about x), no rotation is left to do
+    side = jnp.broadcast_to(jnp.asarray([np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0], jnp.float32), (2, 4))
+    a_side, _ = act(es, _with_eef(ex, state, state.data.site_xpos[:, ex.site], side))
+    assert float(jnp.abs(a_side[:, 3:6]).max()) < 0.2
+    qadr = int(ex.push_qadr[0])
+    closing = es.replace(stage=jnp.full(2, CLOSE, jnp.int32), timer=jnp.full(2, 8, jnp.int32))
+    a, es2 = act(closing, state)
+    assert es2.stage.tolist() == [PULL, PULL] and bool(jnp.all(a[:, 6] == 1.0))
+    # pulling: the action drives the hand out along u, gripper closed; the grip point (on the
+    # handle) is where the eef is, so nothing slipped
+    g = ex._geometry(es2, state.data)
+    grip = g["opos"] + jnp.einsum("nij,nj->ni", g["oR"], jnp.asarray(ex.pull_grip)[g["k"]])
+    at_grip = _with_eef(ex, state, grip, side)
+    a, es3 = act(es2, at_grip)
+    assert es3.stage.tolist() == [PULL, PULL] and float(np.asarray(a[0, :3]) @ u) > 0.5 and bool(jnp.all(a[:, 6] == 1.0))
+    opened = at_grip.replace(data=at_grip.data.replace(qpos=at_grip.data.qpos.at[:, qadr].set(-0.15)))
+    _, es4 = act(es3.replace(timer=jnp.full(2, 5, jnp.int32)), opened)
+    assert es4.stage.tolist() == [RELEASE, RELEASE]
+    # the handle left the fingers (eef 5 cm away from the grip point): release and pull again
+    away = _with_eef(ex, state, grip + 0.05 * jnp.asarray(u), at_grip.data.xquat[:, ex.hand])
+    _, es5 = act(es3.replace(timer=jnp.full(2, 5, jnp.int32)), away)
+    assert es5.stage.tolist() == [RELEASE, RELEASE]
+
+
+def test_pull_before_an_in_opens_the_drawer_just_far_enough():
+    """libero_goal 3 (open the top drawer and put the bowl inside, no 'open' atom): the pull's
+    threshold leaves the bowl's width plus 2 cm exposed, within the joint's range."""
+    env = mjx_envs.make("libero_goal", 3, num_worlds=1, render=False)
+    ex = ScriptedExpert(env, noise=0.0)
+    assert [s.mode for s in ex.plan] == [PULL_OPEN, PLACE_IN_SITE] and ex.in_drawer.tolist() == [False, True]
+    m = env.mj_model
+    j = int(np.flatnonzero(m.jnt_qposadr == ex.push_qadr[0])[0])
+    assert m.jnt_range[j][0] < float(ex.push_thr[0]) < -0.10  # opens by more than 10 cm, less than fully
+    assert float(ex.pull_over[0]) < 0.01
 
 
 def test_drawer_push_stages():
@@ -179,10 +254,10 @@ def test_supported_and_unsupported_error():
     assert supported("libero_object", 0) and supported("libero_spatial", 0)
     assert supported("libero_10", 0)  # two pick-places into the basket
     assert supported("libero_10", 3)  # bowl into the open drawer, then push it closed
-    assert not supported("libero_goal", 0)  # open the drawer: no primitive yet
+    assert supported("libero_goal", 0) and supported("libero_goal", 3)  # drawer pulls
     assert not supported("libero_10", 9)  # into the microwave: no sideways insertion yet
-    env = mjx_envs.make("libero_goal", 0, num_worlds=1, render=False)
-    with pytest.raises(ValueError, match=r"libero_goal 0 .*open the middle drawer.*not supported"):
+    env = mjx_envs.make("libero_10", 9, num_worlds=1, render=False)
+    with pytest.raises(ValueError, match=r"libero_10 9 .*microwave.*not supported"):
         ScriptedExpert(env)
 
 
