@@ -148,9 +148,10 @@ def test_evaluate_forewam_checkpoint(tmp_path, capsys):
 
 @needs_sources
 def test_scripted_policy_skips_unsupported_tasks(tmp_path, capsys):
-    """libero_goal task 0 (open a drawer) has no expert plan: recorded as skipped with the reason."""
+    """libero_10 task 9 (the mug into the microwave, close its door) has no expert plan: recorded as
+    skipped with the reason."""
     out = tmp_path / "s"
-    args = [a if a != "libero_object" else "libero_goal" for a in ARGS]
+    args = [{"libero_object": "libero_10", "0": "9"}.get(a, a) for a in ARGS]
     assert main(args + ["--policy", "scripted", "--out", str(out)]) == 0
     res = json.loads((out / "results.json").read_text())
     assert len(res["episodes"]) == 3 and all(e["skipped"] and "no plan" in e["reason"] for e in res["episodes"])
