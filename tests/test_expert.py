@@ -302,3 +302,9 @@ def test_expert_puts_the_bowl_in_the_drawer_and_closes_it_libero_10_task3():
 @pytest.mark.slow
 def test_expert_turns_on_the_stove_libero_goal_task7():
     assert _success("libero_goal", 7) >= 0.5
+
+
+@pytest.mark.slow
+def test_expert_opens_the_middle_drawer_libero_goal_task0():
+    """The drawer pull past LIBERO's open threshold, with the plate in front of the cabinet."""
+    assert _success("libero_goal", 0) >= 0.5
