@@ -60,7 +60,9 @@ Grasp geometry (from the model, once, at ``__init__``)
     footprint, ``depth`` (~3 cm) below the top but at least 1 cm above the bottom. Bowls and plates
     (category contains 'bowl' / 'plate'; wider than the 8 cm gripper) are pinched at the rim wall,
     fingers closing radially, ~1.8 cm below the rim, approached with the fingers half open (5 cm).
-    The side (of 8 radial directions) is the one farthest from every other body's collision points
+    The side (of 8 radial directions, with the closing axis radial or turned 0.35 rad from radial:
+    the fingers still straddle the wall, and the turned hand's ends swing 3.5 cm sideways) is the one
+    farthest from every other body's collision points
     (per-body farthest-point clouds, posed live; ties prefer the +y side, i.e. no hand yaw), measured
     against two zones about the grasp point: the fingers (+-3.7 x +-1.2 cm, from just below the
     grip site to the hand's underside 4.5 cm above it) and the hand (+-10.5 x +-3.5 cm, above that).
@@ -95,7 +97,7 @@ Noise model (per world, from the ``init`` key; ``noise`` scales all of it, 0 = d
 
 Caveats: pick-place, knob turn, drawer push and pull only (no hinged doors); an opened drawer
 reaches over the table in front of its cabinet, so an object standing under it can be hard to grasp
-(the rim-side scoring sees the drawer, but every side may be blocked); no path planning beyond
+(the rim-side scoring sees the drawer, but every pose may be blocked); no path planning beyond
 the carry height (objects are carried at max(target top, own start + 6 cm) + clearance; the move to
 the hover point rises before it travels); generic grasps ignore neighbouring objects; tall bottles
 are grasped ~3 cm below their top (the cap/neck), so a long bottle can swing while carried; the
@@ -129,6 +131,7 @@ _OBST_POINTS = 192
 _FINGER_LEN = 0.045  # grip site to the hand's underside (m)
 _RIM_OPEN = 0.25  # gripper current_action for a rim pinch's approach: 2.5 cm per finger
 _N_RIM = 8
+_RIM_TURN = 0.35  # rad a rim pinch's closing axis may turn from radial
 _BOX_STEP = 0.015  # spacing of the points sampled on box faces (m)
 
 
@@ -648,26 +651,32 @@ class ScriptedExpert:
         # +-1.2 cm) from just above the fingertips to the hand's underside, and the hand itself
         # (+-10.5 cm by +-3.5 cm) above that. Clearance: the smallest distance of a point outside its
         # zone's rectangle (negative inside).
-        th = jnp.arange(_N_RIM) * (2 * jnp.pi / _N_RIM) + jnp.pi / 2
-        rd = jnp.stack([jnp.cos(th), jnp.sin(th)], -1)  # [R, 2]
-        rp = jnp.stack([-rd[:, 1], rd[:, 0]], -1)
+        # candidates: 8 rim points x the hand's closing axis radial or turned +-_RIM_TURN from radial
+        # (the pinch still straddles the wall; the turned hand's ends swing 3.5 cm sideways, which
+        # can clear a drawer or a neighbour that blocks every radial pose)
+        th = jnp.repeat(jnp.arange(_N_RIM) * (2 * jnp.pi / _N_RIM) + jnp.pi / 2, 3)
+        off = jnp.tile(jnp.array([0.0, _RIM_TURN, -_RIM_TURN]), _N_RIM)
+        rd = jnp.stack([jnp.cos(th), jnp.sin(th)], -1)  # [R, 2] radial directions
+        ha = jnp.stack([jnp.cos(th + off), jnp.sin(th + off)], -1)  # [R, 2] closing axes
+        hp = jnp.stack([-ha[:, 1], ha[:, 0]], -1)
         cand = c[:, None] + rd[None] * (r - 0.009)[:, None, None]  # [N, R, 2]
         ob = g["obst"]  # [N, Q, 3]
         rel = ob[:, None, :, :2] - cand[:, :, None]  # [N, R, Q, 2]
-        along = jnp.abs(jnp.einsum("nrqj,rj->nrq", rel, rd))
-        across = jnp.abs(jnp.einsum("nrqj,rj->nrq", rel, rp))
+        along = jnp.abs(jnp.einsum("nrqj,rj->nrq", rel, ha))
+        across = jnp.abs(jnp.einsum("nrqj,rj->nrq", rel, hp))
         dz = (ob[..., 2] - bz[:, None])[:, None]  # [N, 1, Q]
         d_fing = jnp.maximum(along - 0.037, across - 0.012)
         d_hand = jnp.maximum(along - 0.105, across - 0.035)
         d = jnp.where((dz > -0.005) & (dz < _FINGER_LEN), d_fing,
                       jnp.where((dz >= _FINGER_LEN) & (dz < 0.2), d_hand, 1.0))
         clear = jnp.min(jnp.where(g["obst_mask"][:, None], d, 1.0), -1)  # [N, R]
-        score = jnp.minimum(clear, 0.04) + 0.004 * rd[None, :, 1]  # ties: prefer +y (no hand yaw)
+        # ties: prefer a radial axis (a turned one must gain 5 mm), then +y (no hand yaw)
+        score = jnp.minimum(clear, 0.04) + 0.004 * rd[None, :, 1] - 0.005 * (off != 0)[None]
         ri = jnp.argmax(score, -1)
         rdir = rd[ri]  # [N, 2]
         perp = jnp.stack([-rdir[:, 1], rdir[:, 0]], -1)
         bxy = c + rdir * (r - 0.009 + es.grasp_off[:, 0])[:, None] + perp * es.grasp_off[:, 1:2]
-        byaw = _wrap_half(jnp.arctan2(rdir[:, 1], rdir[:, 0]) - jnp.pi / 2) + es.yaw_noise
+        byaw = _wrap_half(jnp.arctan2(rdir[:, 1], rdir[:, 0]) + off[ri] - jnp.pi / 2) + es.yaw_noise
         bowl = g["grasp_mode"] == GRASP_BOWL_RIM
         xy = jnp.where(bowl[:, None], bxy, xy)
         z = jnp.where(bowl, bz, z)

@@ -308,3 +308,32 @@ def test_expert_turns_on_the_stove_libero_goal_task7():
 def test_expert_opens_the_middle_drawer_libero_goal_task0():
     """The drawer pull past LIBERO's open threshold, with the plate in front of the cabinet."""
     assert _success("libero_goal", 0) >= 0.5
+
+
+def test_rim_pinch_is_radial_or_turned_by_the_allowed_angle():
+    """libero_goal 3, init 0, the bowl settled on the table, the top drawer closed and open: the rim
+    pinch grasps 9 mm inside the rim, with the closing axis radial or turned by exactly _RIM_TURN."""
+    from mjx_envs.expert import _RIM_TURN, _wrap_half
+
+    env = mjx_envs.make("libero_goal", 3, num_worlds=1, render=False)
+    ex = ScriptedExpert(env, noise=0.0)
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(env.params.init_qpos[0])
+    bowl = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "akita_black_bowl_1_main")
+    d.qpos[m.jnt_qposadr[m.body_jntadr[bowl]] + 2] -= 0.0716  # the init states float objects ~7 cm up
+    for q in (0.0, -0.15):
+        d.qpos[ex.push_qadr[0]] = q
+        mujoco.mj_forward(m, d)
+        t = lambda x: jnp.asarray(x[None].copy(), jnp.float32)  # noqa: E731
+        st = _State(_Data(t(d.xpos), t(d.xquat), t(d.site_xpos), t(d.site_xmat), t(d.qpos)), _Ctrl(jnp.zeros((1, 2))))
+        es = ex.init(st, jax.random.PRNGKey(0)).replace(plan_step=jnp.ones(1, jnp.int32))
+        g = ex._geometry(es, st.data)
+        gpt, yaw = ex._grasp(es, g)
+        pts = np.asarray(g["pts"][0, :, :2])
+        c = (pts.min(0) + pts.max(0)) / 2
+        r = np.linalg.norm(pts - c, axis=1).max()
+        v = np.asarray(gpt[0, :2]) - c
+        assert abs(np.linalg.norm(v) - (r - 0.009)) < 1e-4
+        off = float(_wrap_half(float(yaw[0]) - float(_wrap_half(np.arctan2(v[1], v[0]) - np.pi / 2))))
+        assert min(abs(off), abs(abs(off) - _RIM_TURN)) < 1e-3
