@@ -39,11 +39,11 @@ Primitives (one per-world stage machine; every stage has a timeout)
     z; APPROACH to 7 cm in front of the handle at its height, half open (5 cm), DESCEND (straight
     along -u) until the fingertips are in the gap behind the handle (the grip site 1 mm in front of
     the handle's back face), CLOSE: the pads pinch the handle's top and bottom faces over its whole
-    depth; 12 PULL: drive the grip to where it would be with the joint past its goal, until it
-    passes it (the handle leaving the fingers by 3 cm ends the pull early); RELEASE; RETREAT 6 cm
-    along u and 8 cm up. A drawer not open after the retreat is pulled again (a retry). The goal is
-    LIBERO's open threshold (q < -0.14) for an 'open' atom; a drawer opened only to put something in
-    is opened just far enough that its exposed part (between the face above and its front wall) is
+    depth; 12 PULL: drive the grip to where it would be with the joint at its goal, until the joint
+    passes its threshold (the handle leaving the fingers by 3 cm ends the pull early); RELEASE;
+    RETREAT 6 cm along u and 8 cm up. A drawer not open after the retreat is pulled again (a retry).
+    For an 'open' atom the threshold is LIBERO's (q < -0.14) and the goal 1.2 cm past it; a drawer
+    opened only to put something in is opened just far enough that its exposed part (between the face above and its front wall) is
     the widest object's width + 2 cm. The next step turns the hand back down while it travels,
     without descending until it has turned, and keeps its height until it is over its hover point.
     Position control is a saturated P-controller: a[0:3] = err / 0.05 * gain, scaled to a per-world
@@ -53,8 +53,8 @@ Primitives (one per-world stage machine; every stage has a timeout)
 
 Grasp geometry (from the model, once, at ``__init__``)
     Each object's collision geoms (group 0) are turned into a point cloud in its root-body frame
-    (mesh vertices; boxes: a grid on each face, 1.5 cm apart; cylinder/sphere/capsule surface points). Live, in world: bottom/top z, the
-    horizontal width along 18 candidate closing directions. Generic objects are grasped across the
+    (mesh vertices; boxes: a grid on each face, 1.5 cm apart; cylinder/sphere/capsule surface
+    points). Live, in world: bottom/top z, the horizontal width along 18 candidate closing directions. Generic objects are grasped across the
     narrowest horizontal direction (the Panda closes along the hand's y axis; with a small penalty
     for yawing far, so cylinders are grasped without rotation), at the centre of the cloud's
     footprint, ``depth`` (~3 cm) below the top but at least 1 cm above the bottom. Bowls and plates
@@ -153,8 +153,8 @@ _PUSH_OVERSHOOT = 0.012  # push the handle to where it would be this far past th
 _PULL_OVERSHOOT = 0.012  # pull the handle to where it would be this far past the open threshold
 _PULL_PRE = 0.07  # the pull's pre-grasp point: this far in front of the grip point, along u
 _PULL_ROOM = 0.02  # a drawer opened to put something in: exposed length = the object's width + this
-# fixtures whose regions are inside a door/drawer: 'in' there is planned only for a drawer that the
-# BDDL init declares open (there is no 'open' primitive, nor a sideways insertion through a door)
+# fixtures whose regions are inside a door/drawer: 'in' there is planned only for a drawer (pulled
+# open first if the BDDL init does not declare it open; there is no sideways insertion through a door)
 _CONTAINER_CATEGORIES = ("wooden_cabinet", "white_cabinet", "yellow_cabinet", "microwave", "short_cabinet",
                          "short_fridge")
 
@@ -449,6 +449,8 @@ class ScriptedExpert:
 
         K = len(self.plan)
         self.K = K
+        ang = np.arange(_N_YAW) * np.pi / _N_YAW
+        self.dirs = np.stack([np.cos(ang), np.sin(ang)], -1).astype(np.float32)  # closing directions
         turn = [s.mode in (TURN_ON, TURN_OFF) for s in self.plan]
         push = [s.mode == PUSH_CLOSE for s in self.plan]
         pull = [s.mode == PULL_OPEN for s in self.plan]
@@ -471,6 +473,7 @@ class ScriptedExpert:
         self.grasp_mode = np.array([GRASP_BOWL_RIM if any(c in allobj[s.obj].category for c in ("bowl", "plate"))
                                     else GRASP_GENERIC
                                     for s in self.plan], np.int32)
+        self.has_rim = bool((self.grasp_mode == GRASP_BOWL_RIM).any())
         self.place_mode = np.array([s.mode for s in self.plan], np.int32)
         self.is_turn = np.array(turn, bool)
         self.knob_qadr = np.array([knob(s.obj)[1] if tr else 0 for s, tr in zip(self.plan, turn)], np.int32)
@@ -510,12 +513,11 @@ class ScriptedExpert:
                 continue
             site = int(self.tgt_site[ins[0]])
             root, face_pt, fu = dp[ins[0]]
-            face = (d.xmat[root].reshape(3, 3) @ face_pt + d.xpos[root]) @ (d.xmat[root].reshape(3, 3) @ fu)
-            fu_w = d.xmat[root].reshape(3, 3) @ fu
+            Rr = d.xmat[root].reshape(3, 3)
+            fu_w = Rr @ fu
+            face = (Rr @ face_pt + d.xpos[root]) @ fu_w
             far = d.site_xpos[site] @ fu_w + np.abs(d.site_xmat[site].reshape(3, 3) @ m.site_size[site]) @ np.abs(fu_w)
-            ang = np.arange(_N_YAW) * np.pi / _N_YAW
-            width = max(float(np.ptp(self.obj_pts[k][:, :2] @ np.stack([np.cos(ang), np.sin(ang)]), axis=0).max())
-                        for k in ins)
+            width = max(float(np.ptp(self.obj_pts[k][:, :2] @ self.dirs.T, axis=0).max()) for k in ins)
             disp = width + _PULL_ROOM - (far - face)  # how far the front wall must move out
             j = int(np.flatnonzero(m.jnt_qposadr == self.push_qadr[kp])[0])
             q0 = float(d.qpos[self.push_qadr[kp]])
@@ -538,8 +540,6 @@ class ScriptedExpert:
         self.obj_root = np.array([int(m.body_rootid[b]) for b in self.obj_body], np.int32)
         # hand "down" orientation: 180 deg about x (fingers close along world y), wxyz
         self.q_down = np.array([0.0, 1.0, 0.0, 0.0], np.float32)
-        ang = np.arange(_N_YAW) * np.pi / _N_YAW
-        self.dirs = np.stack([np.cos(ang), np.sin(ang)], -1).astype(np.float32)  # closing directions
 
     # ------------------------------------------------------------------------------------------
     def _sample(self, key, n):
@@ -597,12 +597,15 @@ class ScriptedExpert:
         obj_top = tpts[..., 2].max(-1)
         surface = jnp.where(on_obj, obj_top, jnp.where(in_site, spos[:, 2] - h[:, 2] + 0.005, spos[:, 2] + h[:, 2]))
         clear = jnp.where(on_obj, obj_top, jnp.where(in_site, spos[:, 2] + h[:, 2], spos[:, 2] + h[:, 2]))
-        op = jnp.einsum("nbij,bpj->nbpi", _quat_to_mat(d.xquat[:, self.obst_body].astype(jnp.float32)),
-                        jnp.asarray(self.obst_pts)) + d.xpos[:, self.obst_body].astype(jnp.float32)[:, :, None]
-        omask = jnp.asarray(self.obst_root)[None, :] != jnp.asarray(self.obj_root)[k][:, None]  # [N, B]
-        omask = jnp.broadcast_to(omask[:, :, None], op.shape[:3]).reshape(n, -1)
-        return dict(obst=op.reshape(n, -1, 3), obst_mask=omask, k=k, opos=opos, oR=oR, pts=pts, bottom=bottom, top=top, txy=txy, surface=surface, clear=clear,
-                    grasp_mode=jnp.asarray(self.grasp_mode)[k])
+        out = dict(k=k, opos=opos, oR=oR, pts=pts, bottom=bottom, top=top, txy=txy, surface=surface, clear=clear,
+                   grasp_mode=jnp.asarray(self.grasp_mode)[k])
+        if self.has_rim:  # the obstacle clouds serve only the rim-side choice
+            op = jnp.einsum("nbij,bpj->nbpi", _quat_to_mat(d.xquat[:, self.obst_body].astype(jnp.float32)),
+                            jnp.asarray(self.obst_pts)) + d.xpos[:, self.obst_body].astype(jnp.float32)[:, :, None]
+            omask = jnp.asarray(self.obst_root)[None, :] != jnp.asarray(self.obj_root)[k][:, None]  # [N, B]
+            omask = jnp.broadcast_to(omask[:, :, None], op.shape[:3]).reshape(n, -1)
+            out |= dict(obst=op.reshape(n, -1, 3), obst_mask=omask)
+        return out
 
     def _drawer_place_xy(self, k, d, spos, h, pts, opos, txy):
         """Target xy [N, 2] for plan steps into an open drawer (others keep txy): along the drawer's
@@ -641,7 +644,19 @@ class ScriptedExpert:
         xy = u * (cu + es.grasp_off[:, 0])[:, None] + v * (cv + es.grasp_off[:, 1])[:, None]
         z = jnp.maximum(g["top"] - es.depth, g["bottom"] + 0.01)
         yaw = psi[j] + es.yaw_noise
-        # bowls: pinch the rim wall on the +y side, fingers closing along y (yaw 0)
+        if not self.has_rim:
+            return jnp.concatenate([xy, z[:, None]], -1), yaw
+        bxy, bz, byaw = self._rim_grasp(es, g)
+        bowl = g["grasp_mode"] == GRASP_BOWL_RIM
+        xy = jnp.where(bowl[:, None], bxy, xy)
+        z = jnp.where(bowl, bz, z)
+        yaw = jnp.where(bowl, byaw, yaw)
+        return jnp.concatenate([xy, z[:, None]], -1), yaw
+
+    def _rim_grasp(self, es, g):
+        """Rim pinch of a bowl or plate: grasp xy [N, 2], z [N] and hand yaw [N] (traced only for
+        plans that have one)."""
+        pts = g["pts"]
         c = (pts[..., :2].min(1) + pts[..., :2].max(1)) / 2
         r = jnp.max(jnp.linalg.norm(pts[..., :2] - c[:, None], axis=-1), -1)
         bz = jnp.maximum(g["top"] - 0.018 - (es.depth - 0.03) * 0.5, g["bottom"] + 0.009)
@@ -677,11 +692,7 @@ class ScriptedExpert:
         perp = jnp.stack([-rdir[:, 1], rdir[:, 0]], -1)
         bxy = c + rdir * (r - 0.009 + es.grasp_off[:, 0])[:, None] + perp * es.grasp_off[:, 1:2]
         byaw = _wrap_half(jnp.arctan2(rdir[:, 1], rdir[:, 0]) + off[ri] - jnp.pi / 2) + es.yaw_noise
-        bowl = g["grasp_mode"] == GRASP_BOWL_RIM
-        xy = jnp.where(bowl[:, None], bxy, xy)
-        z = jnp.where(bowl, bz, z)
-        yaw = jnp.where(bowl, byaw, yaw)
-        return jnp.concatenate([xy, z[:, None]], -1), yaw
+        return bxy, bz, byaw
 
     def act(self, es: ExpertState, state):
         """One expert step. Returns (actions [N, 7] float32 in [-1, 1], new ExpertState)."""

@@ -43,6 +43,11 @@ def _fake_state(env, n, init_id=0):
     d = mujoco.MjData(m)
     d.qpos[:] = np.asarray(env.params.init_qpos[init_id])
     mujoco.mj_forward(m, d)
+    return _state_of(d, n)
+
+
+def _state_of(d, n):
+    """n worlds of MjData d's kinematics (after mj_forward) as a fake env State."""
     t = lambda x: jnp.asarray(np.broadcast_to(x, (n,) + x.shape).copy(), jnp.float32)  # noqa: E731
     return _State(_Data(t(d.xpos), t(d.xquat), t(d.site_xpos), t(d.site_xmat), t(d.qpos)),
                   _Ctrl(jnp.zeros((n, 2), jnp.float32)))
@@ -325,8 +330,7 @@ def test_rim_pinch_is_radial_or_turned_by_the_allowed_angle():
     for q in (0.0, -0.15):
         d.qpos[ex.push_qadr[0]] = q
         mujoco.mj_forward(m, d)
-        t = lambda x: jnp.asarray(x[None].copy(), jnp.float32)  # noqa: E731
-        st = _State(_Data(t(d.xpos), t(d.xquat), t(d.site_xpos), t(d.site_xmat), t(d.qpos)), _Ctrl(jnp.zeros((1, 2))))
+        st = _state_of(d, 1)
         es = ex.init(st, jax.random.PRNGKey(0)).replace(plan_step=jnp.ones(1, jnp.int32))
         g = ex._geometry(es, st.data)
         gpt, yaw = ex._grasp(es, g)
