@@ -263,7 +263,7 @@ class ScriptedPolicy:
 
         if expert.supported(suite, task):
             return True, ""
-        return False, "the scripted expert has no plan for this task (no hinged-door or microwave primitive)"
+        return False, "the scripted expert has no plan for this task (see mjx_envs.expert.plan_for_goal)"
 
     def __call__(self, obs, ctx):
         import jax

@@ -42,6 +42,28 @@ Primitives (one per-world stage machine; every stage has a timeout)
     depth; 12 PULL: drive the grip to where it would be with the joint at its goal, until the joint
     passes its threshold (the handle leaving the fingers by 3 cm ends the pull early); RELEASE;
     RETREAT 6 cm along u and 8 cm up. A drawer not open after the retreat is pulled again (a retry).
+    sideways insertion ('in' the inside region of a fixture with a hinged door, a microwave, whose
+    door the BDDL init declares open): the object is grasped from above at the part of it nearest
+    the robot's side of the opening (its points within 1.2 cm of its extreme along -u_in, u_in the
+    fixture's horizontal into direction through the door: a mug's handle, which points away from
+    the microwave in libero_10 9), pinched across u_in 5 mm in from that extreme, 1.5 cm below that
+    part's top. LIFT until its bottom is in the middle of the band between the inside's floor and
+    its ceiling less its height (the cavity of libero_10 9 is 14.4 cm tall, the mug 10.3 cm);
+    TRANSPORT the grip to a waypoint 18 cm in front of the grip's target until in line with it,
+    then straight in to the target: as deep along u_in as the hand's body (measured on the model:
+    +-3.2 cm along u_in, +-10 cm across) stays 4 mm in front of the fixture's collision points above
+    the region's centre height (its top's front edge, its front panel), at the lateral offset
+    (within 4 cm of the region's centre) that lets it go deepest. The object then stands inside,
+    ahead of the hand (the mug's origin 2-4 cm inside the region's front bound); RELEASE at the
+    carry height (a drop of ~2 cm to the floor), RETREAT up.
+    door push ('close' a fixture with a hinged door, vertical hinge): APPROACH with the gripper
+    closed above a point 4 cm outside the door's outer face at 3/4 of its length, clearing the
+    door's top (the hand rises straight up first: it may start inside the door's swept sector),
+    DESCEND to 3.5 cm below the door's top (the hand above clears the fixture's top), 11 PUSH: the
+    target runs 0.35 rad ahead of the door along its arc (capped 0.05 rad past LIBERO's close
+    threshold, the door stopping at its joint limit), the fingers closing along the panel and the
+    hand's yaw turning with it, until the door passes the threshold; RETREAT 6 cm off its face and
+    3 cm up. A door not closed after the retreat is pushed again (a retry).
     For an 'open' atom the threshold is LIBERO's (q < -0.14) and the goal 1.2 cm past it; a drawer
     opened only to put something in is opened just far enough that its exposed part (between the face above and its front wall) is
     the widest object's width + 2 cm. The next step turns the hand back down while it travels,
@@ -82,11 +104,14 @@ Plans from goal predicates (``env.info.goal``)
     ('turnon' | 'turnoff', stove)  knob turn.
     ('close', R)  R a drawer region of a wooden/white/yellow cabinet: drawer push.
     ('open', R)   R a drawer region: drawer pull.
+    ('in', A, R)  R the inside of a microwave whose door is open at the start: sideways insertion.
+    ('close', X)  X a microwave: door push.
     A goal of several atoms becomes a sequence of these steps in goal order, with drawer pulls first
-    (what goes into a drawer needs it open) and drawer pushes last (a drawer closes after what goes
-    into it). No plan yet (:func:`supported` is False, the constructor raises ValueError naming the
-    task and the atom): ('open' | 'close', X) of a hinged door, and ('in', A, R) into a microwave (a
-    sideways insertion through the door; libero_10 9).
+    (what goes into a drawer needs it open) and drawer / door closes last (they close after what
+    goes into them). Every task of the four suites has a plan. No plan (:func:`supported` is False,
+    the constructor raises ValueError naming the task and the atom): ('open', X) of a hinged door,
+    ('in', A, R) into a microwave that is closed at the start, and 'in' other door-closed fixtures
+    (cabinets with doors, fridges).
 
 Noise model (per world, from the ``init`` key; ``noise`` scales all of it, 0 = deterministic plan)
     grasp offset along the object's long horizontal axis (+-6 mm) and across (+-2 mm), grasp depth
@@ -95,7 +120,11 @@ Noise model (per world, from the ``init`` key; ``noise`` scales all of it, 0 = d
     noise on the position/rotation channels (sigma 0.05 * noise per step, keyed per world and step).
     A retry resamples the grasp offset/depth. Same key -> same actions (the expert is pure).
 
-Caveats: pick-place, knob turn, drawer push and pull only (no hinged doors); an opened drawer
+Caveats: pick-place, knob turn, drawer push and pull, sideways insertion and door push (no door
+opening); the sideways insertion grasps the object's part nearest the opening's robot side, which is
+a mug's handle only while the handle points away from the fixture (it does in all 50 init states of
+libero_10 9: the mugs' yaw is fixed), and the closing door may push a mug that stands near the
+opening deeper in (it did in CPU runs; a mug reaching out of the opening would block it); an opened drawer
 reaches over the table in front of its cabinet, so an object standing under it can be hard to grasp
 (the rim-side scoring sees the drawer, but every pose may be blocked); no path planning beyond
 the carry height (objects are carried at max(target top, own start + 6 cm) + clearance; the move to
@@ -123,7 +152,7 @@ STAGES = ("approach", "descend", "close", "lift", "transport", "lower", "release
           "push", "pull")
 APPROACH, DESCEND, CLOSE, LIFT, TRANSPORT, LOWER, RELEASE, RETREAT, RETRY, DONE, TURN, PUSH, PULL = range(13)
 
-PLACE_IN_SITE, PLACE_ON_OBJECT, PLACE_ON_SITE = 0, 1, 2
+PLACE_IN_SITE, PLACE_ON_OBJECT, PLACE_ON_SITE, PLACE_IN_SIDE = 0, 1, 2, 3
 GRASP_GENERIC, GRASP_BOWL_RIM = 0, 1
 _N_YAW = 18
 _MAX_POINTS = 160
@@ -145,6 +174,16 @@ class PickPlace:
 TURN_ON, TURN_OFF = 10, 11
 PUSH_CLOSE = 12
 PULL_OPEN = 13
+DOOR_CLOSE = 14
+# fixtures with a hinged door (vertical hinge) in front of their inside region: 'in' is a sideways
+# insertion through the open door, 'close' a push of the door's outer face along its arc
+_HINGED_CATEGORIES = ("microwave",)
+_SIDE_PRE = 0.18  # the insertion's waypoint: the grip this far in front of its target, along u_in
+# the Panda hand's body about the grip site (hand frame, measured on the model): +-3.2 cm along x,
+# +-10 cm along y (the closing axis), from 3.1 to 12.3 cm behind the grip site
+_HAND_HALF_X, _HAND_HALF_Y = 0.032, 0.10
+_DOOR_LEAD = 0.35  # rad the door push's target runs ahead of the door along its arc
+_DOOR_OVER = 0.05  # rad past the close threshold the door push aims (the door stops at its limit)
 _KNOB_CATEGORIES = ("flat_stove", "yellow_stove")
 # fixtures whose regions are drawers on slide joints (pushed closed at their handle)
 _DRAWER_CATEGORIES = ("wooden_cabinet", "white_cabinet", "yellow_cabinet")
@@ -153,8 +192,9 @@ _PUSH_OVERSHOOT = 0.012  # push the handle to where it would be this far past th
 _PULL_OVERSHOOT = 0.012  # pull the handle to where it would be this far past the open threshold
 _PULL_PRE = 0.07  # the pull's pre-grasp point: this far in front of the grip point, along u
 _PULL_ROOM = 0.02  # a drawer opened to put something in: exposed length = the object's width + this
-# fixtures whose regions are inside a door/drawer: 'in' there is planned only for a drawer (pulled
-# open first if the BDDL init does not declare it open; there is no sideways insertion through a door)
+# fixtures whose regions are inside a door/drawer: 'in' there is planned for a drawer (pulled open
+# first if the BDDL init does not declare it open) and for a _HINGED_CATEGORIES fixture whose door is
+# open at the start (a sideways insertion)
 _CONTAINER_CATEGORIES = ("wooden_cabinet", "white_cabinet", "yellow_cabinet", "microwave", "short_cabinet",
                          "short_fridge")
 
@@ -177,6 +217,9 @@ def plan_for_goal(goal, movable: set[str], regions: dict[str, str | None], categ
         if all(s.target != region for s in opens):
             opens.append(PickPlace(regions[region], region, PULL_OPEN))
 
+    def hinged(name):
+        return categories.get(name) in _HINGED_CATEGORIES
+
     for atom in goal:
         pred = atom[0].lower()
         if pred in ("turnon", "turnoff") and categories.get(atom[1]) in _KNOB_CATEGORIES:
@@ -188,6 +231,9 @@ def plan_for_goal(goal, movable: set[str], regions: dict[str, str | None], categ
         if pred == "open" and len(atom) == 2 and drawer(atom[1]):
             pull(atom[1])
             continue
+        if pred == "close" and len(atom) == 2 and hinged(atom[1]):
+            closes.append(PickPlace(atom[1], atom[1], DOOR_CLOSE))
+            continue
         if pred in ("open", "close"):
             raise ValueError(f"goal atom {atom}: {pred} of a hinged door has no scripted primitive yet")
         if pred not in ("in", "on") or len(atom) != 3 or atom[1] not in movable:
@@ -198,6 +244,12 @@ def plan_for_goal(goal, movable: set[str], regions: dict[str, str | None], categ
             tgt = regions[atom[2]]
             cat = categories.get(tgt)
             if pred == "in" and cat in _CONTAINER_CATEGORIES and not atom[2].endswith("_top_side"):
+                if cat in _HINGED_CATEGORIES:
+                    if tgt not in open_at_start and atom[2] not in open_at_start:
+                        raise ValueError(f"goal atom {atom}: the {cat}'s door is closed at the start (opening "
+                                         "a hinged door has no scripted primitive yet)")
+                    steps.append(PickPlace(atom[1], atom[2], PLACE_IN_SIDE))
+                    continue
                 if cat not in _DRAWER_CATEGORIES:
                     raise ValueError(f"goal atom {atom}: putting things inside a {cat} needs a sideways "
                                      "insertion through its door (not implemented)")
@@ -308,6 +360,14 @@ def _object_cloud(m, d, geoms, body: int, rng: np.random.Generator, max_points: 
     out = np.zeros((P, 3))
     out[:len(loc)] = loc
     out[len(loc):] = loc[0]  # pad with a duplicate point
+    return out
+
+
+def _ancestors(m: mujoco.MjModel, b: int) -> list[int]:
+    out = []
+    while b > 0:
+        b = int(m.body_parentid[b])
+        out.append(b)
     return out
 
 
@@ -447,6 +507,104 @@ class ScriptedExpert:
             Rr = d.xmat[root].reshape(3, 3)
             return root, Rr.T @ (face - d.xpos[root]), Rr.T @ u
 
+        def hinged_door(fixture, inside_site):
+            """The door of a hinged fixture, in the door body's frame (constant while it swings):
+            (door body, qpos address, hinge point [3], the panel's direction from the hinge [3], its
+            outer face normal [3], the contact radius r, the outer face's offset along the normal at
+            r, the door's top z above the hinge point, the hinge axis's world z sign, LIBERO's close
+            threshold); the fixture's into direction u_in [3] in its root body's frame (through
+            the door's opening, horizontal); the sign of q's change that closes the door; the
+            centre of the push's yaw branch. Computed with the door closed."""
+            root = int(m.body_rootid[body_of(fixture)])
+            js = [j for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE
+                  and int(m.body_rootid[m.jnt_bodyid[j]]) == root]
+            if len(js) != 1:
+                raise ValueError(f"ScriptedExpert: {fixture} has {len(js)} hinge joints (a door push needs one)")
+            j = js[0]
+            db, qa = int(m.jnt_bodyid[j]), int(m.jnt_qposadr[j])
+            cmp, thr = ARTICULATION[allobj[fixture].category]["close"]
+            d2 = mujoco.MjData(m)
+            d2.qpos[:] = d.qpos
+            d2.qpos[qa] = m.jnt_range[j][1] if cmp in ("gt", "ge") else m.jnt_range[j][0]
+            mujoco.mj_forward(m, d2)
+            R = d2.xmat[db].reshape(3, 3)
+            hinge = d2.xpos[db] + R @ m.jnt_pos[j]
+            axis = R @ m.jnt_axis[j]
+            if abs(axis[2]) < 0.99:
+                raise ValueError(f"ScriptedExpert: {fixture}'s door hinge is not vertical (axis {axis})")
+            sub = {b for b in range(m.nbody) if b == db or any(p == db for p in _ancestors(m, b))}
+            door = [g for g in range(m.ngeom) if int(m.geom_bodyid[g]) in sub and collides(g)]
+            pts = np.concatenate([_geom_points(m, d2, g) for g in door])
+            rel = (pts - hinge)[:, :2]
+            # the panel's direction: the longest horizontal axis of the door's largest geom (a
+            # handle would skew the principal axis of all the door's points), towards the points
+            big = max(door, key=lambda g: float(np.ptp(_geom_points(m, d2, g)[:, :2], axis=0).max()))
+            bp = _geom_points(m, d2, big)[:, :2]
+            w, v = np.linalg.eigh(np.cov(bp.T))
+            e = v[:, -1] * np.sign(v[:, -1] @ rel.mean(0))
+            nrm = np.array([-e[1], e[0]])
+            inside = d2.site_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, inside_site)][:2] - hinge[:2]
+            nrm = nrm * (-1.0 if nrm @ inside > 0 else 1.0)  # the outer face looks away from the inside
+            length = float((rel @ e).max())
+            r = 0.75 * length
+            near = np.abs(rel @ e - r) < 0.02  # the panel at r, not the handle farther out
+            face = float((rel[near] @ nrm).max())
+            e3, n3 = np.r_[e, 0.0], np.r_[nrm, 0.0]
+            Rr = d2.xmat[root].reshape(3, 3)
+            # the push's hand yaws (closing along the panel) over the door's whole range lie in one
+            # branch of the gripper's half-turn symmetry, [yaw_c - pi/2, yaw_c + pi/2): yaw_c is the
+            # middle of that sweep, of its equivalents the nearest the home yaw 0 (the other branch
+            # drives the wrist joint into its limit)
+            sign = 1.0 if cmp in ("gt", "ge") else -1.0
+            y_closed = float(np.arctan2(e[1], e[0])) - np.pi / 2
+            y_open = y_closed - sign * float(np.sign(axis[2])) * float(m.jnt_range[j][1] - m.jnt_range[j][0])
+            c0 = (y_closed + y_open) / 2
+            yaw_c = min((c0 + k * np.pi for k in range(-3, 4)), key=abs)
+            return (db, qa, R.T @ (hinge - d2.xpos[db]), R.T @ e3, R.T @ n3, r, face,
+                    float(pts[:, 2].max() - hinge[2]), float(np.sign(axis[2])), thr, Rr.T @ -n3, sign, yaw_c)
+
+        def cavity(fixture, site):
+            """(floor, ceiling) z of the fixture's inside about region `site`'s centre, relative to
+            it: of the fixture's own collision points within 3 cm (horizontally) of the centre, door
+            excluded, the highest below the centre and the lowest above it."""
+            root = int(m.body_rootid[body_of(fixture)])
+            sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, site)
+            c, half = d.site_xpos[sid], np.abs(d.site_xmat[sid].reshape(3, 3) @ m.site_size[sid])
+            gs = [g for g in range(m.ngeom) if int(m.geom_bodyid[g]) == root and collides(g)]
+            pts = np.concatenate([_geom_points(m, d, g) for g in gs])
+            over = np.linalg.norm(pts[:, :2] - c[:2], axis=1) < 0.03
+            below, above = pts[over & (pts[:, 2] < c[2]), 2], pts[over & (pts[:, 2] > c[2]), 2]
+            return (float(below.max() - c[2]) if len(below) else -float(half[2]),
+                    float(above.min() - c[2]) if len(above) else float(half[2]))
+
+        def side_point(fixture, site, u_root):
+            """The insertion's grip target (the handle grasp's grip site), in the fixture root body's
+            frame: as deep along u_in as the hand's body (+-_HAND_HALF_X along u_in, +-_HAND_HALF_Y
+            across it) stays 4 mm in front of the fixture's collision points above the region's
+            centre height (its top and the front panels), at the lateral offset (within 4 cm of the
+            region's centre) that lets it go deepest, the nearest the centre among those."""
+            root = int(m.body_rootid[body_of(fixture)])
+            Rr = d.xmat[root].reshape(3, 3)
+            u = Rr @ u_root
+            lat = np.array([-u[1], u[0], 0.0])
+            sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, site)
+            c = d.site_xpos[sid]
+            pts = np.concatenate([_geom_points(m, d, g) for g in range(m.ngeom)
+                                  if int(m.geom_bodyid[g]) == root and collides(g)])
+            pts = pts[pts[:, 2] > c[2]]
+            pu, pl = pts @ u, pts @ lat
+            best = None
+            for off in np.round(np.arange(-0.04, 0.0401, 0.004), 3):
+                cl = c @ lat + off
+                inside = np.abs(pl - cl) < _HAND_HALF_Y + 0.004
+                umax = float(pu[inside].min()) - _HAND_HALF_X - 0.004 if inside.any() else float(c @ u)
+                key = (round(min(umax, float(c @ u)), 3), -abs(off))
+                if best is None or key > best[0]:
+                    best = (key, umax, cl)
+            _, umax, cl = best
+            p = u * min(umax, float(c @ u)) + lat * cl
+            return Rr.T @ (np.array([p[0], p[1], 0.0]) - np.array([*d.xpos[root][:2], 0.0]))
+
         K = len(self.plan)
         self.K = K
         ang = np.arange(_N_YAW) * np.pi / _N_YAW
@@ -466,10 +624,43 @@ class ScriptedExpert:
         self.push_axis = np.array([x[4] if x else np.zeros(3) for x in dr], np.float32)
         self.push_sign = np.array([x[5] if x else 1.0 for x in dr], np.float32)
         self.push_thr = np.array([x[6] if x else 0.0 for x in dr], np.float32)
-        self.obj_body = np.array([knob(s.obj)[0] if tr else x[0] if x else body_of(s.obj)
-                                  for s, tr, x in zip(self.plan, turn, dr)], np.int32)
-        self.obj_pts = np.stack([knob_cloud(s.obj) if tr else np.zeros((_MAX_POINTS, 3)) + x[2] if x else cloud(s.obj)
-                                 for s, tr, x in zip(self.plan, turn, dr)]).astype(np.float32)
+        # hinged doors: a door step's "object" is its door body; an insertion step keeps its object
+        # and reads the door of its fixture (u_in, the cavity's floor and ceiling)
+        side = [s.mode == PLACE_IN_SIDE for s in self.plan]
+        door = [s.mode == DOOR_CLOSE for s in self.plan]
+        inside_of = {r.target: r.site for r in info.regions if r.target in allobj
+                     and allobj[r.target].category in _HINGED_CATEGORIES and not r.name.endswith("_top_side")}
+        hd = [hinged_door(s.obj, inside_of[s.obj]) if dc else
+              hinged_door(zone_sites[s.target].target, zone_sites[s.target].site) if sd else None
+              for s, sd, dc in zip(self.plan, side, door)]
+        cav = [cavity(zone_sites[s.target].target, zone_sites[s.target].site) if sd else (0.0, 0.0)
+               for s, sd in zip(self.plan, side)]
+        self.is_side = np.array(side, bool)
+        self.is_door = np.array(door, bool)
+        self.has_door = bool(self.is_side.any() or self.is_door.any())
+        self.side_root = np.array([int(m.body_rootid[body_of(zone_sites[s.target].target)]) if sd else 0
+                                   for s, sd in zip(self.plan, side)], np.int32)
+        self.side_u = np.array([x[10] if sd else np.array([1.0, 0, 0]) for x, sd in zip(hd, side)], np.float32)
+        self.side_pt = np.array([side_point(zone_sites[s.target].target, zone_sites[s.target].site, x[10])
+                                 if sd else np.zeros(3) for s, sd, x in zip(self.plan, side, hd)], np.float32)
+        self.cav_floor = np.array([c[0] for c in cav], np.float32)
+        self.cav_ceil = np.array([c[1] for c in cav], np.float32)
+        self.door_qadr = np.array([x[1] if dc else 0 for x, dc in zip(hd, door)], np.int32)
+        self.door_hinge = np.array([x[2] if dc else np.zeros(3) for x, dc in zip(hd, door)], np.float32)
+        self.door_e = np.array([x[3] if dc else np.array([1.0, 0, 0]) for x, dc in zip(hd, door)], np.float32)
+        self.door_n = np.array([x[4] if dc else np.array([0.0, 1, 0]) for x, dc in zip(hd, door)], np.float32)
+        self.door_r = np.array([x[5] if dc else 0.0 for x, dc in zip(hd, door)], np.float32)
+        self.door_face = np.array([x[6] if dc else 0.0 for x, dc in zip(hd, door)], np.float32)
+        self.door_top = np.array([x[7] if dc else 0.0 for x, dc in zip(hd, door)], np.float32)
+        self.door_az = np.array([x[8] if dc else 1.0 for x, dc in zip(hd, door)], np.float32)
+        self.door_thr = np.array([x[9] if dc else 0.0 for x, dc in zip(hd, door)], np.float32)
+        self.door_sign = np.array([x[11] if dc else 1.0 for x, dc in zip(hd, door)], np.float32)
+        self.door_yaw_c = np.array([x[12] if dc else 0.0 for x, dc in zip(hd, door)], np.float32)
+        self.obj_body = np.array([knob(s.obj)[0] if tr else x[0] if x else h[0] if dc else body_of(s.obj)
+                                  for s, tr, x, h, dc in zip(self.plan, turn, dr, hd, door)], np.int32)
+        self.obj_pts = np.stack([knob_cloud(s.obj) if tr else np.zeros((_MAX_POINTS, 3)) + x[2] if x
+                                 else np.zeros((_MAX_POINTS, 3)) if dc else cloud(s.obj)
+                                 for s, tr, x, dc in zip(self.plan, turn, dr, door)]).astype(np.float32)
         self.grasp_mode = np.array([GRASP_BOWL_RIM if any(c in allobj[s.obj].category for c in ("bowl", "plate"))
                                     else GRASP_GENERIC
                                     for s in self.plan], np.int32)
@@ -486,7 +677,8 @@ class ScriptedExpert:
         self.tgt_pts = np.stack([cloud(s.target) if s.mode == PLACE_ON_OBJECT else np.zeros((_MAX_POINTS, 3))
                                  for s in self.plan]).astype(np.float32)
         self.tgt_site = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, zone_sites[s.target].site)
-                                  if s.mode in (PLACE_IN_SITE, PLACE_ON_SITE) else 0 for s in self.plan], np.int32)
+                                  if s.mode in (PLACE_IN_SITE, PLACE_ON_SITE, PLACE_IN_SIDE) else 0
+                                  for s in self.plan], np.int32)
         self.tgt_site_size = np.stack([m.site_size[i] for i in self.tgt_site]).astype(np.float32)
         # 'in' an open drawer: the cabinet's face above the drawer (the next drawer's front) overhangs
         # the drawer's rear part, so the object is centred on the exposed part of the drawer, between
@@ -599,6 +791,17 @@ class ScriptedExpert:
         clear = jnp.where(on_obj, obj_top, jnp.where(in_site, spos[:, 2] + h[:, 2], spos[:, 2] + h[:, 2]))
         out = dict(k=k, opos=opos, oR=oR, pts=pts, bottom=bottom, top=top, txy=txy, surface=surface, clear=clear,
                    grasp_mode=jnp.asarray(self.grasp_mode)[k])
+        if self.has_door:  # a sideways insertion: the fixture's into direction and its inside's floor / ceiling
+            side = jnp.asarray(self.is_side)[k]
+            sr = jnp.asarray(self.side_root)[k]
+            u_in = jnp.einsum("nij,nj->ni", _quat_to_mat(d.xquat[ar, sr].astype(jnp.float32)), jnp.asarray(self.side_u)[k])
+            u_in = u_in.at[:, 2].set(0.0)
+            u_in = u_in / jnp.maximum(jnp.linalg.norm(u_in, axis=-1, keepdims=True), 1e-9)
+            floor = spos[:, 2] + jnp.asarray(self.cav_floor)[k]
+            rR = _quat_to_mat(d.xquat[ar, sr].astype(jnp.float32))
+            grip_in = d.xpos[ar, sr].astype(jnp.float32) + jnp.einsum("nij,nj->ni", rR, jnp.asarray(self.side_pt)[k])
+            out |= dict(u_in=u_in, ceil=spos[:, 2] + jnp.asarray(self.cav_ceil)[k], grip_in=grip_in[:, :2],
+                        surface=jnp.where(side, floor, surface), clear=jnp.where(side, floor, clear))
         if self.has_rim:  # the obstacle clouds serve only the rim-side choice
             op = jnp.einsum("nbij,bpj->nbpi", _quat_to_mat(d.xquat[:, self.obst_body].astype(jnp.float32)),
                             jnp.asarray(self.obst_pts)) + d.xpos[:, self.obst_body].astype(jnp.float32)[:, :, None]
@@ -652,6 +855,56 @@ class ScriptedExpert:
         z = jnp.where(bowl, bz, z)
         yaw = jnp.where(bowl, byaw, yaw)
         return jnp.concatenate([xy, z[:, None]], -1), yaw
+
+    def _side_grasp(self, es, g):
+        """Handle grasp for a sideways insertion, from above: grip point [N, 3] and hand yaw [N]. The
+        part of A nearest the robot's side of the opening (A's points within 1.2 cm of its extreme
+        along -u_in: a mug's handle when it points away from the fixture) is pinched across u_in,
+        5 mm in from that extreme, at that part's lateral centre, 1.5 cm below its top; the hand
+        then stays outside the opening while A goes in ahead of it."""
+        pts, u = g["pts"], g["u_in"]
+        lat = jnp.stack([-u[:, 1], u[:, 0], jnp.zeros_like(u[:, 0])], -1)
+        pu = jnp.einsum("npi,ni->np", pts, u)
+        pl = jnp.einsum("npi,ni->np", pts, lat)
+        near = pu < pu.min(-1, keepdims=True) + 0.012
+        cnt = jnp.maximum(near.sum(-1), 1)
+        cl = jnp.where(near, pl, 0.0).sum(-1) / cnt + es.grasp_off[:, 0]
+        cz = jnp.where(near, pts[..., 2], -jnp.inf).max(-1) - 0.015 - (es.depth - 0.03) * 0.5
+        cu = pu.min(-1) + 0.005 + es.grasp_off[:, 1] * 0.3
+        yaw = _wrap_half(jnp.arctan2(u[:, 1], u[:, 0])) + es.yaw_noise
+        return u * cu[:, None] + lat * cl[:, None] + jnp.stack([jnp.zeros_like(cz)] * 2 + [cz], -1), yaw
+
+    def _door_push(self, es, g, d, st):
+        """Hinged door push (door steps): (pre-push point [N, 3], the push target [N, 3], its hover
+        point [N, 3], the closing axis's direction along the panel [N, 3], the door closed by
+        LIBERO's test [N]). The contact is the fingers on the outer face at 3/4 of the panel's
+        length, 3.5 cm below the door's top (the hand above it clears the fixture's top); the target
+        runs _DOOR_LEAD ahead of the door along its arc, capped _DOOR_OVER past the threshold."""
+        k = g["k"]
+        ar = jnp.arange(k.shape[0])
+        dR, dpos = g["oR"], g["opos"]
+        hinge = dpos + jnp.einsum("nij,nj->ni", dR, jnp.asarray(self.door_hinge)[k])
+        e = jnp.einsum("nij,nj->ni", dR, jnp.asarray(self.door_e)[k])
+        nn = jnp.einsum("nij,nj->ni", dR, jnp.asarray(self.door_n)[k])
+        q = d.qpos[ar, jnp.asarray(self.door_qadr)[k]].astype(jnp.float32)
+        sign, thr = jnp.asarray(self.door_sign)[k], jnp.asarray(self.door_thr)[k]
+        ahead = jnp.clip(sign * (thr - q) + _DOOR_OVER, 0.0, _DOOR_LEAD)
+        a = ahead * sign * jnp.asarray(self.door_az)[k]  # angle about world +z
+
+        def rot(v):
+            c, s_ = jnp.cos(a), jnp.sin(a)
+            return jnp.stack([c * v[:, 0] - s_ * v[:, 1], s_ * v[:, 0] + c * v[:, 1], jnp.zeros_like(a)], -1)
+
+        r, off = jnp.asarray(self.door_r)[k], jnp.asarray(self.door_face)[k] + 0.012
+        top = hinge[:, 2] + jnp.asarray(self.door_top)[k]
+        z = jnp.stack([jnp.zeros_like(top)] * 2 + [top - 0.035], -1)
+        flat = hinge.at[:, 2].set(0.0)
+        pre = flat + r[:, None] * e + (off + 0.04)[:, None] * nn + z
+        et = rot(e)
+        push = flat + r[:, None] * et + off[:, None] * rot(nn) + z
+        hover = pre.at[:, 2].set(top + es.hover)
+        closed = sign * (q - thr) > 0.0005
+        return pre, push, hover, jnp.where((st == PUSH)[:, None], et, e), closed, nn
 
     def _rim_grasp(self, es, g):
         """Rim pinch of a bowl or plate: grasp xy [N, 2], z [N] and hand yaw [N] (traced only for
@@ -743,6 +996,35 @@ class ScriptedExpert:
         slipped = jnp.linalg.norm(p_grip - eef, axis=-1) > 0.03
         gpt = jnp.where(is_pull[:, None], p_grip, gpt)
         hover_pt = jnp.where(is_pull[:, None], p_grip + _PULL_PRE * p_u, hover_pt)
+        is_side = jnp.asarray(self.is_side)[k]
+        is_door = jnp.asarray(self.is_door)[k]
+        if self.has_door:
+            # sideways insertion: the handle grasp approached straight along u_in from _SIDE_BACK
+            # behind; A carried with its bottom in the middle of the band between the inside's floor
+            # and its ceiling less A's height, first to a waypoint _SIDE_PRE in front of its target
+            # until it is in line with it, then straight in
+            u_in = g["u_in"]
+            s_grip, s_yaw = self._side_grasp(es, g)
+            gpt = jnp.where(is_side[:, None], s_grip, gpt)
+            gyaw = jnp.where(is_side, s_yaw, gyaw)
+            hover_pt = jnp.where(is_side[:, None], s_grip + jnp.stack([jnp.zeros(n), jnp.zeros(n), es.hover], -1), hover_pt)
+            lo_b = g["surface"] + 0.006
+            hi_b = g["ceil"] - (g["top"] - bottom) - 0.006
+            side_bottom = jnp.where(hi_b > lo_b, (lo_b + hi_b) / 2, lo_b)
+            carry_z = jnp.where(is_side, eef[:, 2] + side_bottom - bottom, carry_z)
+            # the grip goes to grip_in (as deep as the hand may go, module docstring), first to a
+            # waypoint _SIDE_PRE in front of it until it is in line with it
+            rel = g["grip_in"] - eef[:, :2]
+            off_line = jnp.abs(rel[:, 0] * -u_in[:, 1] + rel[:, 1] * u_in[:, 0]) > 0.008
+            to_pre = is_side & off_line & (jnp.einsum("ni,ni->n", rel, u_in[:, :2]) > _SIDE_PRE - 0.01)
+            place_xy = jnp.where(is_side[:, None], jnp.where(to_pre[:, None], g["grip_in"] - _SIDE_PRE * u_in[:, :2],
+                                                             g["grip_in"]), place_xy)
+            side_there = jnp.linalg.norm(rel, axis=-1) < 0.008
+            # A stays at its carry height inside (no lowering below it)
+            release_z = jnp.where(is_side, jnp.minimum(release_z, carry_z), release_z)
+            d_pre, d_push, d_hover, d_e, d_closed, d_n = self._door_push(es, g, d, st)
+            gpt = jnp.where(is_door[:, None], d_pre, gpt)
+            hover_pt = jnp.where(is_door[:, None], d_hover, hover_pt)
         tgt = jnp.select(
             [(st == c)[:, None] for c in (APPROACH, DESCEND, CLOSE, LIFT, TRANSPORT, LOWER, RETRY)],
             [hover_pt, gpt, gpt,
@@ -759,10 +1041,19 @@ class ScriptedExpert:
         # down swings that end out to the side
         tgt = jnp.where(((st == RETREAT) & is_push)[:, None], es.hold + 0.06 * p_u + jnp.array([0.0, 0.0, 0.03]), tgt)
         tgt = jnp.where(((st == RETREAT) & is_pull)[:, None], es.hold + 0.06 * p_u + jnp.array([0.0, 0.0, 0.08]), tgt)
+        if self.has_door:
+            # after a door push, off its face and up
+            tgt = jnp.where(((st == PUSH) & is_door)[:, None], d_push, tgt)
+            tgt = jnp.where(((st == RETREAT) & is_door)[:, None], es.hold + 0.06 * d_n + jnp.array([0.0, 0.0, 0.03]), tgt)
         # on the way to the hover point, do not cut low through the scene: rise first
         far_xy = jnp.linalg.norm(tgt[:, :2] - eef[:, :2], axis=-1)
         low = (st == APPROACH) & (eef[:, 2] < hover_pt[:, 2] - 0.03) & (far_xy > 0.03)
-        tgt = jnp.where(low[:, None], jnp.concatenate([eef[:, :2] + 0.3 * (tgt[:, :2] - eef[:, :2]),
+        # (to a door push: straight up until the fingers clear the door's top, the hand may start
+        # inside the door's swept sector)
+        step_in = jnp.full(n, 0.3)
+        if self.has_door:
+            step_in = jnp.where(is_door & (eef[:, 2] < d_hover[:, 2] - es.hover + 0.03), 0.0, step_in)
+        tgt = jnp.where(low[:, None], jnp.concatenate([eef[:, :2] + step_in[:, None] * (tgt[:, :2] - eef[:, :2]),
                                                         tgt[:, 2:]], -1), tgt)
         # after a pull the hand starts above the open drawer: keep its height until over the hover
         # point (a straight line down to it would sweep the hand across the drawer's walls)
@@ -778,8 +1069,14 @@ class ScriptedExpert:
         yaw_t = jnp.where(st == TURN, es.yaw + ksign * jnp.minimum(0.15 * tm + 0.15, 1.3), yaw_t)
         # push: fingers closing across u (their narrow side leads), leaning into the cabinet
         yaw_t = jnp.where(is_push, _wrap_half(jnp.arctan2(p_u[:, 1], p_u[:, 0])) + es.yaw_noise, yaw_t)
+        if self.has_door:
+            # door push: fingers closing along the panel, the yaw turning with the door (~100
+            # degrees), in the one branch of the half-turn symmetry that holds the door's sweep
+            yaw_c = jnp.asarray(self.door_yaw_c)[k]
+            yaw_d = jnp.arctan2(d_e[:, 1], d_e[:, 0]) - jnp.pi / 2
+            yaw_t = jnp.where(is_door, yaw_c + _wrap_half(yaw_d - yaw_c) + 0.5 * es.yaw_noise, yaw_t)
         grip = jnp.where(((st >= CLOSE) & (st <= LOWER)) | (st == TURN), 1.0, -1.0)
-        grip = jnp.where(is_push & ((st <= DESCEND) | (st == PUSH)), 1.0, grip)
+        grip = jnp.where((is_push | is_door) & ((st <= DESCEND) | (st == PUSH)), 1.0, grip)
         grip = jnp.where(is_pull & (st == PULL), 1.0, grip)
         # a rim pinch approaches with the fingers half open (5 cm, not 8): the outer finger then stays
         # clear of the walls of a drawer or basket that rise to the rim's height. robosuite's gripper
@@ -815,7 +1112,9 @@ class ScriptedExpert:
         t1 = tm + 1
         nxt = st
         nxt = jnp.where((st == APPROACH) & (((exy < 0.01) & (jnp.abs(err[:, 2]) < 0.02) & (rnorm < 0.08)) | (t1 > 80)), DESCEND, nxt)
-        nxt = jnp.where((st == DESCEND) & ((enorm < 0.006) | (t1 > 35)), jnp.where(is_push, PUSH, CLOSE), nxt)
+        if self.has_door:
+            art_ok = jnp.where(is_door, d_closed, art_ok)
+        nxt = jnp.where((st == DESCEND) & ((enorm < 0.006) | (t1 > 35)), jnp.where(is_push | is_door, PUSH, CLOSE), nxt)
         nxt = jnp.where((st == PUSH) & ((art_ok & (t1 > 3)) | (t1 > 80)), RETREAT, nxt)
         nxt = jnp.where((st == CLOSE) & (t1 >= 9), jnp.where(is_turn, TURN, jnp.where(is_pull, PULL, LIFT)), nxt)
         # the pull ends open, or when the handle left the fingers (slipped), or at its timeout
@@ -825,7 +1124,8 @@ class ScriptedExpert:
         nxt = jnp.where((st == LIFT) & ((jnp.abs(err[:, 2]) < 0.02) | (t1 > 60)), TRANSPORT, nxt)
         nxt = jnp.where(lift_fail, RETRY, nxt)
         obj_xy_err = jnp.linalg.norm(g["txy"] - g["opos"][:, :2], axis=-1)
-        nxt = jnp.where((st == TRANSPORT) & (((obj_xy_err < 0.008) & (jnp.abs(err[:, 2]) < 0.03)) | (t1 > 100)), LOWER, nxt)
+        there = jnp.where(is_side, side_there, obj_xy_err < 0.008) if self.has_door else obj_xy_err < 0.008
+        nxt = jnp.where((st == TRANSPORT) & ((there & (jnp.abs(err[:, 2]) < 0.03)) | (t1 > 100)), LOWER, nxt)
         dropped = ((st == TRANSPORT) | (st == LOWER)) & ((lifted < 0.01) & (t1 > 3) & (st == TRANSPORT) | held_far)
         nxt = jnp.where(dropped, RETRY, nxt)
         nxt = jnp.where((st == LOWER) & ((jnp.abs(err[:, 2]) < 0.006) | (t1 > 40)), RELEASE, nxt)
@@ -835,7 +1135,7 @@ class ScriptedExpert:
         out_of_retries = (nxt == RETRY) & (st != RETRY) & (es.retries >= self.max_retries)
         last = es.plan_step >= self.K - 1
         # a knob short of its goal or a drawer not yet closed / open: the same step again (a retry)
-        redo = retreat_done & ((is_turn & ~knob_ok) | ((is_push | is_pull) & ~art_ok)) & (es.retries < self.max_retries)
+        redo = retreat_done & ((is_turn & ~knob_ok) | ((is_push | is_pull | is_door) & ~art_ok)) & (es.retries < self.max_retries)
         plan_step = es.plan_step + (retreat_done & ~last & ~redo).astype(jnp.int32)
         nxt = jnp.where(retreat_done, jnp.where(last & ~redo, DONE, APPROACH), nxt)
         nxt = jnp.where(out_of_retries, DONE, nxt)  # give up: hold still with the gripper open

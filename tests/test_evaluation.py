@@ -147,9 +147,12 @@ def test_evaluate_forewam_checkpoint(tmp_path, capsys):
 
 
 @needs_sources
-def test_scripted_policy_skips_unsupported_tasks(tmp_path, capsys):
-    """libero_10 task 9 (the mug into the microwave, close its door) has no expert plan: recorded as
-    skipped with the reason."""
+def test_scripted_policy_skips_unsupported_tasks(tmp_path, capsys, monkeypatch):
+    """A task the scripted expert has no plan for is recorded as skipped with the reason (every task
+    of the four suites has one since 2026-12-18, so the expert's answer is replaced here)."""
+    from mjx_envs import expert
+
+    monkeypatch.setattr(expert, "supported", lambda suite, task: not (suite == "libero_10" and task == 9))
     out = tmp_path / "s"
     args = [{"libero_object": "libero_10", "0": "9"}.get(a, a) for a in ARGS]
     assert main(args + ["--policy", "scripted", "--out", str(out)]) == 0

@@ -5,6 +5,8 @@ the init state (no MJX compile): shapes, action range, stage transitions, determ
 unsupported tasks. The ``slow`` tests run the full LIBERO protocol in MJX (minutes on the CPU).
 """
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -13,9 +15,9 @@ import pytest
 from flax import struct
 
 import mjx_envs
-from mjx_envs.expert import (APPROACH, CLOSE, DESCEND, LIFT, PLACE_IN_SITE, PULL, PULL_OPEN, PUSH, PUSH_CLOSE, RELEASE,
-                             RETREAT, RETRY, PickPlace, ScriptedExpert, _geom_points, expert_policy, plan_for_goal,
-                             supported)
+from mjx_envs.expert import (APPROACH, CLOSE, DESCEND, DOOR_CLOSE, LIFT, PLACE_IN_SIDE, PLACE_IN_SITE, PULL, PULL_OPEN,
+                             PUSH, PUSH_CLOSE, RELEASE, RETREAT, RETRY, PickPlace, ScriptedExpert, _geom_points,
+                             expert_policy, plan_for_goal, supported)
 
 
 @struct.dataclass
@@ -154,13 +156,18 @@ def test_plan_closes_a_drawer_after_filling_it():
     # an explicit open and an 'in' of the same drawer pull it once, before the pick-place
     assert plan_for_goal((("in", "akita_black_bowl_1", region), ("open", region)), *args) == [
         PickPlace("white_cabinet_1", region, PULL_OPEN), PickPlace("akita_black_bowl_1", region, PLACE_IN_SITE)]
+    # a microwave open at the start (libero_10 9): the sideways insertion, then the door push
     mw = ({"mug"}, {"microwave_1_heating_region": "microwave_1"}, {"microwave_1": "microwave"})
-    with pytest.raises(ValueError, match="sideways insertion"):
-        plan_for_goal((("in", "mug", "microwave_1_heating_region"),), *mw, open_at_start={"microwave_1"})
-    with pytest.raises(ValueError, match="hinged door"):
-        plan_for_goal((("close", "microwave_1"),), *mw)
+    heat = "microwave_1_heating_region"
+    assert plan_for_goal((("close", "microwave_1"), ("in", "mug", heat)), *mw, open_at_start={"microwave_1"}) == [
+        PickPlace("mug", heat, PLACE_IN_SIDE), PickPlace("microwave_1", "microwave_1", DOOR_CLOSE)]
+    with pytest.raises(ValueError, match="closed at the start"):
+        plan_for_goal((("in", "mug", heat),), *mw)
     with pytest.raises(ValueError, match="hinged door"):
         plan_for_goal((("open", "microwave_1"),), *mw)
+    cab = ({"mug"}, {"short_cabinet_1_region": "short_cabinet_1"}, {"short_cabinet_1": "short_cabinet"})
+    with pytest.raises(ValueError, match="sideways insertion"):
+        plan_for_goal((("in", "mug", "short_cabinet_1_region"),), *cab, open_at_start={"short_cabinet_1"})
 
 
 def test_box_points_cover_the_faces():
@@ -260,9 +267,13 @@ def test_supported_and_unsupported_error():
     assert supported("libero_10", 0)  # two pick-places into the basket
     assert supported("libero_10", 3)  # bowl into the open drawer, then push it closed
     assert supported("libero_goal", 0) and supported("libero_goal", 3)  # drawer pulls
-    assert not supported("libero_10", 9)  # into the microwave: no sideways insertion yet
+    assert all(supported(s, t) for s in ("libero_spatial", "libero_object", "libero_goal", "libero_10")
+               for t in range(10))  # libero_10 9 (the microwave) since 2026-12-18
     env = mjx_envs.make("libero_10", 9, num_worlds=1, render=False)
-    with pytest.raises(ValueError, match=r"libero_10 9 .*microwave.*not supported"):
+    # the same scene with its door closed at the start: opening a hinged door has no primitive
+    env.info = dataclasses.replace(env.info, init_predicates=tuple(
+        a for a in env.info.init_predicates if a[0].lower() != "open"))
+    with pytest.raises(ValueError, match=r"libero_10 9 .*microwave.*not supported.*closed at the start"):
         ScriptedExpert(env)
 
 
@@ -341,3 +352,105 @@ def test_rim_pinch_is_radial_or_turned_by_the_allowed_angle():
         assert abs(np.linalg.norm(v) - (r - 0.009)) < 1e-4
         off = float(_wrap_half(float(yaw[0]) - float(_wrap_half(np.arctan2(v[1], v[0]) - np.pi / 2))))
         assert min(abs(off), abs(abs(off) - _RIM_TURN)) < 1e-3
+
+
+def _collides(m, g):
+    return bool(m.geom_contype[g] or m.geom_conaffinity[g])
+
+
+@pytest.fixture(scope="module")
+def microwave():
+    """libero_10 9 at init 0, the mugs settled on the table (the init states float them ~7 cm up):
+    (env, noise-free expert, MjData)."""
+    env = mjx_envs.make("libero_10", 9, num_worlds=1, render=False)
+    ex = ScriptedExpert(env, noise=0.0)
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(env.params.init_qpos[0])
+    for mug in ("white_yellow_mug_1_main", "porcelain_mug_1_main"):
+        b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, mug)
+        d.qpos[m.jnt_qposadr[m.body_jntadr[b]] + 2] -= 0.07
+    mujoco.mj_forward(m, d)
+    return env, ex, d
+
+
+def test_microwave_insertion_grasps_the_handle_and_keeps_the_hand_out(microwave):
+    """The sideways insertion (plan step 0): the grasp pinches the mug's handle across the into
+    direction from above; the grip's target keeps the hand's body 4 mm in front of the microwave's
+    top and front panel, as deep as that allows, and the mug held there stands inside LIBERO's
+    heating region."""
+    from mjx_envs.expert import _HAND_HALF_X, _HAND_HALF_Y
+
+    env, ex, d = microwave
+    m = env.mj_model
+    assert [s.mode for s in ex.plan] == [PLACE_IN_SIDE, DOOR_CLOSE]
+    st = _state_of(d, 1)
+    es = ex.init(st, jax.random.PRNGKey(0))
+    g = ex._geometry(es, st.data)
+    u = np.asarray(g["u_in"][0])
+    np.testing.assert_allclose(u, [0.0, 1.0, 0.0], atol=1e-3)  # the opening faces -y in this scene
+    grip, yaw = (np.asarray(x[0]) for x in ex._side_grasp(es, g))
+    mug = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "white_yellow_mug_1_main")
+    handle = [gi for gi in range(m.ngeom) if m.geom_bodyid[gi] == mug and _collides(m, gi)]
+    pts = np.concatenate([_geom_points(m, d, gi) for gi in handle])
+    assert np.linalg.norm(pts - grip, axis=1).min() < 0.006  # on the mug's surface
+    assert grip @ u < pts[:, :2].mean(0) @ u[:2] - 0.06  # the handle's side, away from the microwave
+    closing = np.array([np.cos(yaw + np.pi / 2), np.sin(yaw + np.pi / 2), 0.0])
+    assert abs(closing @ u) < 1e-3  # pinched across u_in
+    # the grip's target: the hand's box in front of the microwave's upper parts, touching the margin
+    gi = np.r_[np.asarray(g["grip_in"][0]), grip[2]]
+    root = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "microwave_1_main")
+    mp = np.concatenate([_geom_points(m, d, k) for k in range(m.ngeom) if m.geom_bodyid[k] == root
+                         and _collides(m, k)])
+    site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "microwave_1_heating_region")
+    lat = np.array([-u[1], u[0], 0.0])
+    span = (mp[:, 2] > d.site_xpos[site][2]) & (np.abs((mp - gi) @ lat) < _HAND_HALF_Y + 0.004)
+    gap = (mp[span] - gi) @ u - _HAND_HALF_X
+    assert gap.min() == pytest.approx(0.004, abs=1e-4)
+    # the mug held by that grip: its origin inside the region, 1 cm or more past its front bound
+    held = d.xpos[mug] + (gi - grip)
+    lo = d.site_xpos[site] - np.abs(d.site_xmat[site].reshape(3, 3) @ m.site_size[site])
+    assert held @ u > lo @ u + 0.01
+
+
+def test_door_push_runs_ahead_of_the_door_along_its_arc(microwave):
+    """The door push (plan step 1): the pre-push point is 4 cm outside the door's outer face; the
+    target runs _DOOR_LEAD ahead of the door about the hinge, capped _DOOR_OVER past LIBERO's close
+    threshold (-0.005 rad); the door counts as closed only past it."""
+    from mjx_envs.expert import _DOOR_LEAD, _DOOR_OVER, PUSH
+
+    env, ex, d0 = microwave
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = d0.qpos
+    qa = int(ex.door_qadr[1])
+    for q, ahead, closed in ((-1.58, _DOOR_LEAD, False), (-0.02, 0.015 + _DOOR_OVER, False),
+                             (0.0, _DOOR_OVER - 0.005, True)):
+        d.qpos[qa] = q
+        mujoco.mj_forward(m, d)
+        st = _state_of(d, 1)
+        es = ex.init(st, jax.random.PRNGKey(0)).replace(plan_step=jnp.ones(1, jnp.int32),
+                                                        stage=jnp.full(1, PUSH, jnp.int32))
+        g = ex._geometry(es, st.data)
+        pre, push, hover, _, is_closed, n_out = (np.asarray(x[0]) for x in ex._door_push(es, g, st.data, es.stage))
+        door = int(ex.obj_body[1])
+        R = d.xmat[door].reshape(3, 3)
+        hinge = d.xpos[door] + R @ ex.door_hinge[1]
+        panel = [k for k in range(m.ngeom) if m.geom_bodyid[k] == door and _collides(m, k)]
+        dp = np.concatenate([_geom_points(m, d, k) for k in panel])
+        r = float(ex.door_r[1])
+        at_r = np.abs((dp - hinge)[:, :2] @ (R @ ex.door_e[1])[:2] - r) < 0.02
+        face = ((dp[at_r] - hinge) @ n_out).max()
+        assert (pre - hinge) @ n_out - face == pytest.approx(0.052, abs=1e-3)  # 4 cm + the fingers' 1.2 cm
+        contact = (pre - 0.04 * n_out - hinge)[:2]  # the fingers on the face, at the door's q
+        a0, a1 = np.arctan2(contact[1], contact[0]), np.arctan2(*(push - hinge)[1::-1])
+        # the door closes towards q = 0, a rotation about +z here (the hinge axis points up)
+        assert float(np.mod(a1 - a0 + np.pi, 2 * np.pi) - np.pi) == pytest.approx(ahead, abs=2e-3)
+        assert np.linalg.norm((push - hinge)[:2]) == pytest.approx(np.hypot(r, face + 0.012), abs=1e-3)
+        assert hover[2] > dp[:, 2].max() + 0.05 and bool(is_closed) == closed
+
+
+@pytest.mark.slow
+def test_expert_puts_the_mug_in_the_microwave_and_closes_it_libero_10_task9():
+    """The sideways insertion through the open door, then the door push, in MJX."""
+    assert _success("libero_10", 9) >= 0.5
