@@ -53,7 +53,9 @@ Primitives (one per-world stage machine; every stage has a timeout)
     then straight in to the target: as deep along u_in as the hand's body (measured on the model:
     +-3.2 cm along u_in, +-10 cm across) stays 4 mm in front of the fixture's collision points above
     the region's centre height (its top's front edge, its front panel), at the lateral offset
-    (within 4 cm of the region's centre) that lets it go deepest. The object then stands inside,
+    (within 4 cm of the region's centre) that lets it go deepest. A door open less than 90 degrees
+    leans its free end into that path: while the door's nearest point is within the hand's
+    footprint (3 cm margin across u_in, 6 cm along it) the hand is held off it across u_in. The object then stands inside,
     ahead of the hand (the mug's origin 2-4 cm inside the region's front bound); RELEASE at the
     carry height (a drop of ~2 cm to the floor), RETREAT up.
     door push ('close' a fixture with a hinged door, vertical hinge): APPROACH with the gripper
@@ -514,7 +516,7 @@ class ScriptedExpert:
             r, the door's top z above the hinge point, the hinge axis's world z sign, LIBERO's close
             threshold); the fixture's into direction u_in [3] in its root body's frame (through
             the door's opening, horizontal); the sign of q's change that closes the door; the
-            centre of the push's yaw branch. Computed with the door closed."""
+            centre of the push's yaw branch; the panel's length. Computed with the door closed."""
             root = int(m.body_rootid[body_of(fixture)])
             js = [j for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE
                   and int(m.body_rootid[m.jnt_bodyid[j]]) == root]
@@ -561,7 +563,8 @@ class ScriptedExpert:
             c0 = (y_closed + y_open) / 2
             yaw_c = min((c0 + k * np.pi for k in range(-3, 4)), key=abs)
             return (db, qa, R.T @ (hinge - d2.xpos[db]), R.T @ e3, R.T @ n3, r, face,
-                    float(pts[:, 2].max() - hinge[2]), float(np.sign(axis[2])), thr, Rr.T @ -n3, sign, yaw_c)
+                    float(pts[:, 2].max() - hinge[2]), float(np.sign(axis[2])), thr, Rr.T @ -n3, sign, yaw_c,
+                    length)
 
         def cavity(fixture, site):
             """(floor, ceiling) z of the fixture's inside about region `site`'s centre, relative to
@@ -656,6 +659,12 @@ class ScriptedExpert:
         self.door_thr = np.array([x[9] if dc else 0.0 for x, dc in zip(hd, door)], np.float32)
         self.door_sign = np.array([x[11] if dc else 1.0 for x, dc in zip(hd, door)], np.float32)
         self.door_yaw_c = np.array([x[12] if dc else 0.0 for x, dc in zip(hd, door)], np.float32)
+        # an insertion step keeps its fixture's open door off the hand's sides while carrying: the
+        # door body, hinge and panel direction (door frame) and the panel's length
+        self.side_door = np.array([x[0] if sd else 0 for x, sd in zip(hd, side)], np.int32)
+        self.side_hinge = np.array([x[2] if sd else np.zeros(3) for x, sd in zip(hd, side)], np.float32)
+        self.side_e = np.array([x[3] if sd else np.array([1.0, 0, 0]) for x, sd in zip(hd, side)], np.float32)
+        self.side_len = np.array([x[13] if sd else 0.0 for x, sd in zip(hd, side)], np.float32)
         self.obj_body = np.array([knob(s.obj)[0] if tr else x[0] if x else h[0] if dc else body_of(s.obj)
                                   for s, tr, x, h, dc in zip(self.plan, turn, dr, hd, door)], np.int32)
         self.obj_pts = np.stack([knob_cloud(s.obj) if tr else np.zeros((_MAX_POINTS, 3)) + x[2] if x
@@ -1020,6 +1029,27 @@ class ScriptedExpert:
             place_xy = jnp.where(is_side[:, None], jnp.where(to_pre[:, None], g["grip_in"] - _SIDE_PRE * u_in[:, :2],
                                                              g["grip_in"]), place_xy)
             side_there = jnp.linalg.norm(rel, axis=-1) < 0.008
+            # the open door beside the way in (less open than 90 degrees, its free end leans into
+            # the hand's path): while the door's nearest point is within the hand's footprint
+            # (+-_HAND_HALF_Y across u_in with 3 cm margin, +-_HAND_HALF_X along it with 6 cm: the
+            # hand must stay off the door, which swings shut when touched), the hand is held off it
+            # across u_in; along u_in it goes on towards grip_in
+            lat_in = jnp.stack([-u_in[:, 1], u_in[:, 0]], -1)
+            sd = jnp.asarray(self.side_door)[k]
+            sR = _quat_to_mat(d.xquat[ar, sd].astype(jnp.float32))
+            h0 = (d.xpos[ar, sd].astype(jnp.float32) + jnp.einsum("nij,nj->ni", sR, jnp.asarray(self.side_hinge)[k]))[:, :2]
+            h1 = h0 + jnp.asarray(self.side_len)[k][:, None] * jnp.einsum("nij,nj->ni", sR, jnp.asarray(self.side_e)[k])[:, :2]
+            seg = h1 - h0
+            w = jnp.clip(jnp.einsum("ni,ni->n", eef[:, :2] - h0, seg) / jnp.maximum(jnp.einsum("ni,ni->n", seg, seg), 1e-9), 0, 1)
+            near_d = h0 + w[:, None] * seg - eef[:, :2]
+            a_d = jnp.einsum("ni,ni->n", near_d, lat_in)
+            b_d = jnp.einsum("ni,ni->n", near_d, u_in[:, :2])
+            blocked = is_side & (st == TRANSPORT) & (jnp.abs(b_d) < _HAND_HALF_X + 0.06) & (jnp.abs(a_d) < _HAND_HALF_Y + 0.03)
+            keep = jnp.einsum("ni,ni->n", eef[:, :2], lat_in) - jnp.sign(a_d) * (_HAND_HALF_Y + 0.03 - jnp.abs(a_d))
+            # (towards grip_in itself, not the waypoint: the waypoint waits for the lateral alignment)
+            gin = g["grip_in"]
+            held_off = gin + lat_in * (keep - jnp.einsum("ni,ni->n", gin, lat_in))[:, None]
+            place_xy = jnp.where(blocked[:, None], held_off, place_xy)
             # A stays at its carry height inside (no lowering below it)
             release_z = jnp.where(is_side, jnp.minimum(release_z, carry_z), release_z)
             d_pre, d_push, d_hover, d_e, d_closed, d_n = self._door_push(es, g, d, st)
