@@ -55,9 +55,9 @@ Primitives (one per-world stage machine; every stage has a timeout)
     the region's centre height (its top's front edge, its front panel), at the lateral offset
     (within 4 cm of the region's centre) that lets it go deepest. A door open less than 90 degrees
     leans its free end into that path: while the door's nearest point is within the hand's
-    footprint (3 cm margin across u_in, 6 cm along it) the hand is held off it across u_in. The object then stands inside,
-    ahead of the hand (the mug's origin 2-4 cm inside the region's front bound); RELEASE at the
-    carry height (a drop of ~2 cm to the floor), RETREAT up.
+    footprint (3 cm margin across u_in, 6 cm along it) the hand is held off it across u_in. The
+    object then stands inside, ahead of the hand (the mug's origin about 2 cm inside the region's
+    front bound); RELEASE at the carry height (a drop of ~2 cm to the floor), RETREAT up.
     door push ('close' a fixture with a hinged door, vertical hinge): APPROACH with the gripper
     closed above a point 4 cm outside the door's outer face at 3/4 of its length, clearing the
     door's top (the hand rises straight up first: it may start inside the door's swept sector),
@@ -803,11 +803,11 @@ class ScriptedExpert:
         if self.has_door:  # a sideways insertion: the fixture's into direction and its inside's floor / ceiling
             side = jnp.asarray(self.is_side)[k]
             sr = jnp.asarray(self.side_root)[k]
-            u_in = jnp.einsum("nij,nj->ni", _quat_to_mat(d.xquat[ar, sr].astype(jnp.float32)), jnp.asarray(self.side_u)[k])
+            rR = _quat_to_mat(d.xquat[ar, sr].astype(jnp.float32))
+            u_in = jnp.einsum("nij,nj->ni", rR, jnp.asarray(self.side_u)[k])
             u_in = u_in.at[:, 2].set(0.0)
             u_in = u_in / jnp.maximum(jnp.linalg.norm(u_in, axis=-1, keepdims=True), 1e-9)
             floor = spos[:, 2] + jnp.asarray(self.cav_floor)[k]
-            rR = _quat_to_mat(d.xquat[ar, sr].astype(jnp.float32))
             grip_in = d.xpos[ar, sr].astype(jnp.float32) + jnp.einsum("nij,nj->ni", rR, jnp.asarray(self.side_pt)[k])
             out |= dict(u_in=u_in, ceil=spos[:, 2] + jnp.asarray(self.cav_ceil)[k], grip_in=grip_in[:, :2],
                         surface=jnp.where(side, floor, surface), clear=jnp.where(side, floor, clear))
@@ -1016,7 +1016,7 @@ class ScriptedExpert:
             s_grip, s_yaw = self._side_grasp(es, g)
             gpt = jnp.where(is_side[:, None], s_grip, gpt)
             gyaw = jnp.where(is_side, s_yaw, gyaw)
-            hover_pt = jnp.where(is_side[:, None], s_grip + jnp.stack([jnp.zeros(n), jnp.zeros(n), es.hover], -1), hover_pt)
+            hover_pt = jnp.where(is_side[:, None], s_grip.at[:, 2].add(es.hover), hover_pt)
             lo_b = g["surface"] + 0.006
             hi_b = g["ceil"] - (g["top"] - bottom) - 0.006
             side_bottom = jnp.where(hi_b > lo_b, (lo_b + hi_b) / 2, lo_b)
