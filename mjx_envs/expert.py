@@ -146,6 +146,7 @@ import numpy as np
 from flax import struct
 
 from mjx_envs.predicates import ARTICULATION
+from mjx_envs.scene import _subtree_bodies
 from mjx_envs.tasks import get_task
 
 __all__ = ["ScriptedExpert", "ExpertState", "supported", "expert_policy", "plan_for_goal", "STAGES"]
@@ -365,14 +366,6 @@ def _object_cloud(m, d, geoms, body: int, rng: np.random.Generator, max_points: 
     return out
 
 
-def _ancestors(m: mujoco.MjModel, b: int) -> list[int]:
-    out = []
-    while b > 0:
-        b = int(m.body_parentid[b])
-        out.append(b)
-    return out
-
-
 def _quat_mul(a, b):
     aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
@@ -510,13 +503,14 @@ class ScriptedExpert:
             return root, Rr.T @ (face - d.xpos[root]), Rr.T @ u
 
         def hinged_door(fixture, inside_site):
-            """The door of a hinged fixture, in the door body's frame (constant while it swings):
-            (door body, qpos address, hinge point [3], the panel's direction from the hinge [3], its
-            outer face normal [3], the contact radius r, the outer face's offset along the normal at
-            r, the door's top z above the hinge point, the hinge axis's world z sign, LIBERO's close
-            threshold); the fixture's into direction u_in [3] in its root body's frame (through
-            the door's opening, horizontal); the sign of q's change that closes the door; the
-            centre of the push's yaw branch; the panel's length. Computed with the door closed."""
+            """The door of a hinged fixture, computed with the door closed. In the door body's frame
+            (constant while it swings): body, qadr, hinge (point [3]), e (the panel's direction from
+            the hinge [3]), n (its outer face normal [3]); r (the push's contact radius), face (the
+            outer face's offset along n at r), top (the door's top z above the hinge), length (the
+            panel's), az (the hinge axis's world z sign), thr (LIBERO's close threshold), sign (of
+            the q change that closes the door), yaw_c (the centre of the push's yaw branch); and u_in
+            [3], the fixture's horizontal into direction through the opening, in its root body's
+            frame."""
             root = int(m.body_rootid[body_of(fixture)])
             js = [j for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE
                   and int(m.body_rootid[m.jnt_bodyid[j]]) == root]
@@ -534,7 +528,7 @@ class ScriptedExpert:
             axis = R @ m.jnt_axis[j]
             if abs(axis[2]) < 0.99:
                 raise ValueError(f"ScriptedExpert: {fixture}'s door hinge is not vertical (axis {axis})")
-            sub = {b for b in range(m.nbody) if b == db or any(p == db for p in _ancestors(m, b))}
+            sub = set(_subtree_bodies(m, db))
             door = [g for g in range(m.ngeom) if int(m.geom_bodyid[g]) in sub and collides(g)]
             pts = np.concatenate([_geom_points(m, d2, g) for g in door])
             rel = (pts - hinge)[:, :2]
@@ -542,7 +536,7 @@ class ScriptedExpert:
             # handle would skew the principal axis of all the door's points), towards the points
             big = max(door, key=lambda g: float(np.ptp(_geom_points(m, d2, g)[:, :2], axis=0).max()))
             bp = _geom_points(m, d2, big)[:, :2]
-            w, v = np.linalg.eigh(np.cov(bp.T))
+            _, v = np.linalg.eigh(np.cov(bp.T))
             e = v[:, -1] * np.sign(v[:, -1] @ rel.mean(0))
             nrm = np.array([-e[1], e[0]])
             inside = d2.site_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, inside_site)][:2] - hinge[:2]
@@ -562,9 +556,9 @@ class ScriptedExpert:
             y_open = y_closed - sign * float(np.sign(axis[2])) * float(m.jnt_range[j][1] - m.jnt_range[j][0])
             c0 = (y_closed + y_open) / 2
             yaw_c = min((c0 + k * np.pi for k in range(-3, 4)), key=abs)
-            return (db, qa, R.T @ (hinge - d2.xpos[db]), R.T @ e3, R.T @ n3, r, face,
-                    float(pts[:, 2].max() - hinge[2]), float(np.sign(axis[2])), thr, Rr.T @ -n3, sign, yaw_c,
-                    length)
+            return dict(body=db, qadr=qa, hinge=R.T @ (hinge - d2.xpos[db]), e=R.T @ e3, n=R.T @ n3, r=r, face=face,
+                        top=float(pts[:, 2].max() - hinge[2]), length=length, az=float(np.sign(axis[2])), thr=thr,
+                        sign=sign, yaw_c=yaw_c, u_in=Rr.T @ -n3)
 
         def cavity(fixture, site):
             """(floor, ceiling) z of the fixture's inside about region `site`'s centre, relative to
@@ -643,29 +637,24 @@ class ScriptedExpert:
         self.has_door = bool(self.is_side.any() or self.is_door.any())
         self.side_root = np.array([int(m.body_rootid[body_of(zone_sites[s.target].target)]) if sd else 0
                                    for s, sd in zip(self.plan, side)], np.int32)
-        self.side_u = np.array([x[10] if sd else np.array([1.0, 0, 0]) for x, sd in zip(hd, side)], np.float32)
-        self.side_pt = np.array([side_point(zone_sites[s.target].target, zone_sites[s.target].site, x[10])
+        self.side_u = np.array([x["u_in"] if sd else np.array([1.0, 0, 0]) for x, sd in zip(hd, side)], np.float32)
+        self.side_pt = np.array([side_point(zone_sites[s.target].target, zone_sites[s.target].site, x["u_in"])
                                  if sd else np.zeros(3) for s, sd, x in zip(self.plan, side, hd)], np.float32)
         self.cav_floor = np.array([c[0] for c in cav], np.float32)
         self.cav_ceil = np.array([c[1] for c in cav], np.float32)
-        self.door_qadr = np.array([x[1] if dc else 0 for x, dc in zip(hd, door)], np.int32)
-        self.door_hinge = np.array([x[2] if dc else np.zeros(3) for x, dc in zip(hd, door)], np.float32)
-        self.door_e = np.array([x[3] if dc else np.array([1.0, 0, 0]) for x, dc in zip(hd, door)], np.float32)
-        self.door_n = np.array([x[4] if dc else np.array([0.0, 1, 0]) for x, dc in zip(hd, door)], np.float32)
-        self.door_r = np.array([x[5] if dc else 0.0 for x, dc in zip(hd, door)], np.float32)
-        self.door_face = np.array([x[6] if dc else 0.0 for x, dc in zip(hd, door)], np.float32)
-        self.door_top = np.array([x[7] if dc else 0.0 for x, dc in zip(hd, door)], np.float32)
-        self.door_az = np.array([x[8] if dc else 1.0 for x, dc in zip(hd, door)], np.float32)
-        self.door_thr = np.array([x[9] if dc else 0.0 for x, dc in zip(hd, door)], np.float32)
-        self.door_sign = np.array([x[11] if dc else 1.0 for x, dc in zip(hd, door)], np.float32)
-        self.door_yaw_c = np.array([x[12] if dc else 0.0 for x, dc in zip(hd, door)], np.float32)
-        # an insertion step keeps its fixture's open door off the hand's sides while carrying: the
-        # door body, hinge and panel direction (door frame) and the panel's length
-        self.side_door = np.array([x[0] if sd else 0 for x, sd in zip(hd, side)], np.int32)
-        self.side_hinge = np.array([x[2] if sd else np.zeros(3) for x, sd in zip(hd, side)], np.float32)
-        self.side_e = np.array([x[3] if sd else np.array([1.0, 0, 0]) for x, sd in zip(hd, side)], np.float32)
-        self.side_len = np.array([x[13] if sd else 0.0 for x, sd in zip(hd, side)], np.float32)
-        self.obj_body = np.array([knob(s.obj)[0] if tr else x[0] if x else h[0] if dc else body_of(s.obj)
+        # door_<key>: hinged_door's values for the steps with a door (a push reads all of them, an
+        # insertion keeps the door off the hand's sides while carrying); placeholders elsewhere
+
+        def col(key, default, dtype=np.float32):
+            return np.array([x[key] if x else default for x in hd], dtype)
+
+        self.door_body, self.door_qadr = col("body", 0, np.int32), col("qadr", 0, np.int32)
+        self.door_hinge, self.door_e, self.door_n = col("hinge", np.zeros(3)), col("e", [1.0, 0, 0]), col("n", [0.0, 1, 0])
+        self.door_r, self.door_face = col("r", 0.0), col("face", 0.0)
+        self.door_top, self.door_length = col("top", 0.0), col("length", 0.0)
+        self.door_az, self.door_thr, self.door_sign = col("az", 1.0), col("thr", 0.0), col("sign", 1.0)
+        self.door_yaw_c = col("yaw_c", 0.0)
+        self.obj_body = np.array([knob(s.obj)[0] if tr else x[0] if x else h["body"] if dc else body_of(s.obj)
                                   for s, tr, x, h, dc in zip(self.plan, turn, dr, hd, door)], np.int32)
         self.obj_pts = np.stack([knob_cloud(s.obj) if tr else np.zeros((_MAX_POINTS, 3)) + x[2] if x
                                  else np.zeros((_MAX_POINTS, 3)) if dc else cloud(s.obj)
@@ -886,7 +875,7 @@ class ScriptedExpert:
     def _door_push(self, es, g, d, st):
         """Hinged door push (door steps): (pre-push point [N, 3], the push target [N, 3], its hover
         point [N, 3], the closing axis's direction along the panel [N, 3], the door closed by
-        LIBERO's test [N]). The contact is the fingers on the outer face at 3/4 of the panel's
+        LIBERO's test [N], the outer face normal [N, 3]). The contact is the fingers on the outer face at 3/4 of the panel's
         length, 3.5 cm below the door's top (the hand above it clears the fixture's top); the target
         runs _DOOR_LEAD ahead of the door along its arc, capped _DOOR_OVER past the threshold."""
         k = g["k"]
@@ -1008,10 +997,9 @@ class ScriptedExpert:
         is_side = jnp.asarray(self.is_side)[k]
         is_door = jnp.asarray(self.is_door)[k]
         if self.has_door:
-            # sideways insertion: the handle grasp approached straight along u_in from _SIDE_BACK
-            # behind; A carried with its bottom in the middle of the band between the inside's floor
-            # and its ceiling less A's height, first to a waypoint _SIDE_PRE in front of its target
-            # until it is in line with it, then straight in
+            # sideways insertion: the handle grasp from above (hover, then straight down); A carried
+            # with its bottom in the middle of the band between the inside's floor and its ceiling
+            # less A's height
             u_in = g["u_in"]
             s_grip, s_yaw = self._side_grasp(es, g)
             gpt = jnp.where(is_side[:, None], s_grip, gpt)
@@ -1035,10 +1023,10 @@ class ScriptedExpert:
             # hand must stay off the door, which swings shut when touched), the hand is held off it
             # across u_in; along u_in it goes on towards grip_in
             lat_in = jnp.stack([-u_in[:, 1], u_in[:, 0]], -1)
-            sd = jnp.asarray(self.side_door)[k]
+            sd = jnp.asarray(self.door_body)[k]
             sR = _quat_to_mat(d.xquat[ar, sd].astype(jnp.float32))
-            h0 = (d.xpos[ar, sd].astype(jnp.float32) + jnp.einsum("nij,nj->ni", sR, jnp.asarray(self.side_hinge)[k]))[:, :2]
-            h1 = h0 + jnp.asarray(self.side_len)[k][:, None] * jnp.einsum("nij,nj->ni", sR, jnp.asarray(self.side_e)[k])[:, :2]
+            h0 = (d.xpos[ar, sd].astype(jnp.float32) + jnp.einsum("nij,nj->ni", sR, jnp.asarray(self.door_hinge)[k]))[:, :2]
+            h1 = h0 + jnp.asarray(self.door_length)[k][:, None] * jnp.einsum("nij,nj->ni", sR, jnp.asarray(self.door_e)[k])[:, :2]
             seg = h1 - h0
             w = jnp.clip(jnp.einsum("ni,ni->n", eef[:, :2] - h0, seg) / jnp.maximum(jnp.einsum("ni,ni->n", seg, seg), 1e-9), 0, 1)
             near_d = h0 + w[:, None] * seg - eef[:, :2]
