@@ -4,7 +4,9 @@
 
 One env, every world perturbed on one axis at a time (fixed parameters, no LIBERO-Plus sources needed;
 the noise row mixes all 50 noise ids over the worlds), median env-step time of `--steps` steps after a
-warm-up. Prints a table, writes JSON (`--json`).
+warm-up. The rows `slots_parked` and `slots_add5` run the scene with the layout axis's 5 distractor
+slots (all parked; all 5 placed, which needs the LIBERO-Plus wheel for the places). Prints a table,
+writes JSON (`--json`).
 """
 
 from __future__ import annotations
@@ -40,6 +42,12 @@ def axis_items(t, axis: str, n: int) -> list[dict]:
             v = dict(background_seed=i)
         elif axis == "noise":
             v = dict(noise_id=1 + i % 50)
+        elif axis == "slots_parked":
+            return [{} for _ in range(n)]
+        elif axis == "slots_add5":
+            v = {"kind": "add", "distractors": P.sample_distractors(t, 5, r)}
+            out.append(P.params_for(t, "layout", v, 5, r))
+            continue
         elif axis == "layout":
             g = len(t.group_names)
             v = dict(shift_m=[0.02] * g, shift_angle=list(r.uniform(0, 6.28, g)))
@@ -56,7 +64,8 @@ def main(argv=None) -> int:
     ap.add_argument("--worlds", type=int, default=50)
     ap.add_argument("--image-size", type=int, default=224)
     ap.add_argument("--steps", type=int, default=5)
-    ap.add_argument("--axes", nargs="+", default=["none", "camera", "light", "background", "noise", "layout"])
+    ap.add_argument("--axes", nargs="+", default=["none", "camera", "light", "background", "noise", "layout",
+                                                  "slots_parked", "slots_add5"])
     ap.add_argument("--bundle", default=None)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -69,7 +78,18 @@ def main(argv=None) -> int:
                         bundle=args.bundle)
     rows = []
     a = np.zeros((n, 7), np.float32)
+    plain, slotted = env, None
     for axis in args.axes:
+        if axis.startswith("slots_"):
+            if slotted is None:
+                from mjx_envs.scene import task_scene
+
+                scene, st = task_scene(args.suite, args.task, args.bundle, distractors=True)
+                slotted = mjx_envs.make(args.suite, args.task, num_worlds=n, image_size=args.image_size,
+                                        render=True, scene=scene, init_states=st)
+            env = slotted
+        else:
+            env = plain
         pert = P.stack(axis_items(env.targets, axis, n), env.targets)
         s, o = env.reset(0, np.arange(n) % env.n_init, perturb=pert)
         t0 = time.perf_counter()

@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from mjx_envs import evaluation as E
-from mjx_envs.perturb import AXES, LEVELS
+from mjx_envs.perturb import AXES, LAYOUT_KINDS, LEVELS
 
 
 def parser() -> argparse.ArgumentParser:
@@ -40,6 +40,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--robot-init", default="libero_plus", choices=("libero_plus", "joints"),
                     help="robot axis: libero_plus = as upstream (init-state joints, the perturbed init_qpos drives "
                          "the controller's reset pose and null space); joints = also start the joints there")
+    ap.add_argument("--layout", default="mixed", choices=LAYOUT_KINDS,
+                    help="layout axis: shift (placement groups moved by LEVEL cm), add (LEVEL stand-in objects at "
+                         "LIBERO-Plus's added-object places), mixed (one of the two per episode, as LIBERO-Plus mixes them)")
     ap.add_argument("--render", default="auto", choices=("auto", "always", "never"),
                     help="auto: render only for image policies (forewam) or --video")
     ap.add_argument("--no-progress", action="store_true")
@@ -54,7 +57,7 @@ def main(argv=None) -> int:
         num_wait=args.wait_steps, seed=args.seed, out=args.out, video=args.video, resume=args.resume,
         image_size=args.image_size, tasks=tuple(args.tasks) if args.tasks else None,
         plus_categories=tuple(args.plus_categories) if args.plus_categories else None, bundle=args.bundle,
-        text_cache=args.text_cache, render=args.render, robot_init=args.robot_init, progress=not args.no_progress)
+        text_cache=args.text_cache, render=args.render, robot_init=args.robot_init, layout=args.layout, progress=not args.no_progress)
     try:
         E.run_evaluation(cfg)
     except ValueError as e:

@@ -66,7 +66,8 @@ Episode bookkeeping in :class:`State` (all [N])
 
 Perturbations (LIBERO-Plus's axes, ``mjx_envs.perturb``)
     ``reset(..., perturb=P)`` takes a per-world :class:`~mjx_envs.perturb.Perturbation` and keeps it in
-    ``State.perturb``: robot-init offsets and layout shifts act in ``reset_fn``; the agentview pose
+    ``State.perturb``: robot-init offsets, layout shifts and placed distractors act in ``reset_fn``
+    (distractor slots that are off are pinned at their parked pose after every step); the agentview pose
     (``cam_xpos/cam_xmat``), the lights (per-world ``light_*`` model fields and ``light_xpos/xdir``)
     and the background materials (``mat_texid/mat_rgba``) act in ``render``; the sensor noise
     (``mjx_envs.corruptions``) is applied to the agentview image in ``observe`` with a key per
@@ -272,6 +273,10 @@ class LiberoEnv:
             raise ValueError(f"model has no body {EEF_BODY!r}")
         self._fix = {k: np.asarray(v) for k, v in fixture_placement_arrays(m, info).items()}
         self.targets = _perturb.Targets.from_model(m, info)
+        # distractor slots (scene.PortSettings.distractors): free-joint qpos [K, 7] / dof [K, 6] addresses
+        slot_j = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, o.free_joint) for o in info.distractors]
+        self._slot_qadr = np.array([m.jnt_qposadr[j] + np.arange(7) for j in slot_j], np.int32).reshape(-1, 7)
+        self._slot_dadr = np.array([m.jnt_dofadr[j] + np.arange(6) for j in slot_j], np.int32).reshape(-1, 6)
         self._static_geoms = _static_fixture_geoms(m, self._fix["body_id"])
 
         rows = np.asarray(self.task.init_states() if init_states is None else init_states, np.float64)
@@ -384,6 +389,8 @@ class LiberoEnv:
             if self.robot_init_joints:
                 qpos = qpos.at[arm].add(dq)
             bp, qpos = self._apply_layout(bp, qpos, pt.shift, pt.fixture_shift)
+            if len(self._slot_qadr):
+                qpos = qpos.at[self._slot_qadr].set(pt.distractor_pose.astype(qpos.dtype))
             d = t.replace(qpos=qpos, qvel=params.init_qvel[iid], time=params.init_time[iid],
                           ctrl=jnp.zeros_like(t.ctrl), act=jnp.zeros_like(t.act),
                           qacc_warmstart=jnp.zeros_like(t.qacc_warmstart))
@@ -415,6 +422,8 @@ class LiberoEnv:
             return self.ctl.control_step(self._model(params, bp, bq), d, cs, a)
 
         d, cs, od = jax.vmap(world)(state.body_pos, state.body_quat, state.data, state.ctrl, actions)
+        if len(self._slot_qadr):
+            d = self._pin_parked(d, state.perturb)
         goal, _ = jax.vmap(self.preds.evaluate)(d, jnp.arange(n, dtype=jnp.int32))
         finite = (jnp.all(jnp.isfinite(d.qpos), axis=1) & jnp.all(jnp.isfinite(d.qvel), axis=1)
                   & jnp.all(jnp.isfinite(od.qpos), axis=1))
@@ -436,6 +445,15 @@ class LiberoEnv:
         done = state.done | success | failed | (step >= self.horizon)
         new = state.replace(data=d, ctrl=cs, step=step, goal=goal, success=success, done=done, failed=failed)
         return new, self.observe(params, state.body_pos, state.body_quat, od, state.perturb, self._noise_keys(new))
+
+    def _pin_parked(self, d, pt: _perturb.Perturbation):
+        """Distractor slots that are off go back to their parked pose at rest (else they would fall
+        for the whole episode and, reaching the floor, add contacts)."""
+        on = pt.distractor_on
+        qa, da = jnp.asarray(self._slot_qadr), jnp.asarray(self._slot_dadr)
+        q = jnp.where(on[..., None], d.qpos[:, qa], pt.distractor_pose.astype(d.qpos.dtype))
+        v = jnp.where(on[..., None], d.qvel[:, da], 0.0)
+        return d.replace(qpos=d.qpos.at[:, qa].set(q), qvel=d.qvel.at[:, da].set(v))
 
     @staticmethod
     def _noise_keys(state: State) -> jax.Array:

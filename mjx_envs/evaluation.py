@@ -69,6 +69,7 @@ class EvalConfig:
     bundle: str | None = None  # folder of ported scenes (bench/env_throughput.py export-bundle)
     text_cache: str | None = None  # forewam policies: instruction embeddings (python -m forewam_jax.text embed)
     robot_init: str = "libero_plus"  # libero_plus: dq acts through the controller (as upstream); joints: also start there
+    layout: str = "mixed"  # layout axis: mixed (shift or added objects per episode, as LIBERO-Plus), shift, add
     render: str = "auto"  # auto: images only if the policy needs them or videos are written; always; never
     progress: bool = True
 
@@ -88,6 +89,8 @@ class EvalConfig:
             raise ValueError(f"--video must be >= 0, got {self.video}")
         if self.robot_init not in ("libero_plus", "joints"):
             raise ValueError(f"--robot-init must be libero_plus or joints, got {self.robot_init!r}")
+        if self.layout not in P.LAYOUT_KINDS:
+            raise ValueError(f"--layout must be one of {P.LAYOUT_KINDS}, got {self.layout!r}")
         if self.render not in ("auto", "always", "never"):
             raise ValueError(f"--render must be auto, always or never, got {self.render!r}")
         if self.render == "never" and self.video:
@@ -114,6 +117,7 @@ class EpisodeSpec:
     instruction: str
     init_row: np.ndarray | None = None  # LIBERO-Plus layout tasks: their own init state
     skip_reason: str = ""
+    distractors: bool = False  # runs in the scene with distractor slots (layout axis)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -125,7 +129,9 @@ def _suites(cfg: EvalConfig) -> tuple[str, ...]:
     return (cfg.suite,)
 
 
-def plan_episodes(cfg: EvalConfig, targets_for: Callable[[str, int], P.Targets]) -> list[EpisodeSpec]:
+def plan_episodes(cfg: EvalConfig, targets_for: Callable[..., P.Targets]) -> list[EpisodeSpec]:
+    """Every episode of the run, in order. ``targets_for(suite, task, distractors)``: the
+    :class:`~mjx_envs.perturb.Targets` of a task's scene (with distractor slots if asked)."""
     """All episodes of the run, in execution order (grouped by suite and task)."""
     out: list[EpisodeSpec] = []
     task_ids = cfg.tasks if cfg.tasks is not None else tuple(range(10))
@@ -141,34 +147,40 @@ def plan_episodes(cfg: EvalConfig, targets_for: Callable[[str, int], P.Targets])
                 plus = [p for p in libero_plus.load_tasks(suite) if p.base_task == t and p.category in cats]
                 if not plus:
                     continue
-                tg = targets_for(suite, t)
                 for p in plus:
                     ok, why = P.supported_plus(p)
                     rng = P.episode_rng(cfg.seed, p.category, suite, t, p.task_id)
-                    params = P.from_plus_task(tg, p, rng) if ok else {}
-                    row = None
+                    dist = bool(p.category == "layout" and p.added_objects)
+                    row = added = None
                     if ok and p.category == "layout" and p.own_init:
                         row = libero_plus.plus_init_states(p)[0]
+                        if dist:  # the added objects' poses place our stand-ins; the rest is the base layout
+                            row, added = libero_plus.split_added_objects(
+                                p, row, targets_for(suite, t, True).init_state_len)
+                    params = P.from_plus_task(targets_for(suite, t, dist), p, rng, added) if ok else {}
                     out.append(EpisodeSpec(key=f"libero_plus/{p.name}", suite=suite, task=t, episode=p.task_id,
                                            init_id=0, axis=p.category, level=P.plus_level(p), params=params,
-                                           instruction=p.instruction, init_row=row, skip_reason=why))
+                                           instruction=p.instruction, init_row=row, skip_reason=why,
+                                           distractors=dist))
         return out
     axes = ("none",) if cfg.perturb == "none" else (P.AXES if cfg.perturb == "all" else (cfg.perturb,))
     for suite in _suites(cfg):
         tasks = get_suite(suite)
         for t in task_ids:
-            tg = targets_for(suite, t) if axes != ("none",) else None
             for axis in axes:
+                # layout episodes that may add objects run in the scene with distractor slots
+                dist = axis == "layout" and cfg.layout != "shift"
+                tg = targets_for(suite, t, dist) if axis != "none" else None
                 for e in range(cfg.episodes_per_task):
                     params, level, instr = {}, None, tasks[t].language
                     if axis != "none":
                         level = cfg.level
                         params = P.sample(tg, axis, level, P.episode_rng(cfg.seed, axis, suite, t, e),
-                                          suite=suite, task=t)
+                                          suite=suite, task=t, layout=cfg.layout)
                         instr = params["values"].get("instruction", instr)
                     key = f"{suite}/{t}/{axis}" + (f"/L{level}" if level else "") + f"/{e}"
                     out.append(EpisodeSpec(key=key, suite=suite, task=t, episode=e, init_id=e % 50, axis=axis,
-                                           level=level, params=params, instruction=instr))
+                                           level=level, params=params, instruction=instr, distractors=dist))
     return out
 
 
@@ -528,18 +540,20 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
 
     from mjx_envs.scene import task_scene
 
-    scenes: dict[tuple[str, int], tuple] = {}  # one scene load per task, for planning and the env
-    targets_cache: dict[tuple[str, int], P.Targets] = {}
+    scenes: dict[tuple[str, int, bool], tuple] = {}  # one scene load per task (and slots), for planning and the env
+    targets_cache: dict[tuple[str, int, bool], P.Targets] = {}
 
-    def scene_for(suite, task):
-        if (suite, task) not in scenes:
-            scenes[(suite, task)] = task_scene(suite, task, cfg.bundle)
-        return scenes[(suite, task)]
+    def scene_for(suite, task, distractors=False):
+        k = (suite, task, bool(distractors))
+        if k not in scenes:
+            scenes[k] = task_scene(suite, task, cfg.bundle, distractors=bool(distractors))
+        return scenes[k]
 
-    def targets_for(suite, task):
-        if (suite, task) not in targets_cache:
-            targets_cache[(suite, task)] = P.Targets.from_model(*scene_for(suite, task)[0])
-        return targets_cache[(suite, task)]
+    def targets_for(suite, task, distractors=False):
+        k = (suite, task, bool(distractors))
+        if k not in targets_cache:
+            targets_cache[k] = P.Targets.from_model(*scene_for(*k)[0])
+        return targets_cache[k]
 
     specs = plan_episodes(cfg, targets_for)
     todo = [s for s in specs if s.key not in done]
@@ -566,10 +580,10 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
             fout.flush()
             os.fsync(fout.fileno())
 
-        groups: dict[tuple[str, int], list[EpisodeSpec]] = {}
+        groups: dict[tuple[str, int, bool], list[EpisodeSpec]] = {}
         for s in todo:
-            groups.setdefault((s.suite, s.task), []).append(s)
-        for (suite, task), group in groups.items():
+            groups.setdefault((s.suite, s.task, s.distractors), []).append(s)
+        for (suite, task, dist), group in groups.items():
             ok, why = policy.supports(suite, task) if hasattr(policy, "supports") else (True, "")
             if not ok:
                 for s in group:
@@ -587,8 +601,9 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
             extra = [s.init_row for s in group if s.init_row is not None]
             n = min(cfg.num_worlds, len(group))
             tb = time.time()
-            env = _make_env(cfg, scene_for(suite, task), suite, task, n, extra, image_size, render)
-            timing = {"suite": suite, "task": task, "worlds": n, "episodes": len(group),
+            env = _make_env(cfg, scene_for(suite, task, dist), suite, task, n, extra, image_size, render)
+            timing = {"suite": suite, "task": task, "distractor_slots": len(env.info.distractors), "worlds": n,
+                      "episodes": len(group),
                       "env_build_s": round(time.time() - tb, 2), "batch_s": [], "env_steps": 0}
             timings.append(timing)
             k = 0
@@ -619,7 +634,7 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
                 bar.set_postfix(success=f"{100 * n_succ / max(n_run, 1):.1f}%",
                                 eps_per_s=f"{(n_run - n_run0) / max(el, 1e-9):.2f}")
             del env
-            scenes.pop((suite, task), None)
+            scenes.pop((suite, task, dist), None)
     bar.close()
     records = list(_read_done(jsonl).values())
     keys = {s.key for s in specs}

@@ -30,6 +30,7 @@ Compare with the real LIBERO via ``reference_mismatch`` / ``reference_model_diff
 from __future__ import annotations
 
 import copy
+import functools
 import hashlib
 import json
 import math
@@ -79,6 +80,64 @@ _MESH_VERSION = 3  # bump when the mesh rewrite/decimation changes (shared mesh 
 # LIBERO's MountedPanda / OnTheGroundPanda init_qpos (also the OSC nullspace target).
 INIT_QPOS = (0.0, -1.61037389e-01, 0.0, -2.44459747e00, 0.0, 2.22675220e00, math.pi / 4)
 POLICY_CAMERAS = ("agentview", "robot0_eye_in_hand")
+# Distractor slots (PortSettings.distractors). LIBERO-Plus adds 1..5 objects of 13 grocery
+# categories (bottles, boxes, cans, a bag) whose meshes are not on PyPI; LIBERO's own objects stand
+# in for them: the first DISTRACTOR_SLOTS of this list that the task does not use (groceries first),
+# each resting as LIBERO's init states hold that category (``distractor_rest_quat``).
+DISTRACTOR_SLOTS = 5
+DISTRACTOR_POOL = (
+    "ketchup", "cream_cheese", "tomato_sauce", "salad_dressing", "butter", "alphabet_soup", "bbq_sauce",
+    "chocolate_pudding", "orange_juice", "milk", "cookies", "glazed_rim_porcelain_ramekin", "red_coffee_mug",
+    "white_yellow_mug", "black_book", "moka_pot",
+)
+DISTRACTOR_PREFIX = "distractor"
+# Parked slots sit 1 m apart, high above the floor and behind the agentview camera (which looks
+# along -x from x ~ 0.66 m, within +-75 degrees of azimuth), where no geom, camera or shadow
+# reaches them; the env pins them there (no gravity drift, no contacts).
+_PARK_XYZ = (12.0, 0.0, 4.0)
+
+
+def distractor_categories(problem: Problem) -> tuple[str, ...]:
+    """The DISTRACTOR_SLOTS stand-in categories of a task: pool order, skipping categories the
+    task's objects or fixtures use."""
+    used = {c.lower() for _, c in problem.objects + problem.fixtures}
+    out = tuple(c for c in DISTRACTOR_POOL if c not in used)[:DISTRACTOR_SLOTS]
+    if len(out) < DISTRACTOR_SLOTS:
+        raise ValueError(f"only {len(out)} distractor categories left for {problem.problem_name}")
+    return out
+
+
+@functools.lru_cache(maxsize=None)
+def _rest_quats() -> dict[str, tuple[float, ...]]:
+    """category -> the orientation (wxyz) LIBERO's init states give it (first task and state that
+    has it; LIBERO's sampler puts a category at one fixed orientation, yaw included, in all of them)."""
+    from mjx_envs.tasks import SUITES as _SUITES, get_suite
+
+    out: dict[str, tuple[float, ...]] = {}
+    for suite in _SUITES:
+        for t in get_suite(suite):
+            row = np.asarray(t.init_states())[0]
+            k = 0
+            for _, cat in t.problem().objects:
+                if cat in NO_FREE_JOINT:
+                    continue
+                out.setdefault(cat, tuple(float(x) for x in row[1 + 9 + 7 * k + 3:1 + 9 + 7 * k + 7]))
+                k += 1
+    return out
+
+
+def distractor_rest_quat(category: str) -> tuple[float, ...]:
+    """How a stand-in rests (wxyz): as LIBERO's init states hold that category."""
+    q = _rest_quats().get(category)
+    if q is None:
+        raise ValueError(f"distractor category {category!r} is in no LIBERO init state (its resting pose is unknown)")
+    return q
+
+
+def distractor_park(slot: int, category: str) -> tuple[float, ...]:
+    """Parked pose (pos + quat wxyz) of distractor slot ``slot``: at rest orientation."""
+    x, y, z = _PARK_XYZ
+    return (x + float(slot), y, z) + distractor_rest_quat(category)
 ARM_DAMPING = (0.1, 0.1, 0.1, 0.1, 0.1, 0.01, 0.01)
 
 # robosuite MUJOCO_NAMED_ATTRIBUTES: attributes that hold names and get the prefix.
@@ -129,10 +188,17 @@ class PortSettings:
     # (``mjx_envs.perturb``) without rebuilding the model. Render-only; physics unchanged.
     background_bank: bool = True
     background_px: int = 128
+    # Distractor slots for the layout perturbation (LIBERO-Plus's added objects): DISTRACTOR_SLOTS
+    # extra free objects (categories from DISTRACTOR_POOL absent from the task), parked out of
+    # sight; ``mjx_envs.perturb`` places them per world. Off: the task's own scene, as LIBERO.
+    distractors: bool = False
 
     def cache_fields(self) -> dict:
-        return {"max_faces": self.max_faces, "texture_px": self.texture_px,
-                "background_bank": self.background_bank, "background_px": self.background_px}
+        out = {"max_faces": self.max_faces, "texture_px": self.texture_px,
+               "background_bank": self.background_bank, "background_px": self.background_px}
+        if self.distractors:  # keys of scenes without distractor slots are unchanged
+            out["distractors"] = [DISTRACTOR_SLOTS, list(DISTRACTOR_POOL)]
+        return out
 
 
 @dataclass(frozen=True)
@@ -211,10 +277,16 @@ class SceneInfo:
     cache_key: str
     state_sites: tuple[tuple[str, str, str], ...] = ()  # (fixture, predicate, site) e.g. burner shown when 'turnon'
     port_stats: dict = field(default_factory=dict)
+    # distractor slots (PortSettings.distractors): not part of LIBERO's state layout (the qpos
+    # maps skip them); parked at ``distractor_park`` [K, 7] (pos + quat wxyz) unless placed
+    distractors: tuple[ObjectInfo, ...] = ()
+    distractor_park: tuple[tuple[float, ...], ...] = ()
 
     @property
     def init_state_len(self) -> int:
-        return 1 + self.nq + self.nv
+        """Length of a LIBERO init-state row: ``1 + nq + nv`` of LIBERO's model (ours less the
+        distractor slots)."""
+        return 1 + len(self.qpos_from_libero) + len(self.qvel_from_libero)
 
     def object(self, name: str) -> ObjectInfo:
         for o in self.objects + self.fixtures:
@@ -467,9 +539,10 @@ def _fixture_placements(problem: Problem, arena: ArenaSpec, objs: dict[str, _Obj
     return out
 
 
-def compose_xml(problem: Problem) -> tuple[str, dict]:
+def compose_xml(problem: Problem, distractors: bool = False) -> tuple[str, dict]:
     """The full MJCF of a task (absolute asset paths, LIBERO's fixture XML-default poses) and
-    composition facts (objects, fixtures, placements)."""
+    composition facts (objects, fixtures, placements; ``distractors``: the parked distractor
+    slots, appended last so that LIBERO's joints keep their qpos addresses)."""
     arena = arena_for(problem.problem_name)
     world = ET.fromstring(_BASE_XML)
     arena_xml = _arena(arena, problem)
@@ -488,7 +561,17 @@ def compose_xml(problem: Problem) -> tuple[str, dict]:
         _merge_assets(world, o.xml)
         world.find("worldbody").append(o.body)
     placements = _fixture_placements(problem, arena, objs)
-    facts = {"arena": arena, "objects": ordered, "placements": placements}
+    extra = []
+    if distractors:
+        for i, cat in enumerate(distractor_categories(problem)):
+            o = _object(f"{DISTRACTOR_PREFIX}{i}", cat, is_fixture=False)
+            park = distractor_park(i, cat)
+            o.body.set("pos", _fmt(park[:3]))
+            o.body.set("quat", _fmt(park[3:]))
+            _merge_assets(world, o.xml)
+            world.find("worldbody").append(o.body)
+            extra.append(o)
+    facts = {"arena": arena, "objects": ordered, "placements": placements, "distractors": extra}
     return ET.tostring(world, encoding="unicode"), facts
 
 
@@ -751,7 +834,7 @@ def build_scene(suite: str, task_id: int, *, settings: PortSettings | None = Non
     scene_xml, stats_file, info_file = out_dir / "scene.xml", out_dir / "port_stats.json", out_dir / "scene_info.json"
     if settings.cache and scene_xml.exists() and info_file.exists():
         return load_scene(out_dir, pedestal_collision=settings.pedestal_collision)
-    xml, facts = compose_xml(problem)
+    xml, facts = compose_xml(problem, settings.distractors)
     if settings.background_bank:
         xml = _add_background_bank(xml)
     if not (settings.cache and scene_xml.exists() and stats_file.exists()):
@@ -765,7 +848,7 @@ def build_scene(suite: str, task_id: int, *, settings: PortSettings | None = Non
         tmp.rename(out_dir)
         _log(f"ported: {stats}")
     stats = json.loads(stats_file.read_text())
-    prefixes = tuple(f"{o.name}_" for o in facts["objects"])
+    prefixes = tuple(f"{o.name}_" for o in facts["objects"] + facts["distractors"])
     model, xml_frames = _load_model(scene_xml, facts["placements"], facts["arena"].mounted, prefixes, True)
     info = _scene_info(task, problem, model, facts, str(scene_xml), key, stats)
     info_file.write_text(json.dumps(_info_to_dict(info, xml_frames), indent=1))
@@ -780,7 +863,7 @@ def load_scene(scene_dir: str | Path, *, pedestal_collision: bool = True) -> tup
     scene_dir = Path(scene_dir)
     d = json.loads((scene_dir / "scene_info.json").read_text())
     info = _info_from_dict(d, str(scene_dir / "scene.xml"))
-    prefixes = tuple(f"{o.name}_" for o in info.objects + info.fixtures)
+    prefixes = tuple(f"{o.name}_" for o in info.objects + info.fixtures + info.distractors)
     model, _ = _load_model(scene_dir / "scene.xml", info.fixture_placements, info.robot == "MountedPanda",
                            prefixes, pedestal_collision, xml_frames=d["xml_frames"])
     return model, info
@@ -792,34 +875,44 @@ def bundle_dir(bundle: str | Path, suite: str, task: int) -> Path:
     return Path(bundle) / f"{suite}_task{task}"
 
 
-def export_bundle_task(bundle: str | Path, suite: str, task: int) -> Path:
+def export_bundle_task(bundle: str | Path, suite: str, task: int, distractors: bool = True) -> Path:
     """Copy a task's ported scene, its LIBERO init states and its BDDL into the bundle (for machines
-    without the LIBERO sources, e.g. a GPU host). Returns the task's folder."""
+    without the LIBERO sources, e.g. a GPU host); ``distractors``: also the scene with distractor
+    slots (``scene_distractors/``, for the layout perturbation). Returns the task's folder."""
     _, info = build_scene(suite, task)
     t = get_task(suite, task)
     dst = bundle_dir(bundle, suite, task)
     shutil.rmtree(dst, ignore_errors=True)
     shutil.copytree(Path(info.scene_xml).parent, dst / "scene")
+    if distractors:
+        _, dinfo = build_scene(suite, task, settings=PortSettings(distractors=True))
+        shutil.copytree(Path(dinfo.scene_xml).parent, dst / "scene_distractors")
     np.save(dst / "init_states.npy", np.asarray(t.init_states()))
     shutil.copyfile(t.bddl_path(), dst / "problem.bddl")
     return dst
 
 
-def task_scene(suite: str, task: int, bundle: str | Path | None = None
+def task_scene(suite: str, task: int, bundle: str | Path | None = None, *, distractors: bool = False
                ) -> tuple[tuple[mujoco.MjModel, SceneInfo], np.ndarray]:
     """((model, info), init_states [n, 1 + nq + nv]) of a task: ported from the LIBERO sources
-    (cached), or read from a bundle written by :func:`export_bundle_task`."""
+    (cached), or read from a bundle written by :func:`export_bundle_task`. ``distractors``: the
+    scene with distractor slots (``PortSettings.distractors``); same init states."""
     if bundle is None:
-        return build_scene(suite, task), np.asarray(get_task(suite, task).init_states())
+        return (build_scene(suite, task, settings=PortSettings(distractors=distractors)),
+                np.asarray(get_task(suite, task).init_states()))
     d = bundle_dir(bundle, suite, task)
     if not d.exists():
         raise ValueError(f"bundle {bundle}: no {d.name}/ (write it with `python bench/env_throughput.py "
                          "export-bundle`)")
+    sub = d / ("scene_distractors" if distractors else "scene")
+    if not sub.exists():
+        raise ValueError(f"bundle {bundle}: no {d.name}/{sub.name}/ (the layout perturbation's distractor slots; "
+                         "re-export the bundle with `python bench/env_throughput.py export-bundle`)")
     if (d / "problem.bddl").exists():
         from mjx_envs.tasks import register_bundled_bddl
 
         register_bundled_bddl(suite, get_task(suite, task).name, d / "problem.bddl")
-    return load_scene(d / "scene"), np.load(d / "init_states.npy")
+    return load_scene(sub), np.load(d / "init_states.npy")
 
 
 def apply_libero_options(opt) -> None:
@@ -870,7 +963,7 @@ def _tuplify(x):
 
 def _info_to_dict(info: SceneInfo, xml_frames: dict) -> dict:
     d = {f: getattr(info, f) for f in info.__dataclass_fields__}
-    for f in ("objects", "fixtures", "regions", "fixture_placements"):
+    for f in ("objects", "fixtures", "regions", "fixture_placements", "distractors"):
         d[f] = [{k: getattr(o, k) for k in o.__dataclass_fields__} for o in d[f]]
     d["qpos_from_libero"] = info.qpos_from_libero.tolist()
     d["qvel_from_libero"] = info.qvel_from_libero.tolist()
@@ -880,9 +973,12 @@ def _info_to_dict(info: SceneInfo, xml_frames: dict) -> dict:
 
 
 def _info_from_dict(d: dict, scene_xml: str) -> SceneInfo:
-    kinds = {"objects": ObjectInfo, "fixtures": ObjectInfo, "regions": RegionInfo, "fixture_placements": FixturePlacement}
+    kinds = {"objects": ObjectInfo, "fixtures": ObjectInfo, "regions": RegionInfo, "fixture_placements": FixturePlacement,
+             "distractors": ObjectInfo}
     kw = {}
     for f in SceneInfo.__dataclass_fields__:
+        if f not in d and f in ("distractors", "distractor_park"):
+            continue  # scenes ported before distractor slots existed have none
         v = d[f]
         if f in kinds:
             v = tuple(kinds[f](**{k: _tuplify(x) for k, x in o.items()}) for o in v)
@@ -957,7 +1053,9 @@ def _scene_info(task, problem: Problem, model, facts, scene_xml: str, key: str, 
         regions.append(RegionInfo(r.name, r.target, kind, r.name if kind != "absent" else "", r.ranges,
                                   r.yaw_rotation))
     joint_names = tuple(name(mujoco.mjtObj.mjOBJ_JOINT, j) for j in range(model.njnt))
-    qmap, vmap = qpos_maps_from_layout(model, _own_layout(model))
+    extra = [info_for(o) for o in facts.get("distractors", ())]
+    slot_joints = {j for o in extra for j in o.joints}
+    qmap, vmap = qpos_maps_from_layout(model, [e for e in _own_layout(model) if e[0] not in slot_joints])
     return SceneInfo(
         suite=task.suite, task_id=task.task_id, task_name=task.name, language=task.language,
         bddl_language=problem.language, problem_name=problem.problem_name, robot=arena.robot_class,
@@ -970,7 +1068,8 @@ def _scene_info(task, problem: Problem, model, facts, scene_xml: str, key: str, 
         qpos_from_libero=qmap, qvel_from_libero=vmap, scene_xml=scene_xml, cache_key=key,
         state_sites=tuple((o.name, "turnon", f"{o.name}_burner") for o in objs
                           if o.category in ("flat_stove", "yellow_stove") and f"{o.name}_burner" in o.sites),
-        port_stats=stats,
+        port_stats=stats, distractors=tuple(extra),
+        distractor_park=tuple(distractor_park(i, o.category) for i, o in enumerate(extra)),
     )
 
 

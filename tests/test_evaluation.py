@@ -51,6 +51,19 @@ def test_evaluate_end_to_end_and_resume(tmp_path, capsys):
         [e["params"] for e in sorted(eps, key=lambda e: e["key"])]  # same sampled perturbations
 
 
+@needs_sources
+def test_evaluate_layout_axis_adds_objects(tmp_path, capsys):
+    """--perturb layout --layout add: LEVEL stand-ins per episode, in the scene with distractor slots."""
+    out = tmp_path / "lay"
+    args = ["--suite", "libero_spatial"] + ARGS[2:]
+    assert main(args + ["--perturb", "layout", "--layout", "add", "--level", "2", "--out", str(out)]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert len(res["episodes"]) == 3 and res["summary"]["timings"][0]["distractor_slots"] == 5
+    for e in res["episodes"]:
+        assert e["params"]["kind"] == "add" and len(e["params"]["distractors"]) == 2 and e["steps"] == 3
+        assert not e["failed"]
+
+
 @pytest.mark.parametrize("flags,msg", [
     (["--level", "7"], "invalid choice"),
     (["--suite", "libero_100"], "invalid choice"),
@@ -59,6 +72,7 @@ def test_evaluate_end_to_end_and_resume(tmp_path, capsys):
     (["--policy", "banana"], "--policy must be"),
     (["--policy", "replay:/nonexistent.hdf5"], "does not exist"),
     (["--suite", "libero_plus", "--perturb", "camera"], "--plus-categories"),
+    (["--layout", "swap"], "invalid choice"),
 ])
 def test_bad_flags(tmp_path, capsys, flags, msg):
     try:
@@ -72,25 +86,33 @@ def test_bad_flags(tmp_path, capsys, flags, msg):
 @needs_sources
 def test_libero_plus_plan_matches_task_list():
     from mjx_envs import libero_plus
-    from mjx_envs.scene import build_scene
+    from mjx_envs.scene import PortSettings, build_scene
     from mjx_envs.perturb import Targets
 
     cache = {}
 
-    def targets_for(suite, task):
-        if (suite, task) not in cache:
-            cache[(suite, task)] = Targets.from_model(*build_scene(suite, task))
-        return cache[(suite, task)]
+    def targets_for(suite, task, distractors=False):
+        k = (suite, task, distractors)
+        if k not in cache:
+            cache[k] = Targets.from_model(*build_scene(suite, task, settings=PortSettings(distractors=distractors)))
+        return cache[k]
 
     cfg = E.EvalConfig(suite="libero_plus", tasks=(0,), plus_categories=("camera", "noise", "layout"))
     specs = E.plan_episodes(cfg, targets_for)
     expect = [p for s in E.SUITES for p in libero_plus.load_tasks(s)
               if p.base_task == 0 and p.category in ("camera", "noise", "layout")]
     assert sorted(s.key for s in specs) == sorted(f"libero_plus/{p.name}" for p in expect)
-    adds = [s for s in specs if s.skip_reason]
-    assert adds and all("_add_" in s.key for s in adds)
-    lay = [s for s in specs if s.axis == "layout" and not s.skip_reason]
+    assert not [s for s in specs if s.skip_reason]  # _add_ tasks run with stand-in objects
+    lay = [s for s in specs if s.axis == "layout"]
     assert lay and all(s.init_row is not None for s in lay)
+    adds = [s for s in lay if "_add_" in s.key]
+    assert adds and all(s.distractors for s in adds) and not any(s.distractors for s in lay if s not in adds)
+    for s in adds:  # the base task's row layout, and one placed stand-in per upstream object
+        p = next(p for p in expect if f"libero_plus/{p.name}" == s.key)
+        assert s.init_row.shape == (cache[(s.suite, 0, True)].init_state_len,)
+        placed = s.params["values"]["distractors"]
+        assert [e["upstream_category"] for e in placed] == [c for _, c, _ in p.added_objects]
+        assert int(s.params["arrays"]["distractor_on"].sum()) == len(p.added_objects)
     cam = next(s for s in specs if s.axis == "camera")
     p = next(p for p in expect if f"libero_plus/{p.name}" == cam.key)
     assert cam.params["values"]["azimuth_deg"] == p.azimuth_deg

@@ -104,9 +104,11 @@ def test_layout_shifts_groups(env, clean):
 
 def test_sampling_deterministic_and_levelled(env):
     t = env.targets
-    for axis in P.AXES:
-        a = P.sample(t, axis, 2, P.episode_rng(1, axis, "libero_object", 0, 4), suite="libero_object", task=0)
-        b = P.sample(t, axis, 2, P.episode_rng(1, axis, "libero_object", 0, 4), suite="libero_object", task=0)
+    for axis in P.AXES:  # (this env has no distractor slots: the layout axis may only shift)
+        a = P.sample(t, axis, 2, P.episode_rng(1, axis, "libero_object", 0, 4), suite="libero_object", task=0,
+                     layout="shift")
+        b = P.sample(t, axis, 2, P.episode_rng(1, axis, "libero_object", 0, 4), suite="libero_object", task=0,
+                     layout="shift")
         assert a["values"] == b["values"], axis
     vals = [P.sample(t, "camera", 1, P.episode_rng(s, "camera", "libero_object", 0, 0), suite="libero_object",
                      task=0)["values"] for s in range(8)]
@@ -148,6 +150,11 @@ def test_bad_inputs(env):
         P.sample(t, "weather", 1, np.random.default_rng(0), suite="libero_object", task=0)
     with pytest.raises(ValueError, match="level"):
         P.sample(t, "camera", 6, np.random.default_rng(0), suite="libero_object", task=0)
+    for kind in ("mixed", "add"):  # added objects need a scene with distractor slots
+        with pytest.raises(ValueError, match="distractor slots"):
+            P.sample(t, "layout", 2, np.random.default_rng(0), suite="libero_object", task=0, layout=kind)
+    with pytest.raises(ValueError, match="layout must be one of"):
+        P.sample(t, "layout", 2, np.random.default_rng(0), suite="libero_object", task=0, layout="swap")
     bad = P.nominal(t, N + 1)
     with pytest.raises(ValueError, match="shape"):
         env.reset(0, np.zeros(N, int), perturb=bad)

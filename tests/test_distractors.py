@@ -1,0 +1,133 @@
+"""Layout axis, added objects: distractor slots in the scene, placed per world (CPU, 32x32)."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+
+from mjx_envs import sources  # noqa: E402
+
+pytestmark = pytest.mark.skipif(not (sources.sources_available() and sources.libero_plus_available()),
+                                reason="LIBERO sources not fetched (python -m mjx_envs.sources)")
+
+from mjx_envs import libero_plus  # noqa: E402
+from mjx_envs import perturb as P  # noqa: E402
+from mjx_envs.scene import DISTRACTOR_SLOTS, PortSettings, build_scene  # noqa: E402
+
+SUITE, TASK, N = "libero_spatial", 0, 3
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    return build_scene(SUITE, TASK), build_scene(SUITE, TASK, settings=PortSettings(distractors=True))
+
+
+@pytest.fixture(scope="module")
+def plus_task():
+    """The first _add_ task of the base task that adds 3 objects, with its own state split."""
+    p = next(p for p in libero_plus.load_tasks(SUITE, "layout") if p.base_task == TASK and len(p.added_objects) == 3)
+    return p
+
+
+@pytest.fixture(scope="module")
+def env(scenes, plus_task):
+    import mjx_envs
+    from mjx_envs.tasks import get_task
+
+    base = np.asarray(get_task(SUITE, TASK).init_states())
+    row, _ = libero_plus.split_added_objects(plus_task, libero_plus.plus_init_states(plus_task)[0], base.shape[1])
+    return mjx_envs.make(SUITE, TASK, num_worlds=N, image_size=32, scene=scenes[1],
+                         init_states=np.concatenate([base, row[None]]))
+
+
+def test_distractor_scene_keeps_libero_state_layout(scenes):
+    (m0, i0), (m, info) = scenes
+    assert np.array_equal(i0.qpos_from_libero, info.qpos_from_libero)
+    assert np.array_equal(i0.qvel_from_libero, info.qvel_from_libero)
+    assert info.init_state_len == i0.init_state_len
+    assert len(info.distractors) == DISTRACTOR_SLOTS and m.nq == m0.nq + 7 * DISTRACTOR_SLOTS
+    used = {o.category for o in info.objects + info.fixtures}
+    cats = [o.category for o in info.distractors]
+    assert len(set(cats)) == DISTRACTOR_SLOTS and not used & set(cats)
+    # LIBERO's joints keep their qpos addresses: the slots come last
+    assert info.qpos_from_libero.max() < m0.nq
+    assert min(m.joint(o.free_joint).qposadr[0] for o in info.distractors) == m0.nq
+
+
+def test_sampled_distractors_are_levelled_distinct_and_deterministic(scenes):
+    t = P.Targets.from_model(*scenes[1])
+    places = libero_plus.add_regions(SUITE, TASK)
+    for level in P.LEVELS:
+        a = P.sample(t, "layout", level, np.random.default_rng(level), suite=SUITE, task=TASK, layout="add")
+        b = P.sample(t, "layout", level, np.random.default_rng(level), suite=SUITE, task=TASK, layout="add")
+        assert a["values"] == b["values"]
+        placed = a["values"]["distractors"]
+        assert len(placed) == level and len({e["slot"] for e in placed}) == level
+        for e in placed:
+            assert np.min(np.hypot(places[:, 0] - e["x"], places[:, 1] - e["y"])) < 1e-9
+        for i, e in enumerate(placed):
+            for f in placed[:i]:
+                assert np.hypot(e["x"] - f["x"], e["y"] - f["y"]) >= t.distractor_radius[e["slot"]] + \
+                    t.distractor_radius[f["slot"]]
+        on = a["arrays"]["distractor_on"]
+        assert on.sum() == level
+        np.testing.assert_array_equal(a["arrays"]["distractor_pose"][~on], t.distractor_park[~on])
+        # placed upright at the table top (0.90 m here) less the stand-in's own bottom offset
+        z = a["arrays"]["distractor_pose"][on, 2]
+        np.testing.assert_allclose(z + t.distractor_bottom[on] - P.DROP_CLEARANCE, 0.90, atol=2e-3)
+    kinds = {P.sample(t, "layout", 2, np.random.default_rng(s), suite=SUITE, task=TASK)["values"]["kind"]
+             for s in range(12)}
+    assert kinds == {"add", "shift"}  # mixed: both of LIBERO-Plus's layout kinds
+
+
+def test_added_objects_rest_where_placed_and_change_only_that_world(env):
+    import jax
+
+    t = env.targets
+    placed = P.sample(t, "layout", 3, np.random.default_rng(3), suite=SUITE, task=TASK, layout="add")
+    pert = P.stack([{}, placed, {}], t)
+    a = np.tile([0, 0, 0, 0, 0, 0, -1.0], (N, 1))
+    runs = []
+    for p in (env.nominal_perturbation(), pert):  # same key: same fixture poses per world
+        s, o = env.reset(jax.random.PRNGKey(0), np.zeros(N, int), perturb=p)
+        for _ in range(10):  # LIBERO's wait steps
+            s, o = env.step(s, a)
+        runs.append((np.asarray(s.data.qpos), np.asarray(s.data.qvel), np.asarray(o["agentview_image"]).astype(int)))
+    (q0, _, img0), (q, v, img) = runs
+    qa, on = env._slot_qadr, placed["arrays"]["distractor_on"]
+    goal = placed["arrays"]["distractor_pose"]
+    # the placed ones settle where they were put (a few mm of drop), the others stay parked
+    np.testing.assert_allclose(q[1, qa[on, 0]], goal[on, 0], atol=5e-3)
+    np.testing.assert_allclose(q[1, qa[on, 1]], goal[on, 1], atol=5e-3)
+    np.testing.assert_allclose(q[1, qa[on, 2]], goal[on, 2] - P.DROP_CLEARANCE, atol=4e-3)
+    assert np.abs(v[1, env._slot_dadr[on]]).max() < 0.05
+    for w in (0, 2):
+        np.testing.assert_allclose(q[w][qa], t.distractor_park, atol=2e-2)  # pinned after each step
+    np.testing.assert_allclose(q[1, qa[~on]], t.distractor_park[~on], atol=2e-2)
+    # the task's own objects and the robot do not notice them; the agentview of that world does
+    libero = env.info.qpos_from_libero
+    np.testing.assert_allclose(q[:, libero], q0[:, libero], atol=1e-4)
+    assert np.abs(img[1] - img0[1]).mean() > 1.0
+    np.testing.assert_array_equal(img[[0, 2]], img0[[0, 2]])
+
+
+def test_plus_add_task_places_stand_ins_at_its_objects(env, plus_task):
+    import jax
+
+    t = env.targets
+    row = libero_plus.plus_init_states(plus_task)[0]
+    base_row, added = libero_plus.split_added_objects(plus_task, row, t.init_state_len)
+    np.testing.assert_array_equal(np.asarray(env.params.init_qpos[env.n_init - 1])[env.info.qpos_from_libero],
+                                  base_row[1:1 + len(env.info.qpos_from_libero)].astype(np.float32))
+    spec = P.from_plus_task(t, plus_task, np.random.default_rng(0), added)
+    placed = spec["values"]["distractors"]
+    assert [e["upstream_category"] for e in placed] == [c for _, c, _ in plus_task.added_objects]
+    np.testing.assert_allclose([[e["x"], e["y"]] for e in placed], added[:, :2])
+    pert = P.stack([spec] * N, t)
+    s, _ = env.reset(jax.random.PRNGKey(0), np.full(N, env.n_init - 1), perturb=pert)
+    q = np.asarray(s.data.qpos)
+    np.testing.assert_allclose(q[0, env._slot_qadr[:3, :2]], added[:, :2], atol=1e-6)
+    with pytest.raises(ValueError, match="pass their poses"):
+        P.from_plus_task(t, plus_task, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="init state of length"):
+        libero_plus.split_added_objects(plus_task, row[:-1], t.init_state_len)
