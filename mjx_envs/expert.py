@@ -54,8 +54,10 @@ Primitives (one per-world stage machine; every stage has a timeout)
     +-3.2 cm along u_in, +-10 cm across) stays 4 mm in front of the fixture's collision points above
     the region's centre height (its top's front edge, its front panel), at the lateral offset
     (within 4 cm of the region's centre) that lets it go deepest. A door open less than 90 degrees
-    leans its free end into that path: while the door's nearest point is within the hand's
-    footprint (3 cm margin across u_in, 6 cm along it) the hand is held off it across u_in. The
+    leans its free end into that path (the hand's side meets the panel's free end, and the door
+    swings shut): while the door's nearest point is within 3 cm of the hand's footprint along u_in
+    and less than 1.5 cm beyond its side across u_in, the hand moves 1.5 cm clear of the door
+    across u_in, holding its place along u_in until it is clear, and then goes on. The
     object then stands inside, ahead of the hand (the mug's origin about 2 cm inside the region's
     front bound); RELEASE at the carry height (a drop of ~2 cm to the floor), RETREAT up.
     door push ('close' a fixture with a hinged door, vertical hinge): APPROACH with the gripper
@@ -185,6 +187,9 @@ _SIDE_PRE = 0.18  # the insertion's waypoint: the grip this far in front of its 
 # the Panda hand's body about the grip site (hand frame, measured on the model): +-3.2 cm along x,
 # +-10 cm along y (the closing axis), from 3.1 to 12.3 cm behind the grip site
 _HAND_HALF_X, _HAND_HALF_Y = 0.032, 0.10
+# the insertion's door rule (ScriptedExpert.act): the band along u_in beyond the hand's footprint in
+# which the door counts, and the hand's clearance from the door across u_in
+_DOOR_BAND, _DOOR_KEEP = 0.03, 0.015
 _DOOR_LEAD = 0.35  # rad the door push's target runs ahead of the door along its arc
 _DOOR_OVER = 0.05  # rad past the close threshold the door push aims (the door stops at its limit)
 _KNOB_CATEGORIES = ("flat_stove", "yellow_stove")
@@ -1018,10 +1023,12 @@ class ScriptedExpert:
                                                              g["grip_in"]), place_xy)
             side_there = jnp.linalg.norm(rel, axis=-1) < 0.008
             # the open door beside the way in (less open than 90 degrees, its free end leans into
-            # the hand's path): while the door's nearest point is within the hand's footprint
-            # (+-_HAND_HALF_Y across u_in with 3 cm margin, +-_HAND_HALF_X along it with 6 cm: the
-            # hand must stay off the door, which swings shut when touched), the hand is held off it
-            # across u_in; along u_in it goes on towards grip_in
+            # the hand's path): while the door's nearest point is within _DOOR_BAND of the hand's
+            # footprint along u_in and less than _DOOR_KEEP beyond its side across u_in (the hand
+            # must stay off the door, which swings shut when touched), the hand is held _DOOR_KEEP
+            # off it across u_in; along u_in it holds its place until it is clear of the door's
+            # side, then goes on towards grip_in (going on at once, it ran into the free end before
+            # it had moved aside)
             lat_in = jnp.stack([-u_in[:, 1], u_in[:, 0]], -1)
             sd = jnp.asarray(self.door_body)[k]
             sR = _quat_to_mat(d.xquat[ar, sd].astype(jnp.float32))
@@ -1032,11 +1039,16 @@ class ScriptedExpert:
             near_d = h0 + w[:, None] * seg - eef[:, :2]
             a_d = jnp.einsum("ni,ni->n", near_d, lat_in)
             b_d = jnp.einsum("ni,ni->n", near_d, u_in[:, :2])
-            blocked = is_side & (st == TRANSPORT) & (jnp.abs(b_d) < _HAND_HALF_X + 0.06) & (jnp.abs(a_d) < _HAND_HALF_Y + 0.03)
-            keep = jnp.einsum("ni,ni->n", eef[:, :2], lat_in) - jnp.sign(a_d) * (_HAND_HALF_Y + 0.03 - jnp.abs(a_d))
-            # (towards grip_in itself, not the waypoint: the waypoint waits for the lateral alignment)
+            # (the door is on its hinge's side of the way in: s = +-1 across u_in)
             gin = g["grip_in"]
-            held_off = gin + lat_in * (keep - jnp.einsum("ni,ni->n", gin, lat_in))[:, None]
+            s_door = jnp.where(jnp.einsum("ni,ni->n", h0 - gin, lat_in) >= 0, 1.0, -1.0)
+            blocked = (is_side & (st == TRANSPORT) & (jnp.abs(b_d) < _HAND_HALF_X + _DOOR_BAND)
+                       & (s_door * a_d < _HAND_HALF_Y + _DOOR_KEEP))
+            keep = jnp.einsum("ni,ni->n", eef[:, :2] + near_d, lat_in) - s_door * (_HAND_HALF_Y + _DOOR_KEEP)
+            aside = s_door * a_d > _HAND_HALF_Y + _DOOR_KEEP - 0.006
+            # (towards grip_in itself, not the waypoint: the waypoint waits for the lateral alignment)
+            along = jnp.where(aside, jnp.einsum("ni,ni->n", gin, u_in[:, :2]), jnp.einsum("ni,ni->n", eef[:, :2], u_in[:, :2]))
+            held_off = u_in[:, :2] * along[:, None] + lat_in * keep[:, None]
             place_xy = jnp.where(blocked[:, None], held_off, place_xy)
             # A stays at its carry height inside (no lowering below it)
             release_z = jnp.where(is_side, jnp.minimum(release_z, carry_z), release_z)

@@ -450,6 +450,41 @@ def test_door_push_runs_ahead_of_the_door_along_its_arc(microwave):
         assert hover[2] > dp[:, 2].max() + 0.05 and bool(is_closed) == closed
 
 
+def test_microwave_insertion_moves_aside_of_a_leaning_door_before_going_on(microwave):
+    """Carrying towards the opening with the door open only 76 degrees (the least of the 50 init
+    states), its free end ahead of the hand: the hand first moves away from the door across the
+    into direction without advancing; once _DOOR_KEEP clear of the door's side, it goes on."""
+    from mjx_envs.expert import _DOOR_KEEP, _HAND_HALF_Y, TRANSPORT
+
+    env, ex, d0 = microwave
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = d0.qpos
+    d.qpos[int(ex.door_qadr[0])] = -1.33
+    mujoco.mj_forward(m, d)
+    st = _state_of(d, 1)
+    es = ex.init(st, jax.random.PRNGKey(0)).replace(stage=jnp.full(1, TRANSPORT, jnp.int32))
+    u = np.asarray(ex._geometry(es, st.data)["u_in"][0])[:2]
+    lat = np.array([-u[1], u[0]])
+    door = int(ex.door_body[0])
+    R = d.xmat[door].reshape(3, 3)
+    h0 = (d.xpos[door] + R @ ex.door_hinge[0])[:2]
+    tip = h0 + ex.door_length[0] * (R @ ex.door_e[0])[:2]
+    root = int(ex.side_root[0])
+    grip_in = (d.xpos[root] + d.xmat[root].reshape(3, 3) @ ex.side_pt[0])[:2]
+    side = np.sign((h0 - grip_in) @ lat)  # the door's side of the way in
+    eef0 = np.asarray(st.data.site_xpos[0, ex.site])
+    act = jax.jit(ex.act)
+    moves = {}
+    for name, off in (("in its way", _HAND_HALF_Y - 0.01), ("aside", _HAND_HALF_Y + _DOOR_KEEP + 0.003)):
+        eef = np.r_[tip - side * off * lat - 0.05 * u, eef0[2]]
+        a, _ = act(es, _with_eef(ex, st, eef, st.data.xquat[:, ex.hand]))
+        moves[name] = np.asarray(a[0, :2])
+    v = moves["in its way"]
+    assert -side * (v @ lat) > 0.1 and abs(v @ u) < 0.2 * abs(v @ lat)  # aside first, no advance
+    assert moves["aside"] @ u > 0.1  # then on towards the opening
+
+
 @pytest.mark.slow
 def test_expert_puts_the_mug_in_the_microwave_and_closes_it_libero_10_task9():
     """The sideways insertion through the open door, then the door push, in MJX."""
