@@ -29,7 +29,7 @@ def axis_items(t, axis: str, n: int) -> list[dict]:
     from mjx_envs import perturb as P
 
     r = np.random.default_rng(0)
-    if axis == "none":
+    if axis in ("none", "slots_parked"):
         return [{} for _ in range(n)]
     out = []
     for i in range(n):
@@ -42,8 +42,6 @@ def axis_items(t, axis: str, n: int) -> list[dict]:
             v = dict(background_seed=i)
         elif axis == "noise":
             v = dict(noise_id=1 + i % 50)
-        elif axis == "slots_parked":
-            return [{} for _ in range(n)]
         elif axis == "slots_add5":
             v = {"kind": "add", "distractors": P.sample_distractors(t, 5, r)}
             out.append(P.params_for(t, "layout", v, 5, r))

@@ -57,7 +57,8 @@ def main(argv=None) -> int:
         num_wait=args.wait_steps, seed=args.seed, out=args.out, video=args.video, resume=args.resume,
         image_size=args.image_size, tasks=tuple(args.tasks) if args.tasks else None,
         plus_categories=tuple(args.plus_categories) if args.plus_categories else None, bundle=args.bundle,
-        text_cache=args.text_cache, render=args.render, robot_init=args.robot_init, layout=args.layout, progress=not args.no_progress)
+        text_cache=args.text_cache, render=args.render, robot_init=args.robot_init, layout=args.layout,
+        progress=not args.no_progress)
     try:
         E.run_evaluation(cfg)
     except ValueError as e:

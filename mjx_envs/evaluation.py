@@ -130,9 +130,9 @@ def _suites(cfg: EvalConfig) -> tuple[str, ...]:
 
 
 def plan_episodes(cfg: EvalConfig, targets_for: Callable[..., P.Targets]) -> list[EpisodeSpec]:
-    """Every episode of the run, in order. ``targets_for(suite, task, distractors)``: the
-    :class:`~mjx_envs.perturb.Targets` of a task's scene (with distractor slots if asked)."""
-    """All episodes of the run, in execution order (grouped by suite and task)."""
+    """All episodes of the run, in execution order (grouped by suite and task).
+    ``targets_for(suite, task, distractors)``: the :class:`~mjx_envs.perturb.Targets` of a task's
+    scene (with distractor slots if asked)."""
     out: list[EpisodeSpec] = []
     task_ids = cfg.tasks if cfg.tasks is not None else tuple(range(10))
     if cfg.suite == "libero_plus":

@@ -165,6 +165,7 @@ class Targets:
     suite: str = ""
     task: int = -1
     model: Any = None  # the MjModel (surface heights for placing distractors)
+    data: Any = None  # its MjData after mj_forward at the default poses (scenes with distractor slots)
     arena_bodies: frozenset = frozenset()  # bodies that support objects (tables, floor: not objects, robot)
     init_state_len: int = 0  # length of the scene's LIBERO init-state rows
 
@@ -218,10 +219,10 @@ def _distractor_fields(m: mujoco.MjModel, info) -> dict:
     the parked, upright pose) and the bodies that count as support surfaces."""
     from mjx_envs.scene import _subtree_bodies
 
-    d = mujoco.MjData(m)
-    mujoco.mj_forward(m, d)
+    dist = tuple(getattr(info, "distractors", ()))
+    d = _forward_data(m) if dist else None
     bottoms, radii = [], []
-    for o in getattr(info, "distractors", ()):
+    for o in dist:
         b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, o.body)
         bodies = set(_subtree_bodies(m, b))
         pts = []
@@ -234,15 +235,14 @@ def _distractor_fields(m: mujoco.MjModel, info) -> dict:
         bottoms.append(float(pts[:, 2].min()))
         radii.append(float(np.linalg.norm(pts[:, :2], axis=1).max()))
     movable = set()
-    for o in tuple(info.objects) + tuple(info.fixtures) + tuple(getattr(info, "distractors", ())):
+    for o in tuple(info.objects) + tuple(info.fixtures) + dist:
         movable |= set(_subtree_bodies(m, mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, o.body)))
     arena = frozenset(b for b in range(m.nbody) if b not in movable
                       and not _name(m, mujoco.mjtObj.mjOBJ_BODY, b).startswith(("robot0_", "gripper0_", "mount0_")))
-    dist = tuple(getattr(info, "distractors", ()))
     return {"distractor_categories": tuple(o.category for o in dist),
             "distractor_park": np.asarray(getattr(info, "distractor_park", ()), float).reshape(len(dist), 7),
             "distractor_bottom": np.asarray(bottoms, float), "distractor_radius": np.asarray(radii, float),
-            "suite": info.suite, "task": int(info.task_id), "model": m, "arena_bodies": arena,
+            "suite": info.suite, "task": int(info.task_id), "model": m, "data": d, "arena_bodies": arena,
             "init_state_len": int(info.init_state_len)}
 
 
@@ -250,7 +250,7 @@ def surface_height(t: Targets, xy) -> float:
     """z of the support surface (table top, floor) below world point ``xy`` at the scene's default
     fixture poses: a ray cast down that passes through objects, fixtures and the robot."""
     m = t.model
-    d = _forward_data(m)
+    d = t.data if t.data is not None else _forward_data(m)
     start = np.array([float(xy[0]), float(xy[1]), 5.0])
     down = np.array([0.0, 0.0, -1.0])
     gid = np.zeros(1, np.int32)
@@ -265,7 +265,6 @@ def surface_height(t: Targets, xy) -> float:
     raise ValueError(f"no support surface below xy={tuple(np.round(xy, 3))} in {t.suite} task {t.task}")
 
 
-@functools.lru_cache(maxsize=8)
 def _forward_data(m: mujoco.MjModel) -> mujoco.MjData:
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)

@@ -80,6 +80,7 @@ _MESH_VERSION = 3  # bump when the mesh rewrite/decimation changes (shared mesh 
 # LIBERO's MountedPanda / OnTheGroundPanda init_qpos (also the OSC nullspace target).
 INIT_QPOS = (0.0, -1.61037389e-01, 0.0, -2.44459747e00, 0.0, 2.22675220e00, math.pi / 4)
 POLICY_CAMERAS = ("agentview", "robot0_eye_in_hand")
+ARM_DAMPING = (0.1, 0.1, 0.1, 0.1, 0.1, 0.01, 0.01)
 # Distractor slots (PortSettings.distractors). LIBERO-Plus adds 1..5 objects of 13 grocery
 # categories (bottles, boxes, cans, a bag) whose meshes are not on PyPI; LIBERO's own objects stand
 # in for them: the first DISTRACTOR_SLOTS of this list that the task does not use (groceries first),
@@ -138,7 +139,7 @@ def distractor_park(slot: int, category: str) -> tuple[float, ...]:
     """Parked pose (pos + quat wxyz) of distractor slot ``slot``: at rest orientation."""
     x, y, z = _PARK_XYZ
     return (x + float(slot), y, z) + distractor_rest_quat(category)
-ARM_DAMPING = (0.1, 0.1, 0.1, 0.1, 0.1, 0.01, 0.01)
+
 
 # robosuite MUJOCO_NAMED_ATTRIBUTES: attributes that hold names and get the prefix.
 _NAMED_ATTRS = (
