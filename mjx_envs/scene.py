@@ -858,16 +858,32 @@ def build_scene(suite: str, task_id: int, *, settings: PortSettings | None = Non
     return load_scene(out_dir, pedestal_collision=False)
 
 
-def load_scene(scene_dir: str | Path, *, pedestal_collision: bool = True) -> tuple[mujoco.MjModel, SceneInfo]:
-    """Load a ported scene folder (``scene.xml``, ``assets/``, ``scene_info.json``) without the
-    LIBERO sources: the portable part of the cache (about 5 MB per task)."""
+def _scene_folder_spec(scene_dir: str | Path, pedestal_collision: bool):
+    """(spec with the load-time edits, fixture XML frames, SceneInfo) of a ported scene folder."""
     scene_dir = Path(scene_dir)
     d = json.loads((scene_dir / "scene_info.json").read_text())
     info = _info_from_dict(d, str(scene_dir / "scene.xml"))
     prefixes = tuple(f"{o.name}_" for o in info.objects + info.fixtures + info.distractors)
-    model, _ = _load_model(scene_dir / "scene.xml", info.fixture_placements, info.robot == "MountedPanda",
-                           prefixes, pedestal_collision, xml_frames=d["xml_frames"])
-    return model, info
+    spec, frames = _load_spec(scene_dir / "scene.xml", info.fixture_placements, info.robot == "MountedPanda",
+                              prefixes, pedestal_collision, xml_frames=d["xml_frames"])
+    return spec, frames, info
+
+
+def load_scene(scene_dir: str | Path, *, pedestal_collision: bool = True) -> tuple[mujoco.MjModel, SceneInfo]:
+    """Load a ported scene folder (``scene.xml``, ``assets/``, ``scene_info.json``) without the
+    LIBERO sources: the portable part of the cache (about 5 MB per task)."""
+    spec, frames, info = _scene_folder_spec(scene_dir, pedestal_collision)
+    return _compile(spec, frames), info
+
+
+def scene_mjcf(scene_dir: str | Path, *, pedestal_collision: bool = True) -> str:
+    """The MJCF of a ported scene folder as the env loads it (LIBERO's options, fixtures at their
+    regions' centres, robosuite's hidden sites), written by MjSpec, for other MuJoCo builds (e.g.
+    LIBERO's own MuJoCo in tools/c_replay.py). Mesh and texture files stay relative to the folder.
+    Not in it: the massless fixture roots' inertial frames that loading sets after compiling
+    (cosmetic; ``body_ipos/body_iquat`` of the loaded model carry them)."""
+    spec, _, _ = _scene_folder_spec(scene_dir, pedestal_collision)
+    return spec.to_xml()
 
 
 def bundle_dir(bundle: str | Path, suite: str, task: int) -> Path:
@@ -930,8 +946,15 @@ def apply_libero_options(opt) -> None:
 
 def _load_model(scene_xml: Path, placements, mounted: bool, object_prefixes: tuple[str, ...],
                 pedestal_collision: bool, xml_frames: dict | None = None):
+    """Load and compile with the edits of :func:`_load_spec`. Returns (model, fixture XML frames)."""
+    spec, frames = _load_spec(scene_xml, placements, mounted, object_prefixes, pedestal_collision, xml_frames)
+    return _compile(spec, frames), frames
+
+
+def _load_spec(scene_xml: Path, placements, mounted: bool, object_prefixes: tuple[str, ...],
+               pedestal_collision: bool, xml_frames: dict | None = None):
     """MjSpec edits applied at every load: LIBERO's options, default fixture poses, robosuite's
-    reset-time site hiding, optional pedestal switch. Returns (model, fixture XML frames)."""
+    reset-time site hiding, optional pedestal switch. Returns (spec, fixture XML frames)."""
     spec = mujoco.MjSpec.from_file(str(scene_xml))
     apply_libero_options(spec.option)
     frames = {}
@@ -948,6 +971,10 @@ def _load_model(scene_xml: Path, placements, mounted: bool, object_prefixes: tup
         g.contype = 0
         g.conaffinity = 0
     _hide_sites(spec, object_prefixes)
+    return spec, frames
+
+
+def _compile(spec: mujoco.MjSpec, frames: dict) -> mujoco.MjModel:
     model = spec.compile()
     for body, (pos, quat) in frames.items():
         # Massless fixture roots: MuJoCo puts ipos/iquat at the body frame of compile time; LIBERO
@@ -955,7 +982,7 @@ def _load_model(scene_xml: Path, placements, mounted: bool, object_prefixes: tup
         b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body)
         if model.body_mass[b] == 0:
             model.body_ipos[b], model.body_iquat[b] = pos, quat
-    return model, frames
+    return model
 
 
 def _tuplify(x):

@@ -21,6 +21,7 @@ from mujoco import mjx  # noqa: E402
 from mjx_envs import control  # noqa: E402
 from mjx_envs.control import OSCConfig, OSCController, validate_action  # noqa: E402
 from mjx_envs.scene import apply_libero_options  # noqa: E402
+from tools.c_replay import NumpyOSC, osc_arrays  # noqa: E402
 
 CFG = OSCConfig()
 GRIPPER_INIT = CFG.gripper_init_qpos  # PandaGripper.init_qpos
@@ -100,82 +101,14 @@ def init_data(m, arm_offset=None, qvel=None) -> mujoco.MjData:
 # ----------------------------------------------------------------------------------------------
 # numpy / MuJoCo-C reference of robosuite's OSC_POSE + PandaGripper
 # ----------------------------------------------------------------------------------------------
-class RefOSC:
+class RefOSC(NumpyOSC):
+    """The numpy reference (tools/c_replay.py, which replays LIBERO's rollouts with it) on our
+    RobotIndex and OSCConfig; ``idx`` for the tests' own lookups."""
+
     def __init__(self, m, cfg=CFG):
-        self.m, self.cfg = m, cfg
         self.idx = control.RobotIndex.from_model(m)
-        self.goal_pos = None
-        self.goal_ori = None
-        self.grip = np.zeros(2)
-
-    def eef(self, d):
-        s = self.idx.site
-        return d.site_xpos[s].copy(), d.site_xmat[s].reshape(3, 3).copy()
-
-    def reset(self, d):
-        self.goal_pos, self.goal_ori = self.eef(d)
-        self.grip = np.zeros(2)
-
-    def set_goal(self, d, action):
-        c = self.cfg
-        a = np.clip(np.asarray(action[:6], float), c.input_min, c.input_max)
-        hi, lo = np.asarray(c.output_max), np.asarray(c.output_min)
-        scale = (hi - lo) / (c.input_max - c.input_min)
-        delta = (a - (c.input_max + c.input_min) / 2) * scale + (hi + lo) / 2
-        pos, rot = self.eef(d)
-        if np.any(delta[3:] != 0.0):
-            quat = np.zeros(4)
-            mujoco.mju_axisAngle2Quat(quat, delta[3:] / np.linalg.norm(delta[3:]), np.linalg.norm(delta[3:]))
-            r = np.zeros(9)
-            mujoco.mju_quat2Mat(r, quat)
-            self.goal_ori = r.reshape(3, 3) @ rot
-        self.goal_pos = pos + delta[:3]
-
-    def torques(self, d, clip=True):
-        m, c, ix = self.m, self.cfg, self.idx
-        jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-        mujoco.mj_jacSite(m, d, jp, jr, ix.site)
-        jp, jr = jp[:, ix.arm_dof], jr[:, ix.arm_dof]
-        full = np.zeros((m.nv, m.nv))
-        mujoco.mj_fullM(m, d, full)
-        mm = full[np.ix_(ix.arm_dof, ix.arm_dof)]
-        q, qd = d.qpos[ix.arm_qpos], d.qvel[ix.arm_dof]
-        pos, rot = self.eef(d)
-        e_ori = 0.5 * sum(np.cross(rot[:, i], self.goal_ori[:, i]) for i in range(3))
-        kd = 2 * np.sqrt(c.kp) * c.damping_ratio
-        f = c.kp * (self.goal_pos - pos) - kd * (jp @ qd)
-        t = c.kp * e_ori - kd * (jr @ qd)
-        minv = np.linalg.inv(mm)
-        jf = np.vstack([jp, jr])
-        lp = np.linalg.pinv(jp @ minv @ jp.T)
-        lr = np.linalg.pinv(jr @ minv @ jr.T)
-        lf = np.linalg.pinv(jf @ minv @ jf.T)
-        null = np.eye(7) - (minv @ jf.T @ lf) @ jf
-        tau = jp.T @ lp @ f + jr.T @ lr @ t + d.qfrc_bias[ix.arm_dof]
-        kn = c.nullspace_kp
-        tau = tau + null.T @ (mm @ (kn * (np.asarray(c.init_qpos) - q) - 2 * np.sqrt(kn) * qd))
-        return np.clip(tau, ix.arm_ctrl_lo, ix.arm_ctrl_hi) if clip else tau
-
-    def gripper(self, a6):
-        self.grip = np.clip(self.grip + np.array([-1.0, 1.0]) * self.cfg.gripper_speed * np.sign(a6), -1, 1)
-        lo, hi = self.idx.grip_ctrl_lo, self.idx.grip_ctrl_hi
-        return (hi + lo) / 2 + (hi - lo) / 2 * self.grip
-
-    def step(self, d, action, stale=None):
-        """robosuite env.step: returns the eef position observed after substep 24. ``stale``: MjData
-        the controller still caches (first step after reset): used for the goal and substep 0."""
-        obs = None
-        for k in range(self.cfg.substeps):
-            mujoco.mj_forward(self.m, d)
-            src = stale if (k == 0 and stale is not None) else d
-            if k == 0:
-                self.set_goal(src, action)
-            d.ctrl[self.idx.arm_act] = self.torques(src)
-            d.ctrl[self.idx.grip_act] = self.gripper(action[6])
-            mujoco.mj_step(self.m, d)
-            if k + 1 == self.cfg.obs_substep:
-                obs = d.site_xpos[self.idx.site].copy()
-        return obs
+        self.cfg = cfg
+        super().__init__(m, osc_arrays(self.idx, cfg))
 
 
 # ----------------------------------------------------------------------------------------------
