@@ -76,7 +76,9 @@ Perturbations (LIBERO-Plus's axes, ``mjx_envs.perturb``)
 Rendering: the MJX-warp ray tracer, one context for all N worlds (``nworld`` is fixed at
 ``make``), on a model copy whose sRGB textures are pre-decoded to linear, as MuJoCo's OpenGL
 renderer effectively shows them (:func:`srgb_textures_to_linear`). No anti-aliasing, no shadows
-(LIBERO's lights cast none), Phong shading per pixel.
+(LIBERO's lights cast none), Phong shading per pixel. A stove's burner (a red disc LIBERO shows while
+the stove is on) is drawn through a twin geom of its site, per world: the images of a step show it as
+the previous step left it, as LIBERO toggles it after the substeps (:meth:`LiberoEnv.state_sites_shown`).
 
 Verified against the real LIBERO (tests/test_env.py, tests/test_predicates.py; CPU, 2026-12-13):
 predicates 309/309 recorded states of all 40 tasks; libero_object task 0 replay of the recorded
@@ -87,8 +89,8 @@ libero_goal 0.024 mm, 20.7 / 22.5 dB; libero_10 4.9 mm, 21.6 / 18.5 dB; libero_s
 (the finger strikes the ramekin at step 47; MJX-warp's mesh contacts differ from C's there and the
 runs diverge), 21.4 / 22.2 dB.
 
-Limitations: the stove burner's visibility toggle (render only) is not reproduced; the images
-differ from LIBERO's OpenGL ones by shading and texture filtering (PSNR in tests/test_env.py).
+Limitations: the images differ from LIBERO's OpenGL ones by shading and texture filtering (PSNR in
+tests/test_env.py).
 """
 
 from __future__ import annotations
@@ -218,6 +220,30 @@ def _static_fixture_geoms(m: mujoco.MjModel, roots) -> np.ndarray:
     return np.nonzero(inside[m.geom_bodyid] & static[m.geom_bodyid])[0].astype(np.int32)
 
 
+def _state_site_geoms(m: mujoco.MjModel, info) -> list[tuple[int, np.ndarray, float, tuple]]:
+    """Per ``info.state_sites`` entry: (twin geom id, the fixture's joint qpos addresses, the predicate's
+    threshold, the site's rgba shown at alpha 1). ValueError if the model lacks a twin (a model not
+    loaded by mjx_envs.scene)."""
+    from mjx_envs.predicates import ARTICULATION
+    from mjx_envs.scene import STATE_GEOM_SUFFIX
+
+    fixtures = {o.name: o for o in info.fixtures + info.objects}
+    out = []
+    for fixture, pred, site in info.state_sites:
+        g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, site + STATE_GEOM_SUFFIX)
+        if g < 0:
+            raise ValueError(f"model has no geom {site + STATE_GEOM_SUFFIX!r} (the render twin of state site "
+                             f"{site!r}); load scenes with mjx_envs.scene")
+        obj = fixtures[fixture]
+        cmp, thr = ARTICULATION[obj.category][pred]
+        if cmp != "ge":
+            raise ValueError(f"state site {site!r}: predicate {pred!r} of {obj.category!r} is not a 'ge' test")
+        adr = np.array([m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in obj.joints], np.int32)
+        rgba = tuple(float(x) for x in m.geom_rgba[g, :3]) + (1.0,)
+        out.append((int(g), adr, float(thr), rgba))
+    return out
+
+
 def _quat_yaw(a: jax.Array) -> jax.Array:
     return jnp.stack([jnp.cos(a / 2), jnp.zeros_like(a), jnp.zeros_like(a), jnp.sin(a / 2)], -1)
 
@@ -278,6 +304,7 @@ class LiberoEnv:
         self._slot_qadr = np.array([m.jnt_qposadr[j] + np.arange(7) for j in slot_j], np.int32).reshape(-1, 7)
         self._slot_dadr = np.array([m.jnt_dofadr[j] + np.arange(6) for j in slot_j], np.int32).reshape(-1, 6)
         self._static_geoms = _static_fixture_geoms(m, self._fix["body_id"])
+        self._state_geoms = _state_site_geoms(m, info)
 
         rows = np.asarray(self.task.init_states() if init_states is None else init_states, np.float64)
         if rows.ndim != 2 or rows.shape[1] != info.init_state_len:
@@ -411,7 +438,8 @@ class LiberoEnv:
         z = jnp.zeros(n, bool)
         state = State(data=d, ctrl=cs, body_pos=bp, body_quat=bq, step=jnp.zeros(n, jnp.int32), goal=z,
                       success=z, done=z, failed=z, init_id=init_ids, rng=kw, perturb=perturb)
-        return state, self.observe(params, bp, bq, d, perturb, self._noise_keys(state))
+        # LIBERO's set_init_state runs _post_process (the burner's visibility) before the first images
+        return state, self.observe(params, bp, bq, d, perturb, self._noise_keys(state), self.state_sites_shown(d))
 
     def step_fn(self, params: EnvParams, state: State, actions: jax.Array):
         """Pure step. actions [N, 7] (finite, already validated). Returns (State, obs)."""
@@ -444,7 +472,19 @@ class LiberoEnv:
         step = state.step + (~keep_old).astype(jnp.int32)
         done = state.done | success | failed | (step >= self.horizon)
         new = state.replace(data=d, ctrl=cs, step=step, goal=goal, success=success, done=done, failed=failed)
-        return new, self.observe(params, state.body_pos, state.body_quat, od, state.perturb, self._noise_keys(new))
+        # LIBERO flips the burner's visibility in _post_process, after the substeps: this step's images
+        # show it as the previous step left it
+        return new, self.observe(params, state.body_pos, state.body_quat, od, state.perturb, self._noise_keys(new),
+                                 self.state_sites_shown(state.data))
+
+    def state_sites_shown(self, data) -> jax.Array:
+        """[N, S] bool: whether each of ``info.state_sites`` (a stove's burner) is shown, by LIBERO's
+        rule for its predicate (TurnOn: any knob joint q >= 0.5) on batched ``data``."""
+        qpos = data.qpos
+        if not self._state_geoms:
+            return jnp.zeros((qpos.shape[0], 0), bool)
+        return jnp.stack([jnp.any(qpos[:, jnp.asarray(adr)] >= thr, axis=1) for _, adr, thr, _ in self._state_geoms],
+                         axis=1)
 
     def _pin_parked(self, d, pt: _perturb.Perturbation):
         """Distractor slots that are off go back to their parked pose at rest (else they would fall
@@ -461,9 +501,11 @@ class LiberoEnv:
         return jax.vmap(jax.random.fold_in)(state.rng, state.step)
 
     def observe(self, params: EnvParams, body_pos: jax.Array, body_quat: jax.Array, data,
-                perturb: _perturb.Perturbation | None = None, noise_keys: jax.Array | None = None) -> dict:
+                perturb: _perturb.Perturbation | None = None, noise_keys: jax.Array | None = None,
+                shown: jax.Array | None = None) -> dict:
         """LIBERO observations of batched data (module docstring). Returns dict of [N, ...] arrays.
-        perturb: camera / light / background act on the render, noise on the agentview image."""
+        perturb: camera / light / background act on the render, noise on the agentview image.
+        shown [N, S]: state sites to show (default: :meth:`state_sites_shown` of ``data``)."""
         eef_pos = data.site_xpos[:, self._site]
         wxyz = data.xquat[:, self._hand]
         xyzw = jnp.concatenate([wxyz[:, 1:], wxyz[:, :1]], axis=-1)
@@ -478,7 +520,7 @@ class LiberoEnv:
         if self.render_images:
             if perturb is None:
                 perturb = self.nominal_perturbation()
-            obs.update(self.render(params, body_pos, body_quat, data, perturb))
+            obs.update(self.render(params, body_pos, body_quat, data, perturb, shown))
             if noise_keys is not None and "agentview" in self.cameras:
                 from mjx_envs.corruptions import corrupt_batch
 
@@ -489,9 +531,11 @@ class LiberoEnv:
         return obs
 
     def render(self, params: EnvParams, body_pos, body_quat, data,
-               perturb: _perturb.Perturbation | None = None) -> dict:
+               perturb: _perturb.Perturbation | None = None, shown: jax.Array | None = None) -> dict:
         """{'<camera>_image': uint8 [N, H, W, 3]} in robosuite's orientation (row 0 = bottom).
-        perturb: per-world agentview pose, lights and background materials (default nominal)."""
+        perturb: per-world agentview pose, lights and background materials (default nominal).
+        shown [N, S] bool: which state sites (``info.state_sites``, a stove's burner) are drawn, through
+        their twin geoms (scene._add_state_geoms); default :meth:`state_sites_shown` of ``data``."""
         if self._ctx is None:
             raise ValueError("env was made with render=False")
         ctx = self._ctx
@@ -499,9 +543,17 @@ class LiberoEnv:
             perturb = self.nominal_perturbation()
         t = self.targets
         mats, cols = jnp.asarray(t.mats), jnp.asarray(t.mat_col)
+        if shown is None:
+            shown = self.state_sites_shown(data)
+        twins = jnp.asarray([g for g, _, _, _ in self._state_geoms], jnp.int32)
+        twin_rgba = jnp.asarray([rgba for _, _, _, rgba in self._state_geoms]).reshape(-1, 4)
 
-        def world(bp, bq, d, pt):
+        def world(bp, bq, d, pt, sh):
             mw = self._model(params, bp, bq)
+            if len(self._state_geoms):
+                # alpha 0 is skipped by the ray tracer: the twin is drawn only while shown
+                rgba = twin_rgba.at[:, 3].set(sh.astype(twin_rgba.dtype)).astype(mw.geom_rgba.dtype)
+                mw = mw.replace(geom_rgba=mw.geom_rgba.at[twins].set(rgba))
             mw = mw.replace(
                 light_diffuse=pt.light_diffuse.astype(mw.light_diffuse.dtype),
                 light_ambient=pt.light_ambient.astype(mw.light_ambient.dtype),
@@ -519,7 +571,7 @@ class LiberoEnv:
             rgb, _, _ = mjx.render(mw, d, ctx)
             return rgb
 
-        rgb = jax.vmap(world)(body_pos, body_quat, data, perturb)
+        rgb = jax.vmap(world)(body_pos, body_quat, data, perturb, shown)
         out = {}
         for i, cam in enumerate(self.cameras):
             img = mjx.get_rgb(ctx, i, rgb)  # [N, H, W, 3] float in [0, 1], row 0 = top

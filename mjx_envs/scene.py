@@ -850,7 +850,9 @@ def build_scene(suite: str, task_id: int, *, settings: PortSettings | None = Non
         _log(f"ported: {stats}")
     stats = json.loads(stats_file.read_text())
     prefixes = tuple(f"{o.name}_" for o in facts["objects"] + facts["distractors"])
-    model, xml_frames = _load_model(scene_xml, facts["placements"], facts["arena"].mounted, prefixes, True)
+    burners = tuple(f"{o.name}_burner" for o in facts["objects"] if o.category in STOVE_CATEGORIES)
+    model, xml_frames = _load_model(scene_xml, facts["placements"], facts["arena"].mounted, prefixes, True,
+                                    state_sites=burners)
     info = _scene_info(task, problem, model, facts, str(scene_xml), key, stats)
     info_file.write_text(json.dumps(_info_to_dict(info, xml_frames), indent=1))
     if settings.pedestal_collision:
@@ -865,7 +867,8 @@ def _scene_folder_spec(scene_dir: str | Path, pedestal_collision: bool):
     info = _info_from_dict(d, str(scene_dir / "scene.xml"))
     prefixes = tuple(f"{o.name}_" for o in info.objects + info.fixtures + info.distractors)
     spec, frames = _load_spec(scene_dir / "scene.xml", info.fixture_placements, info.robot == "MountedPanda",
-                              prefixes, pedestal_collision, xml_frames=d["xml_frames"])
+                              prefixes, pedestal_collision, xml_frames=d["xml_frames"],
+                              state_sites=tuple(site for _, _, site in info.state_sites))
     return spec, frames, info
 
 
@@ -945,16 +948,18 @@ def apply_libero_options(opt) -> None:
 
 
 def _load_model(scene_xml: Path, placements, mounted: bool, object_prefixes: tuple[str, ...],
-                pedestal_collision: bool, xml_frames: dict | None = None):
+                pedestal_collision: bool, xml_frames: dict | None = None, state_sites: tuple[str, ...] = ()):
     """Load and compile with the edits of :func:`_load_spec`. Returns (model, fixture XML frames)."""
-    spec, frames = _load_spec(scene_xml, placements, mounted, object_prefixes, pedestal_collision, xml_frames)
+    spec, frames = _load_spec(scene_xml, placements, mounted, object_prefixes, pedestal_collision, xml_frames,
+                              state_sites)
     return _compile(spec, frames), frames
 
 
 def _load_spec(scene_xml: Path, placements, mounted: bool, object_prefixes: tuple[str, ...],
-               pedestal_collision: bool, xml_frames: dict | None = None):
+               pedestal_collision: bool, xml_frames: dict | None = None, state_sites: tuple[str, ...] = ()):
     """MjSpec edits applied at every load: LIBERO's options, default fixture poses, robosuite's
-    reset-time site hiding, optional pedestal switch. Returns (spec, fixture XML frames)."""
+    reset-time site hiding, optional pedestal switch, the render twins of ``state_sites``
+    (:func:`_add_state_geoms`). Returns (spec, fixture XML frames)."""
     spec = mujoco.MjSpec.from_file(str(scene_xml))
     apply_libero_options(spec.option)
     frames = {}
@@ -971,7 +976,28 @@ def _load_spec(scene_xml: Path, placements, mounted: bool, object_prefixes: tupl
         g.contype = 0
         g.conaffinity = 0
     _hide_sites(spec, object_prefixes)
+    _add_state_geoms(spec, state_sites)
     return spec, frames
+
+
+STOVE_CATEGORIES = ("flat_stove", "yellow_stove")
+STATE_GEOM_SUFFIX = "_vis"  # the render twin of a state site: geom '<site>_vis'
+
+
+def _add_state_geoms(spec: mujoco.MjSpec, site_names: tuple[str, ...]) -> None:
+    """LIBERO shows a stove's ``burner`` site while the stove is on (it flips the site's alpha every
+    step). MJX-warp renders geoms, not sites, so each such site gets a twin geom of its shape, pose
+    and colour: visual group 1, no contacts, no mass, alpha 0 (the ray tracer skips it). The env
+    sets its alpha per world while the stove is on (``Env.render``). Sites not in the scene are
+    skipped."""
+    for name in site_names:
+        site = spec.site(name)
+        if site is None:
+            continue
+        rgba = [float(site.rgba[0]), float(site.rgba[1]), float(site.rgba[2]), 0.0]
+        geom = site.parent.add_geom(name=name + STATE_GEOM_SUFFIX, type=site.type, size=site.size, pos=site.pos,
+                                    quat=site.quat, rgba=rgba, group=1, contype=0, conaffinity=0, density=0.0)
+        geom.alt = site.alt  # an euler/axis-angle orientation of the site, if it had one
 
 
 def _compile(spec: mujoco.MjSpec, frames: dict) -> mujoco.MjModel:
@@ -1095,7 +1121,7 @@ def _scene_info(task, problem: Problem, model, facts, scene_xml: str, key: str, 
         policy_cameras=POLICY_CAMERAS, joint_names=joint_names, nq=model.nq, nv=model.nv,
         qpos_from_libero=qmap, qvel_from_libero=vmap, scene_xml=scene_xml, cache_key=key,
         state_sites=tuple((o.name, "turnon", f"{o.name}_burner") for o in objs
-                          if o.category in ("flat_stove", "yellow_stove") and f"{o.name}_burner" in o.sites),
+                          if o.category in STOVE_CATEGORIES and f"{o.name}_burner" in o.sites),
         port_stats=stats, distractors=tuple(extra),
         distractor_park=tuple(distractor_park(i, o.category) for i, o in enumerate(extra)),
     )

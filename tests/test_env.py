@@ -202,6 +202,38 @@ def test_fixed_fixture_poses(env):
 
 
 @needs_sources
+def test_stove_burner_shows_while_on_one_step_late(env, rollout):
+    """LIBERO draws the stove's red burner disc while the knob is at >= 0.5, toggled after the
+    substeps: reset images show the init state's, a step's images the previous step's."""
+    s = rollout["s0"]
+    (fixture, pred, site), = env.info.state_sites
+    assert (fixture, pred) == ("flat_stove_1", "turnon")
+    g = mujoco.mj_name2id(env.mj_model, mujoco.mjtObj.mjOBJ_GEOM, site + "_vis")
+    m = env.mj_model
+    assert g >= 0 and m.geom_contype[g] == m.geom_conaffinity[g] == 0 and m.geom_rgba[g, 3] == 0
+    knob = m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, env.info.fixtures[
+        [o.name for o in env.info.fixtures].index(fixture)].joints[0])]
+    on = s.replace(data=s.data.replace(qpos=s.data.qpos.at[1, knob].set(1.0)))  # world 1 turned on
+    assert np.asarray(env.state_sites_shown(on.data)).tolist() == [[False], [True]]
+    # the same data drawn with the burner shown: only red pixels change, in both cameras
+    shown = env._obs_jit(env.params, s.body_pos, s.body_quat, s.data, None, None, jnp.ones((N, 1), bool))
+    for cam in ("agentview_image", "robot0_eye_in_hand_image"):
+        a, b = np.asarray(rollout["o0"][cam]), np.asarray(shown[cam])
+        diff = np.any(a != b, axis=-1)
+        assert np.all(diff.sum(axis=(1, 2)) > 0), cam
+        red = b[diff].astype(float)
+        assert red[:, 0].mean() > 4 * red[:, 1:].mean(), (cam, red.mean(0))
+    # one step from the turned-on state: world 1's images show the burner (the pre-step knob),
+    # world 0's equal those of the same step from the untouched state
+    _, o_on = env.step(on, WAIT)
+    _, o_off = env.step(s, WAIT)
+    a, b = np.asarray(o_off["robot0_eye_in_hand_image"]), np.asarray(o_on["robot0_eye_in_hand_image"])
+    np.testing.assert_array_equal(a[0], b[0])
+    diff = np.any(a[1] != b[1], axis=-1)
+    assert diff.sum() > 20 and b[1][diff][:, 0].mean() > 3 * b[1][diff][:, 1:].mean()
+
+
+@needs_sources
 def test_bad_inputs(env, rollout):
     s = rollout["s0"]
     for ids in ([0, 50], [-1, 0], [0], [0, 1, 2], [[0, 1]], [0.5, 1]):
