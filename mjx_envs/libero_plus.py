@@ -665,7 +665,7 @@ def split_added_objects(task: PlusTask, row: np.ndarray, base_len: int) -> tuple
     free-joint qpos [A, 7] in BDDL order). LIBERO lays out qpos as robot (9), the free objects in
     BDDL order (7 each; the added ones come last, their categories being new), then fixture joints;
     qvel likewise with 6 per free object."""
-    from mjx_envs.objects import NO_FREE_JOINT
+    from mjx_envs.objects import LIBERO_ROBOT_NQ, NO_FREE_JOINT, libero_free_qpos_index
 
     row = np.asarray(row, np.float64)
     a = len(task.added_objects)
@@ -674,11 +674,11 @@ def split_added_objects(task: PlusTask, row: np.ndarray, base_len: int) -> tuple
                          f"+ 13 x {a} added objects = {base_len + 13 * a}")
     nfree = sum(c not in NO_FREE_JOINT for _, c in task.base.problem().objects)
     # base_len = 1 + (9 + 7 nfree + f) + (9 + 6 nfree + f), f = fixture hinge/slide joints (1 + 1 each)
-    f2 = base_len - 1 - 18 - 13 * nfree
+    f2 = base_len - 1 - 2 * LIBERO_ROBOT_NQ - 13 * nfree
     if f2 < 0 or f2 % 2:
         raise ValueError(f"{task.name}: a base row of length {base_len} does not fit {nfree} free objects")
-    q0 = 1 + 9 + 7 * nfree  # the first added object's qpos in the row
-    v0 = 1 + (9 + 7 * (nfree + a) + f2 // 2) + 9 + 6 * nfree  # ... and its qvel
+    q0 = libero_free_qpos_index(nfree)  # the first added object's qpos in the row
+    v0 = 1 + (LIBERO_ROBOT_NQ + 7 * (nfree + a) + f2 // 2) + LIBERO_ROBOT_NQ + 6 * nfree  # ... and its qvel
     added = row[q0:q0 + 7 * a].reshape(a, 7)
     keep = np.ones(row.shape[0], bool)
     keep[q0:q0 + 7 * a] = False

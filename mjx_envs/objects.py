@@ -8,7 +8,8 @@ with no joint of their own (their internal drawer/door/knob joints stay).
 
 from __future__ import annotations
 
-__all__ = ["OBJECT_XML", "NO_FREE_JOINT", "FREE_JOINT_DAMPING", "object_xml"]
+__all__ = ["OBJECT_XML", "NO_FREE_JOINT", "FREE_JOINT_DAMPING", "LIBERO_ROBOT_NQ", "libero_free_qpos_index",
+           "object_xml"]
 
 _GOOGLE = (
     "akita_black_bowl", "basket", "bigger_akita_black_bowl", "black_bowl", "chefmate_8_frypan",
@@ -44,6 +45,15 @@ OBJECT_XML: dict[str, str] = {
 }
 # Categories whose LIBERO class has no free joint even when used as a movable object.
 NO_FREE_JOINT = frozenset({"basin_faucet"})
+
+# LIBERO's init states are flattened MuJoCo states: time, then qpos (the robot's 9: arm 7, fingers 2;
+# then 7 per free object, xyz + wxyz, in BDDL order; then the fixtures' joints), then qvel likewise.
+LIBERO_ROBOT_NQ = 9
+
+
+def libero_free_qpos_index(k: int) -> int:
+    """Row index where the k-th free object's 7 qpos begin in a LIBERO init-state row."""
+    return 1 + LIBERO_ROBOT_NQ + 7 * k
 FREE_JOINT_DAMPING = 0.0005
 
 

@@ -48,7 +48,7 @@ import numpy as np
 from mjx_envs import sources
 from mjx_envs.arenas import FLOOR_STYLE, WALL_STYLE, ArenaSpec, arena_for
 from mjx_envs.bddl import Problem
-from mjx_envs.objects import FREE_JOINT_DAMPING, NO_FREE_JOINT, object_xml
+from mjx_envs.objects import FREE_JOINT_DAMPING, NO_FREE_JOINT, libero_free_qpos_index, object_xml
 from mjx_envs.tasks import get_task
 
 __all__ = [
@@ -122,7 +122,8 @@ def _rest_quats() -> dict[str, tuple[float, ...]]:
             for _, cat in t.problem().objects:
                 if cat in NO_FREE_JOINT:
                     continue
-                out.setdefault(cat, tuple(float(x) for x in row[1 + 9 + 7 * k + 3:1 + 9 + 7 * k + 7]))
+                i = libero_free_qpos_index(k)
+                out.setdefault(cat, tuple(float(x) for x in row[i + 3:i + 7]))
                 k += 1
     return out
 
