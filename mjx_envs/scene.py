@@ -996,7 +996,11 @@ def _add_state_geoms(spec: mujoco.MjSpec, site_names: tuple[str, ...]) -> None:
         if site is None:
             continue
         rgba = [float(site.rgba[0]), float(site.rgba[1]), float(site.rgba[2]), 0.0]
-        geom = site.parent.add_geom(name=name + STATE_GEOM_SUFFIX, type=site.type, size=site.size, pos=site.pos,
+        # only the components the shape uses (a site keeps defaults in the others; MJCF drops them)
+        used = {mujoco.mjtGeom.mjGEOM_SPHERE: 1, mujoco.mjtGeom.mjGEOM_CAPSULE: 2,
+                mujoco.mjtGeom.mjGEOM_CYLINDER: 2}.get(site.type, 3)
+        size = [float(x) if i < used else 0.0 for i, x in enumerate(site.size)]
+        geom = site.parent.add_geom(name=name + STATE_GEOM_SUFFIX, type=site.type, size=size, pos=site.pos,
                                     quat=site.quat, rgba=rgba, group=1, contype=0, conaffinity=0, density=0.0)
         geom.alt = site.alt  # an euler/axis-angle orientation of the site, if it had one
 

@@ -51,6 +51,15 @@ def test_replay_bad_input(goal0, tmp_path):
 
 
 @needs_sources
+def test_export_keeps_a_folder_that_is_not_an_export(tmp_path):
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep")
+    with pytest.raises(FileExistsError, match="not a c_replay export"):
+        c_replay.export("libero_goal", 0, tmp_path / "mine")
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "keep"
+
+
+@needs_sources
 def test_export_without_reference_fixture(tmp_path):
     with pytest.raises(FileNotFoundError, match="no LIBERO reference fixture for libero_goal task 1"):
         c_replay.export("libero_goal", 1, tmp_path / "out", fixtures=tmp_path)

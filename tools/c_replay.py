@@ -198,6 +198,8 @@ def export(suite: str, task: int, out: Path, fixtures: Path = FIXTURES, rollout:
     scene.set_fixture_poses(model, poses)
     folder = Path(info.scene_xml).parent
     out = Path(out)
+    if out.exists() and not (out / "replay.npz").exists():  # replace earlier exports only
+        raise FileExistsError(f"--out {out} exists and is not a c_replay export (no replay.npz): not overwriting it")
     tmp = out.with_name(out.name + f".tmp{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     shutil.copytree(folder, tmp)
