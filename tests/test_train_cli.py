@@ -12,6 +12,8 @@ def test_missing_dataset_is_refused_clearly(tmp_path, capsys):
     assert "no such file or folder" in capsys.readouterr().err
     assert main(["--data", "synthetic", "--stage", "teacher"]) == 2
     assert "needs demonstrations" in capsys.readouterr().err
+    assert main(["--data", "synthetic", "--demo-seed", "0"]) == 2
+    assert "--demo-seed is the default data's recording seed" in capsys.readouterr().err
 
 
 def test_demo_folder_trains_teacher_then_forewam(tmp_path, capsys):
@@ -99,3 +101,24 @@ def test_init_from_converted_wan_weights(tmp_path, capsys):
     assert main(["--data", "synthetic", "--preset", "tiny", "--steps", "1", "--ckpt-dir", str(tmp_path / "r2"),
                  "--init-from", str(tmp_path / "nothing")]) == 2
     assert "manifest.json" in capsys.readouterr().err
+
+
+def test_demo_seed_picks_the_default_recording(monkeypatch, tmp_path):
+    """The default data is recorded with --demo-seed when given, else with --seed: several model
+    seeds can train on one recording (bench/ablation.py)."""
+    from forewam_jax.train import cli
+
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def fake_default_data(cfg, episodes, worlds, seed):
+        seen.append(seed)
+        raise Stop
+
+    monkeypatch.setattr(cli, "default_data", fake_default_data)
+    for argv in (["--seed", "3", "--demo-seed", "0"], ["--seed", "3"]):
+        with pytest.raises(Stop):
+            main(argv + ["--steps", "1", "--ckpt-dir", str(tmp_path / "run")])
+    assert seen == [0, 3]

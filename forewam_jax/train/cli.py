@@ -109,6 +109,9 @@ def parse(argv=None) -> argparse.Namespace:
     ap.add_argument("--text-cache", help="instruction embeddings (python -m forewam_jax.text embed)")
     ap.add_argument("--demos", type=int, default=16, help="default data: successful demonstrations to record")
     ap.add_argument("--demo-worlds", type=int, default=8, help="default data: worlds simulated at once")
+    ap.add_argument("--demo-seed", type=int, default=None,
+                    help="default data: the expert's seed (default: --seed); fix it to train several seeds on one "
+                         "recording (bench/ablation.py)")
     return ap.parse_args(argv)
 
 
@@ -169,6 +172,10 @@ def main(argv=None) -> int:
     if args.resume and not args.ckpt_dir:
         print("train.py: --resume needs --ckpt-dir", file=sys.stderr)
         return 2
+    if args.demo_seed is not None and args.data is not None:
+        print(f"train.py: --demo-seed is the default data's recording seed; --data {args.data} is given",
+              file=sys.stderr)
+        return 2
     from forewam_jax.train import sharding as shd
 
     shd.maybe_initialize_distributed(args.distributed)  # before anything touches a device
@@ -213,7 +220,8 @@ def main(argv=None) -> int:
             if args.data is None:
                 if args.ckpt_dir is None:
                     args.ckpt_dir = "runs/default"
-                root = default_data(cfg, args.demos, args.demo_worlds, args.seed)
+                root = default_data(cfg, args.demos, args.demo_worlds,
+                                    args.seed if args.demo_seed is None else args.demo_seed)
             else:
                 root = Path(args.data)
                 if not root.exists():
