@@ -20,7 +20,9 @@ Primitives (one per-world stage machine; every stage has a timeout)
                 so grasp offsets are compensated); A dropped -> 8 RETRY
     5 LOWER     until A's bottom is at the release height above the target surface
     6 RELEASE   open the gripper
-    7 RETREAT   move up, then the next plan step (or 9 DONE: hold still, gripper open)
+    7 RETREAT   move up, then the next plan step (or 9 DONE: hold still, gripper open); after the
+                last plan step, if the env's goal flag (``state.success``) is still off, the object
+                is placed again from where it lies (a retry)
     8 RETRY     open, rise to the hover height, back to APPROACH (the grasp noise is resampled)
     knob turn (stove 'turnon' / 'turnoff'): APPROACH, DESCEND, CLOSE on the knob body (generic grasp
     of the knob's own collision geoms), 10 TURN: hold the position and ramp the hand yaw about world
@@ -1165,7 +1167,13 @@ class ScriptedExpert:
         out_of_retries = (nxt == RETRY) & (st != RETRY) & (es.retries >= self.max_retries)
         last = es.plan_step >= self.K - 1
         # a knob short of its goal or a drawer not yet closed / open: the same step again (a retry)
-        redo = retreat_done & ((is_turn & ~knob_ok) | ((is_push | is_pull | is_door) & ~art_ok)) & (es.retries < self.max_retries)
+        redo = retreat_done & ((is_turn & ~knob_ok) | ((is_push | is_pull | is_door) & ~art_ok))
+        success = getattr(state, "success", None)  # the env's goal flag (absent in hand-made states)
+        if success is not None:
+            # the last object placed, yet the goal not reached (it slid or swung off a small target while
+            # lowered): place it again from where it lies
+            redo = redo | (retreat_done & last & ~(is_turn | is_push | is_pull | is_door) & ~success)
+        redo = redo & (es.retries < self.max_retries)
         plan_step = es.plan_step + (retreat_done & ~last & ~redo).astype(jnp.int32)
         nxt = jnp.where(retreat_done, jnp.where(last & ~redo, DONE, APPROACH), nxt)
         nxt = jnp.where(out_of_retries, DONE, nxt)  # give up: hold still with the gripper open

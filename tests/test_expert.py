@@ -96,6 +96,33 @@ def test_act_shapes_range_and_transitions(object_env):
     assert es5.stage.tolist() == [RETRY, RETRY] and es5.retries.tolist() == [1, 1]
 
 
+@struct.dataclass
+class _StateWithGoal:
+    data: _Data
+    ctrl: _Ctrl
+    success: jax.Array  # [N] bool, the env's goal flag
+
+
+def test_last_placement_missing_the_goal_is_placed_again(object_env):
+    """At the end of the last step's retreat: a world whose goal holds is done; one whose object
+    missed it (the env's success flag is off) goes back to APPROACH with a retry counted, while
+    retries remain."""
+    from mjx_envs.expert import DONE
+
+    ex = ScriptedExpert(object_env, noise=0.0)
+    st = _fake_state(object_env, 3)
+    state = _StateWithGoal(st.data, st.ctrl, jnp.array([True, False, False]))
+    es = ex.init(st, jax.random.PRNGKey(0))
+    es = es.replace(stage=jnp.full(3, RETREAT, jnp.int32), timer=jnp.full(3, 40, jnp.int32),
+                    retries=jnp.array([0, 0, ex.max_retries], jnp.int32))
+    _, es1 = jax.jit(ex.act)(es, state)
+    assert es1.stage.tolist() == [DONE, APPROACH, DONE]
+    assert es1.retries.tolist() == [0, 1, ex.max_retries] and es1.plan_step.tolist() == [0, 0, 0]
+    # without a success flag (a hand-made state) the retreat ends the plan as before
+    _, es2 = jax.jit(ex.act)(es, st)
+    assert es2.stage.tolist() == [DONE, DONE, DONE]
+
+
 def _qmul(a, b):
     aw, ax, ay, az = a
     bw, bx, by, bz = b
