@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from mjx_envs import sources
-from mjx_envs.scene import (INIT_QPOS, PortSettings, _cluster_decimate, build_scene, fixture_placement_arrays,
-                            format_mismatch, home_qpos, load_init_state, load_scene, reference_mismatch,
+from mjx_envs.scene import (INIT_QPOS, STATE_GEOM_SUFFIX, PortSettings, _cluster_decimate, build_scene,
+                            fixture_placement_arrays, format_mismatch, home_qpos, load_init_state, load_scene, reference_mismatch,
                             reference_model_diff, reference_paths, sample_fixture_poses, set_fixture_poses)
 from mjx_envs.tasks import get_task
 
@@ -57,8 +57,12 @@ def test_cluster_decimate_small():
 @pytest.mark.parametrize("suite", SUITES)
 def test_task0_scene(suite):
     m, info = build_scene(suite, 0)
+    # LIBERO's counts; our model adds one render twin geom per state site (a stove's burner)
+    twins = [site + STATE_GEOM_SUFFIX for _, _, site in info.state_sites]
+    assert all(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, g) >= 0 for g in twins)
     for k, v in _COUNTS[suite].items():
-        assert getattr(m, k) == v, (k, getattr(m, k), v)
+        ours = getattr(m, k) - (len(twins) if k == "ngeom" else 0)
+        assert ours == v, (k, ours, v)
     # robot naming (robosuite prefixes) and actuators
     for k in range(1, 8):
         _id(m, mujoco.mjtObj.mjOBJ_JOINT, f"robot0_joint{k}")
