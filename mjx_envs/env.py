@@ -220,11 +220,11 @@ def _static_fixture_geoms(m: mujoco.MjModel, roots) -> np.ndarray:
     return np.nonzero(inside[m.geom_bodyid] & static[m.geom_bodyid])[0].astype(np.int32)
 
 
-def _state_site_geoms(m: mujoco.MjModel, info) -> list[tuple[int, np.ndarray, float, tuple]]:
-    """Per ``info.state_sites`` entry: (twin geom id, the fixture's joint qpos addresses, the predicate's
-    threshold, the site's rgba shown at alpha 1). ValueError if the model lacks a twin (a model not
-    loaded by mjx_envs.scene)."""
-    from mjx_envs.predicates import ARTICULATION
+def _state_site_geoms(m: mujoco.MjModel, info) -> list[tuple[int, Any, tuple]]:
+    """Per ``info.state_sites`` entry: (twin geom id, the compiled joint atom that shows it, the site's
+    rgba shown at alpha 1). ValueError if the model lacks a twin (a model not loaded by
+    mjx_envs.scene)."""
+    from mjx_envs.predicates import joint_atom
     from mjx_envs.scene import STATE_GEOM_SUFFIX
 
     fixtures = {o.name: o for o in info.fixtures + info.objects}
@@ -235,12 +235,9 @@ def _state_site_geoms(m: mujoco.MjModel, info) -> list[tuple[int, np.ndarray, fl
             raise ValueError(f"model has no geom {site + STATE_GEOM_SUFFIX!r} (the render twin of state site "
                              f"{site!r}); load scenes with mjx_envs.scene")
         obj = fixtures[fixture]
-        cmp, thr = ARTICULATION[obj.category][pred]
-        if cmp != "ge":
-            raise ValueError(f"state site {site!r}: predicate {pred!r} of {obj.category!r} is not a 'ge' test")
-        adr = np.array([m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in obj.joints], np.int32)
+        atom = joint_atom(m, (pred, fixture), obj.category, obj.joints)
         rgba = tuple(float(x) for x in m.geom_rgba[g, :3]) + (1.0,)
-        out.append((int(g), adr, float(thr), rgba))
+        out.append((int(g), atom, rgba))
     return out
 
 
@@ -480,11 +477,11 @@ class LiberoEnv:
     def state_sites_shown(self, data) -> jax.Array:
         """[N, S] bool: whether each of ``info.state_sites`` (a stove's burner) is shown, by LIBERO's
         rule for its predicate (TurnOn: any knob joint q >= 0.5) on batched ``data``."""
-        qpos = data.qpos
+        from mjx_envs.predicates import joint_holds
+
         if not self._state_geoms:
-            return jnp.zeros((qpos.shape[0], 0), bool)
-        return jnp.stack([jnp.any(qpos[:, jnp.asarray(adr)] >= thr, axis=1) for _, adr, thr, _ in self._state_geoms],
-                         axis=1)
+            return jnp.zeros((data.qpos.shape[0], 0), bool)
+        return jax.vmap(lambda q: jnp.stack([joint_holds(at, q) for _, at, _ in self._state_geoms]))(data.qpos)
 
     def _pin_parked(self, d, pt: _perturb.Perturbation):
         """Distractor slots that are off go back to their parked pose at rest (else they would fall
@@ -545,8 +542,8 @@ class LiberoEnv:
         mats, cols = jnp.asarray(t.mats), jnp.asarray(t.mat_col)
         if shown is None:
             shown = self.state_sites_shown(data)
-        twins = jnp.asarray([g for g, _, _, _ in self._state_geoms], jnp.int32)
-        twin_rgba = jnp.asarray([rgba for _, _, _, rgba in self._state_geoms]).reshape(-1, 4)
+        twins = jnp.asarray([g for g, _, _ in self._state_geoms], jnp.int32)
+        twin_rgba = jnp.asarray([rgba for _, _, rgba in self._state_geoms]).reshape(-1, 4)
 
         def world(bp, bq, d, pt, sh):
             mw = self._model(params, bp, bq)

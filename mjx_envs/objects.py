@@ -45,6 +45,7 @@ OBJECT_XML: dict[str, str] = {
 }
 # Categories whose LIBERO class has no free joint even when used as a movable object.
 NO_FREE_JOINT = frozenset({"basin_faucet"})
+FREE_JOINT_DAMPING = 0.0005
 
 # LIBERO's init states are flattened MuJoCo states: time, then qpos (the robot's 9: arm 7, fingers 2;
 # then 7 per free object, xyz + wxyz, in BDDL order; then the fixtures' joints), then qvel likewise.
@@ -54,7 +55,6 @@ LIBERO_ROBOT_NQ = 9
 def libero_free_qpos_index(k: int) -> int:
     """Row index where the k-th free object's 7 qpos begin in a LIBERO init-state row."""
     return 1 + LIBERO_ROBOT_NQ + 7 * k
-FREE_JOINT_DAMPING = 0.0005
 
 
 def object_xml(category: str) -> str:

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-__all__ = ["ARTICULATION", "Atom", "GoalPredicates", "compile_goal", "contact_between"]
+__all__ = ["ARTICULATION", "Atom", "GoalPredicates", "compile_goal", "contact_between", "joint_atom", "joint_holds"]
 
 # category -> (open test, close test) as (comparator, threshold); LIBERO articulated_objects.py
 # (LIBERO.md §8). Comparators: 'lt' q < t, 'gt' q > t, 'ge' q >= t.
@@ -135,12 +135,7 @@ class GoalPredicates:
                     lo = pr - h - jnp.asarray([0.0, 0.0, IN_Z_MARGIN], pa.dtype)
                     ok = jnp.all(pa > lo) & jnp.all(pa < pr + h)
             elif at.kind == "joint":
-                q = data.qpos[np.asarray(at.qpos, np.int32)]
-                t = jnp.asarray(at.threshold, q.dtype)
-                v = {"lt": q < t, "gt": q > t, "ge": q >= t}[at.cmp]
-                ok = jnp.any(v) if at.any_joint else jnp.all(v)
-                if not at.qpos:  # LIBERO: any() of nothing is False, all() of nothing is True
-                    ok = jnp.asarray(not at.any_joint)
+                ok = joint_holds(at, data.qpos)
             else:  # pragma: no cover
                 raise ValueError(at.kind)
             out.append(jnp.asarray(ok, bool))
@@ -156,6 +151,29 @@ def _ids(model, obj, names) -> list[int]:
             raise KeyError(f"{n!r} not in model")
         out.append(i)
     return out
+
+
+def joint_atom(model: mujoco.MjModel, atom: tuple[str, ...], category: str, joints) -> Atom:
+    """The compiled joint atom ``atom`` (op, target) on ``joints`` (names) of an articulated object of
+    ``category``, by LIBERO's test for that op (ARTICULATION)."""
+    op = atom[0].lower()
+    tests = ARTICULATION.get(category, {})
+    if op not in tests:
+        raise ValueError(f"goal atom {atom}: category {category!r} has no {op!r} test")
+    cmp, thr = tests[op]
+    jid = _ids(model, mujoco.mjtObj.mjOBJ_JOINT, joints)
+    return Atom(atom, "joint", qpos=tuple(int(model.jnt_qposadr[j]) for j in jid), cmp=cmp, threshold=thr,
+                any_joint=_ANY[op])
+
+
+def joint_holds(at: Atom, qpos: jax.Array) -> jax.Array:
+    """[] bool: joint atom ``at`` on one world's ``qpos`` [nq]."""
+    if not at.qpos:  # LIBERO: any() of nothing is False, all() of nothing is True
+        return jnp.asarray(not at.any_joint)
+    q = qpos[np.asarray(at.qpos, np.int32)]
+    t = jnp.asarray(at.threshold, q.dtype)
+    v = {"lt": q < t, "gt": q > t, "ge": q >= t}[at.cmp]
+    return jnp.any(v) if at.any_joint else jnp.all(v)
 
 
 def compile_goal(model: mujoco.MjModel, info) -> GoalPredicates:
@@ -214,13 +232,7 @@ def compile_goal(model: mujoco.MjModel, info) -> GoalPredicates:
                                for j in range(model.njnt) if int(model.jnt_bodyid[j]) == sb)
             else:
                 raise ValueError(f"goal atom {atom}: unknown articulated target {x!r}")
-            tests = ARTICULATION.get(obj.category, {})
-            if op not in tests:
-                raise ValueError(f"goal atom {atom}: category {obj.category!r} has no {op!r} test")
-            cmp, thr = tests[op]
-            jid = _ids(model, O.mjOBJ_JOINT, joints)
-            atoms.append(Atom(atom, "joint", qpos=tuple(int(model.jnt_qposadr[j]) for j in jid),
-                              cmp=cmp, threshold=thr, any_joint=_ANY[op]))
+            atoms.append(joint_atom(model, atom, obj.category, joints))
         else:
             raise ValueError(f"unsupported goal predicate {atom}")
     ng = model.ngeom

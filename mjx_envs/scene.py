@@ -851,9 +851,9 @@ def build_scene(suite: str, task_id: int, *, settings: PortSettings | None = Non
         _log(f"ported: {stats}")
     stats = json.loads(stats_file.read_text())
     prefixes = tuple(f"{o.name}_" for o in facts["objects"] + facts["distractors"])
-    burners = tuple(f"{o.name}_burner" for o in facts["objects"] if o.category in STOVE_CATEGORIES)
+    candidates = tuple(site for o in facts["objects"] if (site := _state_site(o)))
     model, xml_frames = _load_model(scene_xml, facts["placements"], facts["arena"].mounted, prefixes, True,
-                                    state_sites=burners)
+                                    state_sites=tuple(name for _, _, name in candidates))
     info = _scene_info(task, problem, model, facts, str(scene_xml), key, stats)
     info_file.write_text(json.dumps(_info_to_dict(info, xml_frames), indent=1))
     if settings.pedestal_collision:
@@ -983,6 +983,12 @@ def _load_spec(scene_xml: Path, placements, mounted: bool, object_prefixes: tupl
 
 STOVE_CATEGORIES = ("flat_stove", "yellow_stove")
 STATE_GEOM_SUFFIX = "_vis"  # the render twin of a state site: geom '<site>_vis'
+
+
+def _state_site(obj) -> tuple[str, str, str] | None:
+    """(object, predicate, site) of an object's state site, if its category has one: a stove's burner,
+    shown while it is on (``SceneInfo.state_sites``)."""
+    return (obj.name, "turnon", f"{obj.name}_burner") if obj.category in STOVE_CATEGORIES else None
 
 
 def _add_state_geoms(spec: mujoco.MjSpec, site_names: tuple[str, ...]) -> None:
@@ -1125,8 +1131,7 @@ def _scene_info(task, problem: Problem, model, facts, scene_xml: str, key: str, 
         cameras=tuple(name(mujoco.mjtObj.mjOBJ_CAMERA, c) for c in range(model.ncam)),
         policy_cameras=POLICY_CAMERAS, joint_names=joint_names, nq=model.nq, nv=model.nv,
         qpos_from_libero=qmap, qvel_from_libero=vmap, scene_xml=scene_xml, cache_key=key,
-        state_sites=tuple((o.name, "turnon", f"{o.name}_burner") for o in objs
-                          if o.category in STOVE_CATEGORIES and f"{o.name}_burner" in o.sites),
+        state_sites=tuple(site for o in objs if (site := _state_site(o)) and site[2] in o.sites),
         port_stats=stats, distractors=tuple(extra),
         distractor_park=tuple(distractor_park(i, o.category) for i, o in enumerate(extra)),
     )

@@ -42,8 +42,8 @@ ROLLOUT_KEYS = ("actions", "qpos", "qvel", "time", "robot0_eef_pos", "osc_goal_p
 # MjModel arrays an MJCF round trip may change without changing the physics: computed at compile from
 # the configuration of that moment (bounding boxes, reference frames, inverse weights), the string
 # table (file paths), and site sizes' unused components (MjSpec writes a sphere's radius only).
-EXPORT_SKIP = ("_sizes", "body_ipos", "body_iquat", "bvh_aabb", "cam_mat0", "cam_poscom0", "light_poscom0", "body_sameframe",
-               "body_invweight0", "dof_invweight0", "site_size")
+EXPORT_SKIP = ("_sizes", "body_ipos", "body_iquat", "bvh_aabb", "cam_mat0", "cam_poscom0", "light_poscom0",
+               "body_sameframe", "body_invweight0", "dof_invweight0", "site_size")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -155,12 +155,15 @@ class NumpyOSC:
 # ----------------------------------------------------------------------------------------------
 # export (the project's venv)
 # ----------------------------------------------------------------------------------------------
-def _model_mismatch(a, b, skip=("body_pos", "body_quat"), atol=1e-5) -> list[tuple[str, float]]:
-    """Numeric MjModel arrays that differ between a and b (beyond atol)."""
+def _model_mismatch(a, b, skip: tuple[str, ...], atol=1e-5) -> list[tuple[str, float]]:
+    """Numeric MjModel arrays, other than ``skip`` and the string table's ``*_pathadr``, that differ
+    between a and b (beyond atol)."""
     out = []
     for f in dir(a):
         x = getattr(a, f, None)
-        if f in skip or not isinstance(x, np.ndarray) or not np.issubdtype(x.dtype, np.number):
+        if f in skip or f.endswith("_pathadr") or not isinstance(x, np.ndarray):
+            continue
+        if not np.issubdtype(x.dtype, np.number):
             continue
         y = getattr(b, f)
         if x.shape != y.shape:
@@ -205,7 +208,8 @@ def export(suite: str, task: int, out: Path, fixtures: Path = FIXTURES, rollout:
     shutil.copytree(folder, tmp)
     (tmp / "model.xml").write_text(scene.scene_mjcf(folder))
     again = mujoco.MjModel.from_xml_path(str(tmp / "model.xml"))
-    bad = [f for f in _model_mismatch(model, again) if f[0] not in EXPORT_SKIP and not f[0].endswith("_pathadr")]
+    # body frames: the fixture poses were set on `model` after compiling
+    bad = _model_mismatch(model, again, skip=EXPORT_SKIP + ("body_pos", "body_quat"))
     heavy = model.body_mass > 0  # massless roots' inertial frames are cosmetic (scene._compile)
     for f in ("body_ipos", "body_iquat"):
         if not np.allclose(getattr(model, f)[heavy], getattr(again, f)[heavy], atol=1e-5, rtol=0):
