@@ -70,6 +70,20 @@ Primitives (one per-world stage machine; every stage has a timeout)
     threshold, the door stopping at its joint limit), the fingers closing along the panel and the
     hand's yaw turning with it, until the door passes the threshold; RETREAT 6 cm off its face and
     3 cm up. A door not closed after the retreat is pushed again (a retry).
+    table push ('on' a plate onto a zone of the table itself; a rim pinch of a flat plate slips on
+    the lift): the goal for the plate's origin is, of the zone's centre and 8 points 1.5 cm inside
+    its bounds, the one where the plate's footprint (a disc) is farthest from every other body's
+    collision points in its height band (libero_goal 5: clear of the cream cheese). APPROACH /
+    DESCEND with the fingers closed to 1.2 cm behind the point just behind the footprint's rear
+    along the push direction, 1.4 cm above the plate's bottom, the fingers' 5.4 cm side across
+    the push; 11 PUSH: the hand runs 3 cm ahead of that contact, re-aimed every step, the push
+    direction steered back to the line from where the plate was at DESCEND to its goal (pure
+    pursuit, 5 cm ahead: a disc pushed at one point drifts sideways). The hand's body leans
+    forward only as far as obstacle points inside its box need (a cabinet's drawer handles
+    behind the plate); a leaning finger presses the rim's overhang down and tips the plate.
+    The push ends at the goal (1 cm), when the fingers lose the plate (3 cm off the line or past
+    its rear) or after 150 steps; RETREAT up; a plate not inside the zone (5 mm in from its
+    bounds) is pushed again (a retry).
     For an 'open' atom the threshold is LIBERO's (q < -0.14) and the goal 1.2 cm past it; a drawer
     opened only to put something in is opened just far enough that its exposed part (between the face above and its front wall) is
     the widest object's width + 2 cm. The next step turns the hand back down while it travels,
@@ -112,6 +126,7 @@ Plans from goal predicates (``env.info.goal``)
     ('open', R)   R a drawer region: drawer pull.
     ('in', A, R)  R the inside of a microwave whose door is open at the start: sideways insertion.
     ('close', X)  X a microwave: door push.
+    ('on', A, R)  A a plate, R a zone of the table itself (the workspace): table push.
     A goal of several atoms becomes a sequence of these steps in goal order, with drawer pulls first
     (what goes into a drawer needs it open) and drawer / door closes last (they close after what
     goes into them). Every task of the four suites has a plan. No plan (:func:`supported` is False,
@@ -126,8 +141,11 @@ Noise model (per world, from the ``init`` key; ``noise`` scales all of it, 0 = d
     noise on the position/rotation channels (sigma 0.05 * noise per step, keyed per world and step).
     A retry resamples the grasp offset/depth. Same key -> same actions (the expert is pure).
 
-Caveats: pick-place, knob turn, drawer push and pull, sideways insertion and door push (no door
-opening); the sideways insertion grasps the object's part nearest the opening's robot side, which is
+Caveats: pick-place, knob turn, drawer push and pull, sideways insertion, door push and table
+push (no door opening); the table push has no path planning: it pushes straight to its goal, and
+in libero_goal 5 the straight line crosses the cream cheese, which the plate's rim then rides
+over or shoves (L-shaped paths around it were tried: the far side of the plate is out of the
+arm's reach at the push height, and the hand leaning past the cabinet tipped the plate); the sideways insertion grasps the object's part nearest the opening's robot side, which is
 a mug's handle only while the handle points away from the fixture (it does in all 50 init states of
 libero_10 9: the mugs' yaw is fixed), and the closing door may push a mug that stands near the
 opening deeper in (it did in CPU runs; a mug reaching out of the opening would block it); an opened drawer
@@ -182,6 +200,19 @@ TURN_ON, TURN_OFF = 10, 11
 PUSH_CLOSE = 12
 PULL_OPEN = 13
 DOOR_CLOSE = 14
+TABLE_PUSH = 15
+# a table push (a flat object slid over the table into a table zone; a rim pinch of a plate slips
+# on the lift): the closed fingers (5.4 cm across the push, 2.2 cm along it) behind the object's
+# footprint, the hand leaning forward over the object (its body clears what stands behind)
+_PUSHED_CATEGORIES = ("plate",)
+_TPUSH_GAP = 0.015  # grip site behind the footprint's rear point (1.1 cm finger half-thickness + 4 mm)
+_TPUSH_LIFT = 0.014  # grip site above the object's bottom (the fingertips reach 1 cm below it)
+_TPUSH_LEAD = 0.03  # the push's target runs this far ahead of the contact
+_TPUSH_LEAN_MAX = 0.6  # rad the hand may lean forward (only as far as what stands behind it needs: a
+# leaning finger presses the rim's overhang down and tips a plate)
+_TPUSH_AHEAD = 0.05  # the push steers to the point this far ahead on its segment (pure pursuit)
+_TPUSH_TOL = 0.01  # the push ends with the origin this close to its goal
+_TPUSH_MARGIN = 0.015  # goal candidates lie this far inside the zone's bounds
 # fixtures with a hinged door (vertical hinge) in front of their inside region: 'in' is a sideways
 # insertion through the open door, 'close' a push of the door's outer face along its arc
 _HINGED_CATEGORIES = ("microwave",)
@@ -230,6 +261,10 @@ def plan_for_goal(goal, movable: set[str], regions: dict[str, str | None], categ
     def hinged(name):
         return categories.get(name) in _HINGED_CATEGORIES
 
+    def workspace(region):  # a zone of the table (or floor) itself; the scene's categories omit it
+        cat = categories.get(regions.get(region))
+        return regions.get(region) not in movable and (cat is None or cat.endswith("table") or cat == "floor")
+
     for atom in goal:
         pred = atom[0].lower()
         if pred in ("turnon", "turnoff") and categories.get(atom[1]) in _KNOB_CATEGORIES:
@@ -248,6 +283,10 @@ def plan_for_goal(goal, movable: set[str], regions: dict[str, str | None], categ
             raise ValueError(f"goal atom {atom}: {pred} of a hinged door has no scripted primitive yet")
         if pred not in ("in", "on") or len(atom) != 3 or atom[1] not in movable:
             raise ValueError(f"no scripted primitive for goal atom {atom}")
+        if (pred == "on" and atom[2] in regions and workspace(atom[2])
+                and any(c in categories.get(atom[1], "") for c in _PUSHED_CATEGORIES)):
+            steps.append(PickPlace(atom[1], atom[2], TABLE_PUSH))
+            continue
         if atom[2] in movable and pred == "on":
             steps.append(PickPlace(atom[1], atom[2], PLACE_ON_OBJECT))
         elif atom[2] in regions:
@@ -309,6 +348,8 @@ class ExpertState:
     ref_bottom: jax.Array  # [N] object bottom z when the grasp closed
     ref_eef_z: jax.Array  # [N] eef z when the grasp closed
     hold: jax.Array  # [N, 3] eef position to hold (release/retreat/done)
+    push_goal: jax.Array  # [N, 2] a table push's goal for the object's origin (latched at DESCEND)
+    push_from: jax.Array  # [N, 2] the object's origin at that DESCEND (the pushed segment's start)
 
 
 def _geom_points(m: mujoco.MjModel, d: mujoco.MjData, g: int) -> np.ndarray:
@@ -672,6 +713,8 @@ class ScriptedExpert:
         self.has_rim = bool((self.grasp_mode == GRASP_BOWL_RIM).any())
         self.place_mode = np.array([s.mode for s in self.plan], np.int32)
         self.is_turn = np.array(turn, bool)
+        self.is_tpush = np.array([s.mode == TABLE_PUSH for s in self.plan], bool)
+        self.has_tpush = bool(self.is_tpush.any())
         self.knob_qadr = np.array([knob(s.obj)[1] if tr else 0 for s, tr in zip(self.plan, turn)], np.int32)
         # signed joint value to reach: turnon q >= 0.5 (go to 0.75), turnoff q < 0 (go to -0.05... from above)
         self.knob_sign = np.array([knob(s.obj)[2] * (1.0 if s.mode == TURN_ON else -1.0) if tr else 0.0
@@ -682,7 +725,7 @@ class ScriptedExpert:
         self.tgt_pts = np.stack([cloud(s.target) if s.mode == PLACE_ON_OBJECT else np.zeros((_MAX_POINTS, 3))
                                  for s in self.plan]).astype(np.float32)
         self.tgt_site = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, zone_sites[s.target].site)
-                                  if s.mode in (PLACE_IN_SITE, PLACE_ON_SITE, PLACE_IN_SIDE) else 0
+                                  if s.mode in (PLACE_IN_SITE, PLACE_ON_SITE, PLACE_IN_SIDE, TABLE_PUSH) else 0
                                   for s in self.plan], np.int32)
         self.tgt_site_size = np.stack([m.site_size[i] for i in self.tgt_site]).astype(np.float32)
         # 'in' an open drawer: the cabinet's face above the drawer (the next drawer's front) overhangs
@@ -760,7 +803,8 @@ class ScriptedExpert:
         zf = jnp.zeros(n, jnp.float32)
         eef = state.data.site_xpos[:, self.site].astype(jnp.float32)
         return ExpertState(plan_step=zi, stage=zi, timer=zi, t=zi, retries=zi, key=keys[1:], yaw=zf,
-                           ref_bottom=zf, ref_eef_z=zf, hold=eef, **s)
+                           ref_bottom=zf, ref_eef_z=zf, hold=eef, push_goal=jnp.zeros((n, 2), jnp.float32),
+                           push_from=jnp.zeros((n, 2), jnp.float32), **s)
 
     # ------------------------------------------------------------------------------------------
     def _geometry(self, es, d):
@@ -807,7 +851,7 @@ class ScriptedExpert:
             grip_in = d.xpos[ar, sr].astype(jnp.float32) + jnp.einsum("nij,nj->ni", rR, jnp.asarray(self.side_pt)[k])
             out |= dict(u_in=u_in, ceil=spos[:, 2] + jnp.asarray(self.cav_ceil)[k], grip_in=grip_in[:, :2],
                         surface=jnp.where(side, floor, surface), clear=jnp.where(side, floor, clear))
-        if self.has_rim:  # the obstacle clouds serve only the rim-side choice
+        if self.has_rim or self.has_tpush:  # the obstacle clouds serve the rim-side and push-goal choices
             op = jnp.einsum("nbij,bpj->nbpi", _quat_to_mat(d.xquat[:, self.obst_body].astype(jnp.float32)),
                             jnp.asarray(self.obst_pts)) + d.xpos[:, self.obst_body].astype(jnp.float32)[:, :, None]
             omask = jnp.asarray(self.obst_root)[None, :] != jnp.asarray(self.obj_root)[k][:, None]  # [N, B]
@@ -910,6 +954,81 @@ class ScriptedExpert:
         hover = pre.at[:, 2].set(top + es.hover)
         closed = sign * (q - thr) > 0.0005
         return pre, push, hover, jnp.where((st == PUSH)[:, None], et, e), closed, nn
+
+    def _table_push(self, es, g, d, st, eef):
+        """Table push (traced only for plans with one). The object's footprint is a disc about its
+        origin (its reach); "clearance" is the disc's distance to every other body's collision
+        points in the object's height band.
+
+        * Goal for the origin: of the zone's centre and 8 points _TPUSH_MARGIN inside its bounds,
+          the one with the most clearance (capped at 1.5 cm; ties: nearest the centre); chosen
+          live during APPROACH, latched at DESCEND with the origin's position then (the start).
+        * Steering: pure pursuit of the segment start -> goal (the push direction d points at the
+          point _TPUSH_AHEAD beyond the origin's projection on it): a disc pushed at one point
+          drifts sideways.
+        * Hand: the closed fingers behind the footprint's rear point along d, _TPUSH_LIFT above the
+          object's bottom, their 5.4 cm side across d (a turned paddle pushes a disc off
+          sideways); PUSH drives them _TPUSH_LEAD ahead of that contact, re-aimed every step. The
+          hand's body leans forward only as far as obstacle points inside its box need (a
+          cabinet's drawer handles behind the object); a leaning finger presses a plate's
+          overhanging rim down and tips it.
+        Returns dict(pre, hover, push [N, 3], d [N, 2], yaw, lean [N], goal [N, 2] (live),
+        there, in_zone, lost [N] bool)."""
+        k = g["k"]
+        n = k.shape[0]
+        ar = jnp.arange(n)
+        o, pts = g["opos"][:, :2], g["pts"]
+        reach = jnp.linalg.norm(pts[..., :2] - o[:, None], axis=-1).max(-1)
+        ts = jnp.asarray(self.tgt_site)[k]
+        spos = d.site_xpos[ar, ts].astype(jnp.float32)
+        sR = d.site_xmat[ar, ts].reshape(n, 3, 3).astype(jnp.float32)
+        ob, omask = g["obst"], g["obst_mask"]
+        band = (ob[..., 2] > g["bottom"][:, None] + 0.003) & (ob[..., 2] < g["top"][:, None] + 0.01) & omask
+        half = jnp.maximum(jnp.asarray(self.tgt_site_size)[k][:, :2] - _TPUSH_MARGIN, 0.0)
+        grid = jnp.array([[i, j] for i in (-1.0, 0.0, 1.0) for j in (-1.0, 0.0, 1.0)], jnp.float32)
+        loc = grid[None] * half[:, None]  # [N, C, 2] in the zone's frame
+        # (LIBERO's zone test reads delta = R @ (p - p_zone), so a point at delta = loc is p_zone + R^T loc)
+        cand = spos[:, None, :2] + jnp.einsum("nji,ncj->nci", sR[:, :2, :2], loc)
+        dist = jnp.linalg.norm(ob[:, None, :, :2] - cand[:, :, None], axis=-1) - reach[:, None, None]
+        clear = jnp.min(jnp.where(band[:, None], dist, 1.0), -1)  # [N, C]
+        goal_live = cand[ar, jnp.argmax(jnp.minimum(clear, 0.015) - 0.05 * jnp.linalg.norm(loc, axis=-1), -1)]
+        approaching = (st == APPROACH)[:, None]
+        goal = jnp.where(approaching, goal_live, es.push_goal)
+        start = jnp.where(approaching, o, es.push_from)
+        seg = goal - start
+        seg_len = jnp.maximum(jnp.linalg.norm(seg, axis=-1), 1e-6)
+        u_seg = seg / seg_len[:, None]
+        along_seg = jnp.einsum("ni,ni->n", o - start, u_seg)
+        chase = start + u_seg * jnp.clip(along_seg + _TPUSH_AHEAD, 0.0, seg_len)[:, None]
+        dist_goal = jnp.linalg.norm(goal - o, axis=-1)
+        chase = jnp.where((jnp.linalg.norm(chase - o, axis=-1) < 0.5 * _TPUSH_TOL)[:, None], goal, chase)
+        va = chase - o
+        dd = va / jnp.maximum(jnp.linalg.norm(va, axis=-1), 1e-6)[:, None]
+        behind = jnp.einsum("npj,nj->np", o[:, None] - pts[..., :2], dd).max(-1)
+        z = g["bottom"] + _TPUSH_LIFT
+        contact = o - dd * (behind + _TPUSH_GAP)[:, None]
+        # (the descent ends 1.2 cm farther back: a finger landing on the rim would shove it away)
+        pre = jnp.concatenate([contact - 0.012 * dd, z[:, None]], -1)
+        push = jnp.concatenate([contact + dd * jnp.minimum(_TPUSH_LEAD, dist_goal)[:, None], z[:, None]], -1)
+        # lean: the hand's body (+-_HAND_HALF_X along d, +-_HAND_HALF_Y across, 3.1-13 cm above the
+        # grip) tilts forward about the grip just enough that its back clears, with 6 mm to spare,
+        # the obstacle points inside that box
+        rel = ob[..., :2] - contact[:, None]
+        s_d = jnp.einsum("nqj,nj->nq", rel, dd)
+        s_c = jnp.abs(rel[..., 0] * -dd[:, 1:2] + rel[..., 1] * dd[:, 0:1])
+        h = ob[..., 2] - z[:, None]
+        inside = omask & (h > 0.031) & (h < 0.13) & (s_c < _HAND_HALF_Y) & (jnp.abs(s_d) < _HAND_HALF_X + 0.006)
+        need = jnp.arcsin(jnp.clip((s_d + _HAND_HALF_X + 0.006) / jnp.maximum(h, 0.031), 0.0, 1.0))
+        lean = jnp.minimum(jnp.max(jnp.where(inside, need, 0.0), -1), _TPUSH_LEAN_MAX)
+        # the fingers off the push line or past the footprint's rear: the object slid away sideways
+        rel_e = eef[:, :2] - o
+        lateral = jnp.abs(rel_e[:, 0] * -dd[:, 1] + rel_e[:, 1] * dd[:, 0])
+        lost = (lateral > 0.03) | (jnp.einsum("ni,ni->n", rel_e, dd) > -behind)
+        dl = jnp.einsum("nij,nj->ni", sR[:, :2, :2], o - spos[:, :2])
+        in_zone = jnp.all(jnp.abs(dl) < jnp.asarray(self.tgt_site_size)[k][:, :2] - 0.005, -1)
+        return dict(pre=pre, hover=pre.at[:, 2].add(es.hover), push=push, d=dd,
+                    yaw=_wrap_half(jnp.arctan2(dd[:, 1], dd[:, 0])), lean=lean, goal=goal_live,
+                    there=dist_goal < _TPUSH_TOL, in_zone=in_zone, lost=lost)
 
     def _rim_grasp(self, es, g):
         """Rim pinch of a bowl or plate: grasp xy [N, 2], z [N] and hand yaw [N] (traced only for
@@ -1057,6 +1176,11 @@ class ScriptedExpert:
             d_pre, d_push, d_hover, d_e, d_closed, d_n = self._door_push(es, g, d, st)
             gpt = jnp.where(is_door[:, None], d_pre, gpt)
             hover_pt = jnp.where(is_door[:, None], d_hover, hover_pt)
+        is_tp = jnp.asarray(self.is_tpush)[k]
+        if self.has_tpush:  # table push: approach and descend to behind the object's footprint
+            tp = self._table_push(es, g, d, st, eef)
+            gpt = jnp.where(is_tp[:, None], tp["pre"], gpt)
+            hover_pt = jnp.where(is_tp[:, None], tp["hover"], hover_pt)
         tgt = jnp.select(
             [(st == c)[:, None] for c in (APPROACH, DESCEND, CLOSE, LIFT, TRANSPORT, LOWER, RETRY)],
             [hover_pt, gpt, gpt,
@@ -1077,6 +1201,8 @@ class ScriptedExpert:
             # after a door push, off its face and up
             tgt = jnp.where(((st == PUSH) & is_door)[:, None], d_push, tgt)
             tgt = jnp.where(((st == RETREAT) & is_door)[:, None], es.hold + 0.06 * d_n + jnp.array([0.0, 0.0, 0.03]), tgt)
+        if self.has_tpush:
+            tgt = jnp.where(((st == PUSH) & is_tp)[:, None], tp["push"], tgt)
         # on the way to the hover point, do not cut low through the scene: rise first
         far_xy = jnp.linalg.norm(tgt[:, :2] - eef[:, :2], axis=-1)
         low = (st == APPROACH) & (eef[:, 2] < hover_pt[:, 2] - 0.03) & (far_xy > 0.03)
@@ -1101,6 +1227,12 @@ class ScriptedExpert:
         yaw_t = jnp.where(st == TURN, es.yaw + ksign * jnp.minimum(0.15 * tm + 0.15, 1.3), yaw_t)
         # push: fingers closing across u (their narrow side leads), leaning into the cabinet
         yaw_t = jnp.where(is_push, _wrap_half(jnp.arctan2(p_u[:, 1], p_u[:, 0])) + es.yaw_noise, yaw_t)
+        if self.has_tpush:  # table push: the fingers' 5.4 cm side across the push direction
+            # (of the gripper's two equivalent yaws, the one nearest the hand's: pushing along +-y
+            # crosses the branch cut of _wrap_half, and a half-turn flip would fling the plate)
+            cur_yaw = jnp.arctan2(_quat_to_mat(qh)[:, 1, 0], _quat_to_mat(qh)[:, 0, 0])
+            yaw_tp = cur_yaw + _wrap_half(tp["yaw"] + es.yaw_noise - cur_yaw)
+            yaw_t = jnp.where(is_tp, yaw_tp, yaw_t)
         if self.has_door:
             # door push: fingers closing along the panel, the yaw turning with the door (~100
             # degrees), in the one branch of the half-turn symmetry that holds the door's sweep
@@ -1117,6 +1249,7 @@ class ScriptedExpert:
         narrow = ((g["grasp_mode"] == GRASP_BOWL_RIM) | is_pull) & ((st == APPROACH) | (st == DESCEND))
         grip = jnp.where(narrow, jnp.where(g_open > _RIM_OPEN + 0.01, 1.0,
                                            jnp.where(g_open < _RIM_OPEN - 0.01, -1.0, 0.0)), grip)
+        grip = jnp.where(is_tp & (st != DONE), 1.0, grip)  # a table push keeps the fingers closed
 
         # ---- transitions
         exy = jnp.linalg.norm(err[:, :2], axis=-1)
@@ -1127,6 +1260,12 @@ class ScriptedExpert:
         lean = lean / jnp.maximum(jnp.linalg.norm(lean, axis=-1, keepdims=True), 1e-9)
         q_lean = jnp.concatenate([jnp.full((n, 1), np.cos(_PUSH_PITCH / 2)), np.sin(_PUSH_PITCH / 2) * lean], -1)
         q_t = jnp.where(is_push[:, None], _quat_mul(q_lean, q_t), q_t)
+        if self.has_tpush:  # the hand's body leans forward along the push, over the object
+            d3 = jnp.concatenate([tp["d"], jnp.zeros((n, 1))], -1)
+            ax_tp = jnp.cross(jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0]), d3.shape), d3)
+            ax_tp = ax_tp / jnp.maximum(jnp.linalg.norm(ax_tp, axis=-1, keepdims=True), 1e-9)
+            q_tl = jnp.concatenate([jnp.cos(tp["lean"] / 2)[:, None], jnp.sin(tp["lean"] / 2)[:, None] * ax_tp], -1)
+            q_t = jnp.where(is_tp[:, None], _quat_mul(q_tl, q_t), q_t)
         # pull: the hand turned 90 deg about the horizontal axis across u, fingers pointing along -u
         # and closing along world z (yaw psi about z of a quarter turn about x)
         psi = jnp.arctan2(p_u[:, 1], p_u[:, 0]) - jnp.pi / 2 + 0.5 * es.yaw_noise
@@ -1146,8 +1285,12 @@ class ScriptedExpert:
         nxt = jnp.where((st == APPROACH) & (((exy < 0.01) & (jnp.abs(err[:, 2]) < 0.02) & (rnorm < 0.08)) | (t1 > 80)), DESCEND, nxt)
         if self.has_door:
             art_ok = jnp.where(is_door, d_closed, art_ok)
-        nxt = jnp.where((st == DESCEND) & ((enorm < 0.006) | (t1 > 35)), jnp.where(is_push | is_door, PUSH, CLOSE), nxt)
-        nxt = jnp.where((st == PUSH) & ((art_ok & (t1 > 3)) | (t1 > 80)), RETREAT, nxt)
+        nxt = jnp.where((st == DESCEND) & ((enorm < 0.006) | (t1 > 35)), jnp.where(is_push | is_door | is_tp, PUSH, CLOSE), nxt)
+        push_end = (art_ok & (t1 > 3)) | (t1 > 80)
+        if self.has_tpush:  # at its goal, lost (slid off sideways) or timed out; done if in the zone
+            push_end = jnp.where(is_tp, (tp["there"] | tp["lost"]) & (t1 > 3) | (t1 > 150), push_end)
+            art_ok = jnp.where(is_tp, tp["in_zone"], art_ok)
+        nxt = jnp.where((st == PUSH) & push_end, RETREAT, nxt)
         nxt = jnp.where((st == CLOSE) & (t1 >= 9), jnp.where(is_turn, TURN, jnp.where(is_pull, PULL, LIFT)), nxt)
         # the pull ends open, or when the handle left the fingers (slipped), or at its timeout
         nxt = jnp.where((st == PULL) & ((art_ok & (t1 > 3)) | (slipped & (t1 > 3)) | (t1 > 60)), RELEASE, nxt)
@@ -1167,12 +1310,12 @@ class ScriptedExpert:
         out_of_retries = (nxt == RETRY) & (st != RETRY) & (es.retries >= self.max_retries)
         last = es.plan_step >= self.K - 1
         # a knob short of its goal or a drawer not yet closed / open: the same step again (a retry)
-        redo = retreat_done & ((is_turn & ~knob_ok) | ((is_push | is_pull | is_door) & ~art_ok))
+        redo = retreat_done & ((is_turn & ~knob_ok) | ((is_push | is_pull | is_door | is_tp) & ~art_ok))
         success = getattr(state, "success", None)  # the env's goal flag (absent in hand-made states)
         if success is not None:
             # the last object placed, yet the goal not reached (it slid or swung off a small target while
             # lowered): place it again from where it lies
-            redo = redo | (retreat_done & last & ~(is_turn | is_push | is_pull | is_door) & ~success)
+            redo = redo | (retreat_done & last & ~(is_turn | is_push | is_pull | is_door | is_tp) & ~success)
         redo = redo & (es.retries < self.max_retries)
         plan_step = es.plan_step + (retreat_done & ~last & ~redo).astype(jnp.int32)
         nxt = jnp.where(retreat_done, jnp.where(last & ~redo, DONE, APPROACH), nxt)
@@ -1185,6 +1328,11 @@ class ScriptedExpert:
         yaw = jnp.where(enter(CLOSE), gyaw, es.yaw)
         ref_bottom = jnp.where(enter(LIFT), bottom, es.ref_bottom)
         ref_eef_z = jnp.where(enter(LIFT), eef[:, 2], es.ref_eef_z)
+        push_goal, push_from = es.push_goal, es.push_from
+        if self.has_tpush:
+            latch = (enter(DESCEND) & is_tp)[:, None]
+            push_goal = jnp.where(latch, tp["goal"], push_goal)
+            push_from = jnp.where(latch, g["opos"][:, :2], push_from)
         hold = jnp.where((enter(RELEASE) | enter(RETREAT) | enter(DONE) | enter(TURN))[:, None], eef, es.hold)
         # noise: resample the grasp on a retry
         key, k_act, k_re = jax.vmap(lambda k: tuple(jax.random.split(k, 3)))(es.key)
@@ -1207,7 +1355,7 @@ class ScriptedExpert:
         act = jnp.clip(jnp.concatenate([act, grip[:, None]], -1), -1.0, 1.0)
         new = es.replace(plan_step=plan_step, stage=nxt, timer=timer, t=es.t + 1, retries=retries, key=key,
                          grasp_off=grasp_off, depth=depth, yaw=yaw, ref_bottom=ref_bottom, ref_eef_z=ref_eef_z,
-                         hold=hold)
+                         hold=hold, push_goal=push_goal, push_from=push_from)
         return act.astype(jnp.float32), new
 
 

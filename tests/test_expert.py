@@ -15,9 +15,9 @@ import pytest
 from flax import struct
 
 import mjx_envs
-from mjx_envs.expert import (APPROACH, CLOSE, DESCEND, DOOR_CLOSE, LIFT, PLACE_IN_SIDE, PLACE_IN_SITE, PULL, PULL_OPEN,
-                             PUSH, PUSH_CLOSE, RELEASE, RETREAT, RETRY, PickPlace, ScriptedExpert, _geom_points,
-                             expert_policy, plan_for_goal, supported)
+from mjx_envs.expert import (APPROACH, CLOSE, DESCEND, DOOR_CLOSE, LIFT, PLACE_IN_SIDE, PLACE_IN_SITE, PLACE_ON_SITE,
+                             PULL, PULL_OPEN, PUSH, PUSH_CLOSE, RELEASE, RETREAT, RETRY, TABLE_PUSH, PickPlace,
+                             ScriptedExpert, _geom_points, expert_policy, plan_for_goal, supported)
 
 
 @struct.dataclass
@@ -197,6 +197,98 @@ def test_plan_closes_a_drawer_after_filling_it():
         plan_for_goal((("in", "mug", "short_cabinet_1_region"),), *cab, open_at_start={"short_cabinet_1"})
 
 
+def test_plan_pushes_a_plate_onto_a_table_zone():
+    """A plate onto a zone of the table itself is pushed (libero_goal 5); a bowl there, or a plate
+    onto a fixture's region, stays a pick-place. The scene's categories omit the workspace; the
+    BDDL problem's name it 'table': both count."""
+    zone = "main_table_stove_front_region"
+    regions = {zone: "main_table", "flat_stove_1_cook_region": "flat_stove_1"}
+    cats = {"plate_1": "plate", "akita_black_bowl_1": "akita_black_bowl", "flat_stove_1": "flat_stove"}
+    movable = {"plate_1", "akita_black_bowl_1"}
+    for c in (cats, cats | {"main_table": "table"}):
+        assert plan_for_goal((("on", "plate_1", zone),), movable, regions, c) == [PickPlace("plate_1", zone, TABLE_PUSH)]
+        assert plan_for_goal((("on", "akita_black_bowl_1", zone),), movable, regions, c)[0].mode == PLACE_ON_SITE
+    assert plan_for_goal((("on", "plate_1", "flat_stove_1_cook_region"),), movable, regions, cats)[0].mode == PLACE_ON_SITE
+
+
+@pytest.fixture(scope="module")
+def goal5():
+    env = mjx_envs.make("libero_goal", 5, num_worlds=2, render=False)
+    return env, ScriptedExpert(env, noise=0.0)
+
+
+def _settled_state(env, n, seconds=0.6):
+    """Like _fake_state, after the objects settled onto the table in MuJoCo C (the robot held at its
+    init pose): LIBERO's init states place objects above their supports."""
+    from mjx_envs.objects import LIBERO_ROBOT_NQ
+
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(env.params.init_qpos[0])
+    robot = d.qpos[:LIBERO_ROBOT_NQ].copy()
+    for _ in range(int(seconds / m.opt.timestep)):
+        mujoco.mj_step(m, d)
+        d.qpos[:LIBERO_ROBOT_NQ], d.qvel[:LIBERO_ROBOT_NQ] = robot, 0.0
+    mujoco.mj_forward(m, d)
+    return _state_of(d, n)
+
+
+def _moved(state, body, xy):
+    """The state with body's position set to xy (its z and orientation kept)."""
+    d = state.data
+    return state.replace(data=d.replace(xpos=d.xpos.at[:, body, :2].set(jnp.asarray(xy, jnp.float32))))
+
+
+def test_table_push_stages(goal5):
+    """libero_goal 5 (push the plate to the front of the stove): the closed fingers go down behind
+    the plate's rim, the goal is latched inside the zone where the plate clears the cream cheese,
+    the push drives the hand towards it, RETREAT at the goal, a push again when it ends outside."""
+    env, ex = goal5
+    assert [s.mode for s in ex.plan] == [TABLE_PUSH]
+    state = _settled_state(env, 2)
+    es = ex.init(state, jax.random.PRNGKey(0))
+    act = jax.jit(ex.act)
+    a, _ = act(es, state)
+    assert bool(jnp.all(a[:, 6] == 1.0))  # fingers closed from the start
+    g = ex._geometry(es, state.data)
+    eef = state.data.site_xpos[:, ex.site]
+    tp = ex._table_push(es, g, state.data, es.stage, eef)
+    o = np.asarray(g["opos"][0, :2])
+    reach = float(np.linalg.norm(np.asarray(g["pts"][0, :, :2]) - o, axis=1).max())
+    d = np.asarray(tp["d"][0])
+    # the descent ends behind the footprint's rear point, at the rim's height
+    assert float((np.asarray(tp["pre"][0, :2]) - o) @ d) < -reach
+    assert float(g["bottom"][0]) < float(tp["pre"][0, 2]) < float(g["top"][0])
+    # the goal: inside the zone by the margin, the plate's disc there clear of the cream cheese
+    goal = np.asarray(tp["goal"][0])
+    zone = env.info.region("main_table_stove_front_region")
+    sid = mujoco.mj_name2id(env.mj_model, mujoco.mjtObj.mjOBJ_SITE, zone.site)
+    centre, half = np.asarray(state.data.site_xpos[0, sid, :2]), env.mj_model.site_size[sid][:2]
+    assert np.all(np.abs(goal - centre) <= half - 0.015 + 1e-6)
+    cheese = mujoco.mj_name2id(env.mj_model, mujoco.mjtObj.mjOBJ_BODY, env.info.object("cream_cheese_1").body)
+    cheese_pts = np.asarray(ex.obst_pts[list(ex.obst_body).index(cheese)])[:, :2] + np.asarray(state.data.xpos[0, cheese, :2])
+    assert float(np.linalg.norm(cheese_pts - goal, axis=1).min()) > reach
+    # DESCEND latches the goal and the segment's start; PUSH moves the hand towards the goal
+    descending = es.replace(stage=jnp.full(2, APPROACH, jnp.int32), timer=jnp.full(2, 90, jnp.int32))
+    _, es1 = act(descending, state)
+    assert es1.stage.tolist() == [DESCEND, DESCEND]
+    np.testing.assert_allclose(np.asarray(es1.push_goal[0]), goal, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(es1.push_from[0]), o, atol=1e-6)
+    pushing = es1.replace(stage=jnp.full(2, PUSH, jnp.int32), timer=jnp.full(2, 5, jnp.int32))
+    at_rear = _with_eef(ex, state, jnp.asarray(tp["pre"]), state.data.xquat[:, ex.hand])
+    a, es2 = act(pushing, at_rear)
+    assert es2.stage.tolist() == [PUSH, PUSH]
+    assert float(np.asarray(a[0, :2]) @ (goal - o)) > 0.0
+    # the plate at its goal: RETREAT; the retreat over with the plate outside the zone: pushed again
+    plate = int(ex.obj_body[0])
+    there = _moved(at_rear, plate, np.asarray(es1.push_goal))
+    _, es3 = act(pushing, there)
+    assert es3.stage.tolist() == [RETREAT, RETREAT]
+    retreated = es3.replace(timer=jnp.full(2, 30, jnp.int32))
+    _, es4 = act(retreated, at_rear)
+    assert es4.stage.tolist() == [APPROACH, APPROACH] and es4.retries.tolist() == [1, 1]
+
+
 def test_box_points_cover_the_faces():
     """A box geom's points lie on its faces about 1.5 cm apart, not only at its 8 corners (a
     drawer's 22 cm front panel seen as corners alone hides its middle from the rim-side scoring)."""
@@ -345,6 +437,11 @@ def test_expert_puts_the_bowl_in_the_drawer_and_closes_it_libero_10_task3():
 @pytest.mark.slow
 def test_expert_turns_on_the_stove_libero_goal_task7():
     assert _success("libero_goal", 7) >= 0.5
+
+
+@pytest.mark.slow
+def test_expert_pushes_the_plate_to_the_front_of_the_stove_libero_goal_task5():
+    assert _success("libero_goal", 5, n=4) >= 0.25
 
 
 @pytest.mark.slow
