@@ -440,6 +440,16 @@ def _rotvec_err(q_target, q_cur):
     return jnp.where(n > 1e-9, v / jnp.maximum(n, 1e-9) * ang, 0.0)
 
 
+def _lean_quat(u, angle):
+    """wxyz [N, 4]: the rotation by ``angle`` (rad, scalar or [N]) about the horizontal axis z x u
+    (u [N, 3]); applied to a hand pointing down, it tilts the hand's body towards u and its
+    fingertips away from it."""
+    ax = jnp.cross(jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0]), u.shape), u)
+    ax = ax / jnp.maximum(jnp.linalg.norm(ax, axis=-1, keepdims=True), 1e-9)
+    half = jnp.broadcast_to(jnp.asarray(angle, jnp.float32), u.shape[:1])[:, None] / 2
+    return jnp.concatenate([jnp.cos(half), jnp.sin(half) * ax], -1)
+
+
 def _wrap_half(a):
     """Wrap to [-pi/2, pi/2) (the gripper is symmetric under a half turn)."""
     return jnp.mod(a + jnp.pi / 2, jnp.pi) - jnp.pi / 2
@@ -1230,7 +1240,8 @@ class ScriptedExpert:
         if self.has_tpush:  # table push: the fingers' 5.4 cm side across the push direction
             # (of the gripper's two equivalent yaws, the one nearest the hand's: pushing along +-y
             # crosses the branch cut of _wrap_half, and a half-turn flip would fling the plate)
-            cur_yaw = jnp.arctan2(_quat_to_mat(qh)[:, 1, 0], _quat_to_mat(qh)[:, 0, 0])
+            hand_x = _quat_to_mat(qh)[:, :, 0]
+            cur_yaw = jnp.arctan2(hand_x[:, 1], hand_x[:, 0])
             yaw_tp = cur_yaw + _wrap_half(tp["yaw"] + es.yaw_noise - cur_yaw)
             yaw_t = jnp.where(is_tp, yaw_tp, yaw_t)
         if self.has_door:
@@ -1256,16 +1267,10 @@ class ScriptedExpert:
         enorm = jnp.linalg.norm(err, axis=-1)
         q_t = _quat_mul(jnp.stack([jnp.cos(yaw_t / 2), jnp.zeros(n), jnp.zeros(n), jnp.sin(yaw_t / 2)], -1),
                         jnp.broadcast_to(jnp.asarray(self.q_down), (n, 4)))
-        lean = jnp.cross(jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0]), p_u.shape), p_u)
-        lean = lean / jnp.maximum(jnp.linalg.norm(lean, axis=-1, keepdims=True), 1e-9)
-        q_lean = jnp.concatenate([jnp.full((n, 1), np.cos(_PUSH_PITCH / 2)), np.sin(_PUSH_PITCH / 2) * lean], -1)
-        q_t = jnp.where(is_push[:, None], _quat_mul(q_lean, q_t), q_t)
+        q_t = jnp.where(is_push[:, None], _quat_mul(_lean_quat(p_u, _PUSH_PITCH), q_t), q_t)
         if self.has_tpush:  # the hand's body leans forward along the push, over the object
             d3 = jnp.concatenate([tp["d"], jnp.zeros((n, 1))], -1)
-            ax_tp = jnp.cross(jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0]), d3.shape), d3)
-            ax_tp = ax_tp / jnp.maximum(jnp.linalg.norm(ax_tp, axis=-1, keepdims=True), 1e-9)
-            q_tl = jnp.concatenate([jnp.cos(tp["lean"] / 2)[:, None], jnp.sin(tp["lean"] / 2)[:, None] * ax_tp], -1)
-            q_t = jnp.where(is_tp[:, None], _quat_mul(q_tl, q_t), q_t)
+            q_t = jnp.where(is_tp[:, None], _quat_mul(_lean_quat(d3, tp["lean"]), q_t), q_t)
         # pull: the hand turned 90 deg about the horizontal axis across u, fingers pointing along -u
         # and closing along world z (yaw psi about z of a quarter turn about x)
         psi = jnp.arctan2(p_u[:, 1], p_u[:, 0]) - jnp.pi / 2 + 0.5 * es.yaw_noise
