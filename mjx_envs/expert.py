@@ -83,7 +83,18 @@ Primitives (one per-world stage machine; every stage has a timeout)
     behind the plate); a leaning finger presses the rim's overhang down and tips the plate.
     The push ends at the goal (1 cm), when the fingers lose the plate (3 cm off the line or past
     its rear) or after 150 steps; RETREAT up; a plate not inside the zone (5 mm in from its
-    bounds) is pushed again (a retry).
+    bounds) is pushed again (a retry). The hover is moved forward along the push until the
+    upright hand's body clears what stands behind (the drawer handles held it back there); the
+    hand leans only from the descent on, which may start 1.2 cm from its end.
+    put aside (before a table push, for a movable object standing on the same surface whose
+    points reach deeper than half the pushed disc's radius into its straight path in any of the
+    task's init states: libero_goal 5's cream cheese; a shallower graze shoves the object aside):
+    a pick-place onto a free spot of the table, chosen live while approaching and latched at
+    DESCEND: of rings 8-20 cm about the object, the spot whose footprint keeps farthest (capped
+    at 3 cm) from the path and from the other objects, a little cost per metre carried, none
+    farther from the robot's base than the object, the pushed object or the zone (the arm's
+    reach). Carried low (4-5.5 cm up), released, a 5 cm retreat; a world whose object is off the
+    path skips the step.
     For an 'open' atom the threshold is LIBERO's (q < -0.14) and the goal 1.2 cm past it; a drawer
     opened only to put something in is opened just far enough that its exposed part (between the face above and its front wall) is
     the widest object's width + 2 cm. The next step turns the hand back down while it travels,
@@ -126,7 +137,9 @@ Plans from goal predicates (``env.info.goal``)
     ('open', R)   R a drawer region: drawer pull.
     ('in', A, R)  R the inside of a microwave whose door is open at the start: sideways insertion.
     ('close', X)  X a microwave: door push.
-    ('on', A, R)  A a plate, R a zone of the table itself (the workspace): table push.
+    ('on', A, R)  A a plate, R a zone of the table itself (the workspace): table push (the
+                  expert's constructor puts a put-aside step before it for each object deep in
+                  its path, decided from the scene's geometry).
     A goal of several atoms becomes a sequence of these steps in goal order, with drawer pulls first
     (what goes into a drawer needs it open) and drawer / door closes last (they close after what
     goes into them). Every task of the four suites has a plan. No plan (:func:`supported` is False,
@@ -141,11 +154,11 @@ Noise model (per world, from the ``init`` key; ``noise`` scales all of it, 0 = d
     noise on the position/rotation channels (sigma 0.05 * noise per step, keyed per world and step).
     A retry resamples the grasp offset/depth. Same key -> same actions (the expert is pure).
 
-Caveats: pick-place, knob turn, drawer push and pull, sideways insertion, door push and table
-push (no door opening); the table push has no path planning: it pushes straight to its goal, and
-in libero_goal 5 the straight line crosses the cream cheese, which the plate's rim then rides
-over or shoves (L-shaped paths around it were tried: the far side of the plate is out of the
-arm's reach at the push height, and the hand leaning past the cabinet tipped the plate); the sideways insertion grasps the object's part nearest the opening's robot side, which is
+Caveats: pick-place, knob turn, drawer push and pull, sideways insertion, door push, table push
+and put aside (no door opening); the table push has no path planning: it pushes straight to its
+goal, after putting aside what stands deep in the way (L-shaped paths around such an object were
+tried: the far side of the plate is out of the arm's reach at the push height, and the hand
+leaning past the cabinet tipped the plate); the sideways insertion grasps the object's part nearest the opening's robot side, which is
 a mug's handle only while the handle points away from the fixture (it does in all 50 init states of
 libero_10 9: the mugs' yaw is fixed), and the closing door may push a mug that stands near the
 opening deeper in (it did in CPU runs; a mug reaching out of the opening would block it); an opened drawer
@@ -178,6 +191,9 @@ STAGES = ("approach", "descend", "close", "lift", "transport", "lower", "release
 APPROACH, DESCEND, CLOSE, LIFT, TRANSPORT, LOWER, RELEASE, RETREAT, RETRY, DONE, TURN, PUSH, PULL = range(13)
 
 PLACE_IN_SITE, PLACE_ON_OBJECT, PLACE_ON_SITE, PLACE_IN_SIDE = 0, 1, 2, 3
+# a movable object on a table push's straight path, picked up and put down on a free spot of the
+# table first (its target: the push's zone, whose top is the table's)
+PLACE_ASIDE = 4
 GRASP_GENERIC, GRASP_BOWL_RIM = 0, 1
 _N_YAW = 18
 _MAX_POINTS = 160
@@ -207,12 +223,19 @@ TABLE_PUSH = 15
 _PUSHED_CATEGORIES = ("plate",)
 _TPUSH_GAP = 0.015  # grip site behind the footprint's rear point (1.1 cm finger half-thickness + 4 mm)
 _TPUSH_LIFT = 0.014  # grip site above the object's bottom (the fingertips reach 1 cm below it)
-_TPUSH_LEAD = 0.03  # the push's target runs this far ahead of the contact
+_TPUSH_LEAD = 0.045  # the push's target runs this far ahead of the contact
 _TPUSH_LEAN_MAX = 0.6  # rad the hand may lean forward (only as far as what stands behind it needs: a
 # leaning finger presses the rim's overhang down and tips a plate)
 _TPUSH_AHEAD = 0.05  # the push steers to the point this far ahead on its segment (pure pursuit)
 _TPUSH_TOL = 0.01  # the push ends with the origin this close to its goal
 _TPUSH_MARGIN = 0.015  # goal candidates lie this far inside the zone's bounds
+_ASIDE_DEPTH = 0.5  # an object reaching into a table push's path (the pushed object's footprint disc,
+# of radius r, swept from its start to the zone's centre) deeper than this * r is put aside first: the
+# disc's front meets it head on and rides up onto it or shoves it along (libero_goal 5's cream cheese,
+# 6.4-7.3 cm into a 7.3 cm disc's path); a shallower side-swipe shoves it aside (the bowl there, <= 3.1 cm)
+_ASIDE_RADII = (0.08, 0.12, 0.16, 0.20)  # put-aside spots: rings about the object's origin (m) ...
+_ASIDE_ANGLES = 16  # ... of this many directions
+_ASIDE_ZONE = 0.02  # extra clearance from the path (the push's goal lies up to 2.5 cm off the zone's centre)
 # fixtures with a hinged door (vertical hinge) in front of their inside region: 'in' is a sideways
 # insertion through the open door, 'close' a push of the door's outer face along its arc
 _HINGED_CATEGORIES = ("microwave",)
@@ -348,7 +371,7 @@ class ExpertState:
     ref_bottom: jax.Array  # [N] object bottom z when the grasp closed
     ref_eef_z: jax.Array  # [N] eef z when the grasp closed
     hold: jax.Array  # [N, 3] eef position to hold (release/retreat/done)
-    push_goal: jax.Array  # [N, 2] a table push's goal for the object's origin (latched at DESCEND)
+    push_goal: jax.Array  # [N, 2] a table push's goal / a put-aside spot for the object's origin (latched at DESCEND)
     push_from: jax.Array  # [N, 2] the object's origin at that DESCEND (the pushed segment's start)
 
 
@@ -412,6 +435,14 @@ def _object_cloud(m, d, geoms, body: int, rng: np.random.Generator, max_points: 
     out[:len(loc)] = loc
     out[len(loc):] = loc[0]  # pad with a duplicate point
     return out
+
+
+def _seg_dist(pts, a, b):
+    """Distance of points pts [..., 2] to the segment a -> b ([2] or broadcastable); numpy or jax."""
+    xp = jnp if isinstance(pts, jax.Array) else np
+    ab = b - a
+    w = xp.clip(((pts - a) * ab).sum(-1) / xp.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
+    return xp.linalg.norm(pts - (a + w[..., None] * ab), axis=-1)
 
 
 def _quat_mul(a, b):
@@ -660,6 +691,13 @@ class ScriptedExpert:
             p = u * min(umax, float(c @ u)) + lat * cl
             return Rr.T @ (np.array([p[0], p[1], 0.0]) - np.array([*d.xpos[root][:2], 0.0]))
 
+        # a table push whose straight path crosses a movable object (in any of the task's init states):
+        # that object is put aside first (a pick-place onto a free spot of the table; a world where
+        # it is off the path skips the step)
+        rob = int(m.body_rootid[self.hand])
+        self.base_xy = np.asarray(d.xpos[rob][:2], np.float32)
+        if any(s.mode == TABLE_PUSH for s in self.plan):
+            self.plan = self._with_asides(m, env, objs, body_of, cloud, zone_sites)
         K = len(self.plan)
         self.K = K
         ang = np.arange(_N_YAW) * np.pi / _N_YAW
@@ -731,11 +769,16 @@ class ScriptedExpert:
                                    for s, tr in zip(self.plan, turn)], np.float32)
         self.knob_goal = np.array([(0.75 if s.mode == TURN_ON else -0.05) if tr else 0.0
                                    for s, tr in zip(self.plan, turn)], np.float32)
-        self.tgt_body = np.array([body_of(s.target) if s.mode == PLACE_ON_OBJECT else 0 for s in self.plan], np.int32)
-        self.tgt_pts = np.stack([cloud(s.target) if s.mode == PLACE_ON_OBJECT else np.zeros((_MAX_POINTS, 3))
-                                 for s in self.plan]).astype(np.float32)
+        # a put-aside step's "target object" is the object its table push moves (the path to keep clear)
+        pushed = [next(s2.obj for s2 in self.plan[k:] if s2.mode == TABLE_PUSH) if s.mode == PLACE_ASIDE
+                  else s.target if s.mode == PLACE_ON_OBJECT else None for k, s in enumerate(self.plan)]
+        self.tgt_body = np.array([body_of(t) if t else 0 for t in pushed], np.int32)
+        self.tgt_pts = np.stack([cloud(t) if t else np.zeros((_MAX_POINTS, 3)) for t in pushed]).astype(np.float32)
+        self.is_aside = np.array([s.mode == PLACE_ASIDE for s in self.plan], bool)
+        self.has_aside = bool(self.is_aside.any())
         self.tgt_site = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, zone_sites[s.target].site)
-                                  if s.mode in (PLACE_IN_SITE, PLACE_ON_SITE, PLACE_IN_SIDE, TABLE_PUSH) else 0
+                                  if s.mode in (PLACE_IN_SITE, PLACE_ON_SITE, PLACE_IN_SIDE, TABLE_PUSH, PLACE_ASIDE)
+                                  else 0
                                   for s in self.plan], np.int32)
         self.tgt_site_size = np.stack([m.site_size[i] for i in self.tgt_site]).astype(np.float32)
         # 'in' an open drawer: the cabinet's face above the drawer (the next drawer's front) overhangs
@@ -790,6 +833,36 @@ class ScriptedExpert:
         self.obj_root = np.array([int(m.body_rootid[b]) for b in self.obj_body], np.int32)
         # hand "down" orientation: 180 deg about x (fingers close along world y), wxyz
         self.q_down = np.array([0.0, 1.0, 0.0, 0.0], np.float32)
+
+    def _with_asides(self, m, env, objs, body_of, cloud, zone_sites):
+        """The plan with a PLACE_ASIDE step before each table push for every movable object whose
+        points reach deeper than _ASIDE_DEPTH * r into the push's path (the pushed object's footprint
+        disc, radius r, swept from its origin to the zone's centre) in at least one of the task's init
+        states, and that stands on the same surface (its bottom within 5 cm of the pushed object's)."""
+        dd = mujoco.MjData(m)
+        inits = np.asarray(env.params.init_qpos)
+        plan = []
+        for s in self.plan:
+            if s.mode == TABLE_PUSH:
+                pb, sid = body_of(s.obj), mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, zone_sites[s.target].site)
+                others = {o: (body_of(o), cloud(o)) for o in objs if o != s.obj}
+                ppts = cloud(s.obj)
+                block = set()
+                for q in inits:
+                    dd.qpos[:] = q
+                    mujoco.mj_kinematics(m, dd)
+                    pw = ppts @ dd.xmat[pb].reshape(3, 3).T + dd.xpos[pb]
+                    p0, p1 = dd.xpos[pb][:2], dd.site_xpos[sid][:2]
+                    reach = float(np.linalg.norm(pw[:, :2] - p0, axis=1).max())
+                    for o, (b, pts) in others.items():
+                        ow = pts @ dd.xmat[b].reshape(3, 3).T + dd.xpos[b]
+                        if abs(ow[:, 2].min() - pw[:, 2].min()) > 0.05:
+                            continue
+                        if float(_seg_dist(ow[:, :2], p0, p1).min()) < (1.0 - _ASIDE_DEPTH) * reach:
+                            block.add(o)
+                plan += [PickPlace(o, s.target, PLACE_ASIDE) for o in objs if o in block]
+            plan.append(s)
+        return plan
 
     # ------------------------------------------------------------------------------------------
     def _sample(self, key, n):
@@ -867,7 +940,46 @@ class ScriptedExpert:
             omask = jnp.asarray(self.obst_root)[None, :] != jnp.asarray(self.obj_root)[k][:, None]  # [N, B]
             omask = jnp.broadcast_to(omask[:, :, None], op.shape[:3]).reshape(n, -1)
             out |= dict(obst=op.reshape(n, -1, 3), obst_mask=omask)
+        if self.has_aside:  # put aside: the spot is chosen live while approaching, then latched
+            aside = jnp.asarray(self.is_aside)[k]
+            live = (es.stage == APPROACH)[:, None]
+            # (the spot search, [N, 64 spots, all obstacle points], only while a world needs it)
+            a_xy, a_block = jax.lax.cond(jnp.any(aside & live[:, 0]), lambda: self._aside_target(out, tpos, tpts, spos),
+                                         lambda: (es.push_goal, jnp.ones(n, bool)))
+            out |= dict(txy=jnp.where(aside[:, None], jnp.where(live, a_xy, es.push_goal), out["txy"]),
+                        aside_xy=a_xy, aside_block=a_block | ~aside)
         return out
+
+    def _aside_target(self, g, tpos, tpts, spos):
+        """Put-aside spot [N, 2] for the object's origin and whether the object blocks the push [N]
+        (traced only for plans with a put-aside step). The path: the pushed object's footprint disc
+        (tpts about tpos) swept from where it stands to the zone's centre (spos). Candidates: rings
+        about the object's origin; each scored by its footprint's clearance (capped at 3 cm) from the
+        path (less _ASIDE_ZONE) and from every other body's points standing on the table, less a
+        small cost for the distance carried; spots farther from the robot's base than the object,
+        the pushed object and the zone are all excluded (the arm's reach)."""
+        n = tpos.shape[0]
+        o, pts = g["opos"][:, :2], g["pts"]
+        r_o = jnp.linalg.norm(pts[..., :2] - o[:, None], axis=-1).max(-1)
+        p, c = tpos[:, :2], spos[:, :2]
+        r_p = jnp.linalg.norm(tpts[..., :2] - p[:, None], axis=-1).max(-1)
+        block = _seg_dist(pts[..., :2], p[:, None], c[:, None]).min(-1) < (1.0 - _ASIDE_DEPTH) * r_p
+        ang = np.arange(_ASIDE_ANGLES) * 2 * np.pi / _ASIDE_ANGLES
+        rad = np.repeat(np.asarray(_ASIDE_RADII), _ASIDE_ANGLES)
+        ring = jnp.asarray(np.stack([np.cos(np.tile(ang, len(_ASIDE_RADII))), np.sin(np.tile(ang, len(_ASIDE_RADII)))],
+                                    -1) * rad[:, None], jnp.float32)
+        cand = o[:, None] + ring[None]  # [N, C, 2]
+        d_path = _seg_dist(cand, p[:, None], c[:, None]) - (r_p + r_o)[:, None] - _ASIDE_ZONE
+        ob, omask = g["obst"], g["obst_mask"]
+        band = omask & (ob[..., 2] > g["surface"][:, None] + 0.005) & (ob[..., 2] < g["surface"][:, None] + 0.3)
+        dist = jnp.linalg.norm(ob[:, None, :, :2] - cand[:, :, None], axis=-1)  # [N, C, Q]
+        d_obs = jnp.min(jnp.where(band[:, None], dist, 1.0), -1) - r_o[:, None]
+        base = jnp.asarray(self.base_xy)
+        reach = jnp.maximum(jnp.maximum(jnp.linalg.norm(p - base, axis=-1), jnp.linalg.norm(c - base, axis=-1)),
+                            jnp.linalg.norm(o - base, axis=-1))
+        ok = jnp.linalg.norm(cand - base, axis=-1) <= reach[:, None]
+        score = jnp.minimum(jnp.minimum(d_obs, d_path), 0.03) - 0.05 * jnp.asarray(rad, jnp.float32) - jnp.where(ok, 0.0, 1.0)
+        return cand[jnp.arange(n), jnp.argmax(score, -1)], block
 
     def _drawer_place_xy(self, k, d, spos, h, pts, opos, txy):
         """Target xy [N, 2] for plan steps into an open drawer (others keep txy): along the drawer's
@@ -1030,13 +1142,21 @@ class ScriptedExpert:
         inside = omask & (h > 0.031) & (h < 0.13) & (s_c < _HAND_HALF_Y) & (jnp.abs(s_d) < _HAND_HALF_X + 0.006)
         need = jnp.arcsin(jnp.clip((s_d + _HAND_HALF_X + 0.006) / jnp.maximum(h, 0.031), 0.0, 1.0))
         lean = jnp.minimum(jnp.max(jnp.where(inside, need, 0.0), -1), _TPUSH_LEAN_MAX)
+        # the hover: above the descent's end, moved forward along d until the upright hand's body
+        # clears, with 6 mm to spare, the obstacle points inside its box there (the drawer handles
+        # beside the cabinet of libero_goal 5, which held the hand back 3 cm short of its hover);
+        # the descent then runs down and back to its end, leaning
+        h_hov = ob[..., 2] - (z + es.hover)[:, None]
+        in_hov = omask & (h_hov > 0.031) & (h_hov < 0.13) & (s_c < _HAND_HALF_Y) & (jnp.abs(s_d) < _HAND_HALF_X + 0.006)
+        shift = jnp.minimum(jnp.max(jnp.where(in_hov, s_d + _HAND_HALF_X + 0.006, 0.0), -1), 0.06)
+        hover = pre.at[:, 2].add(es.hover).at[:, :2].add(dd * shift[:, None])
         # the fingers off the push line or past the footprint's rear: the object slid away sideways
         rel_e = eef[:, :2] - o
         lateral = jnp.abs(rel_e[:, 0] * -dd[:, 1] + rel_e[:, 1] * dd[:, 0])
         lost = (lateral > 0.03) | (jnp.einsum("ni,ni->n", rel_e, dd) > -behind)
         dl = jnp.einsum("nij,nj->ni", sR[:, :2, :2], o - spos[:, :2])
         in_zone = jnp.all(jnp.abs(dl) < jnp.asarray(self.tgt_site_size)[k][:, :2] - 0.005, -1)
-        return dict(pre=pre, hover=pre.at[:, 2].add(es.hover), push=push, d=dd,
+        return dict(pre=pre, hover=hover, push=push, d=dd,
                     yaw=_wrap_half(jnp.arctan2(dd[:, 1], dd[:, 0])), lean=lean, goal=goal_live,
                     there=dist_goal < _TPUSH_TOL, in_zone=in_zone, lost=lost)
 
@@ -1093,6 +1213,10 @@ class ScriptedExpert:
         bottom = g["bottom"]
         # eef offset above the object's bottom while held; carry / release eef heights follow A live
         carry_bottom = jnp.maximum(g["clear"], es.ref_bottom + 0.06) + es.carry
+        is_aside = jnp.asarray(self.is_aside)[g["k"]]
+        # put aside: a low carry (4-5.5 cm up; nothing to clear but the table's other objects, and
+        # the episode's limit leaves little time for the push after it)
+        carry_bottom = jnp.where(is_aside, es.ref_bottom + 0.04 + 0.3 * es.carry, carry_bottom)
         carry_z = eef[:, 2] + (carry_bottom - bottom)
         place_xy = eef[:, :2] + (g["txy"] - g["opos"][:, :2])
         release_z = eef[:, 2] + (g["surface"] + es.release - bottom)
@@ -1200,6 +1324,7 @@ class ScriptedExpert:
              jnp.concatenate([eef[:, :2], hover_pt[:, 2:]], -1)],
             es.hold)
         tgt = jnp.where((st == RETREAT)[:, None], es.hold + jnp.array([0.0, 0.0, 0.10]), tgt)
+        tgt = jnp.where(((st == RETREAT) & is_aside)[:, None], es.hold + jnp.array([0.0, 0.0, 0.05]), tgt)
         tgt = jnp.where((st == PUSH)[:, None], p_push, tgt)
         tgt = jnp.where((st == PULL)[:, None], p_pull, tgt)
         # after a push, back off along u before rising (the drawer above overhangs the handle); after
@@ -1270,7 +1395,10 @@ class ScriptedExpert:
         q_t = jnp.where(is_push[:, None], _quat_mul(_lean_quat(p_u, _PUSH_PITCH), q_t), q_t)
         if self.has_tpush:  # the hand's body leans forward along the push, over the object
             d3 = jnp.concatenate([tp["d"], jnp.zeros((n, 1))], -1)
-            q_t = jnp.where(is_tp[:, None], _quat_mul(_lean_quat(d3, tp["lean"]), q_t), q_t)
+            # (not while approaching: far out, as beside the cabinet of libero_goal 5, the arm could
+            # not reach the lean at the hover height, and the hand waited there to turn)
+            lean = jnp.where(st == APPROACH, 0.0, tp["lean"])
+            q_t = jnp.where(is_tp[:, None], _quat_mul(_lean_quat(d3, lean), q_t), q_t)
         # pull: the hand turned 90 deg about the horizontal axis across u, fingers pointing along -u
         # and closing along world z (yaw psi about z of a quarter turn about x)
         psi = jnp.arctan2(p_u[:, 1], p_u[:, 0]) - jnp.pi / 2 + 0.5 * es.yaw_noise
@@ -1290,7 +1418,10 @@ class ScriptedExpert:
         nxt = jnp.where((st == APPROACH) & (((exy < 0.01) & (jnp.abs(err[:, 2]) < 0.02) & (rnorm < 0.08)) | (t1 > 80)), DESCEND, nxt)
         if self.has_door:
             art_ok = jnp.where(is_door, d_closed, art_ok)
-        nxt = jnp.where((st == DESCEND) & ((enorm < 0.006) | (t1 > 35)), jnp.where(is_push | is_door | is_tp, PUSH, CLOSE), nxt)
+        # (a table push starts within 1.2 cm of its descent's end: the push re-aims from wherever the
+        # fingers are, and the episode's limit leaves little time)
+        nxt = jnp.where((st == DESCEND) & ((enorm < jnp.where(is_tp, 0.012, 0.006)) | (t1 > 35)),
+                        jnp.where(is_push | is_door | is_tp, PUSH, CLOSE), nxt)
         push_end = (art_ok & (t1 > 3)) | (t1 > 80)
         if self.has_tpush:  # at its goal, lost (slid off sideways) or timed out; done if in the zone
             push_end = jnp.where(is_tp, (tp["there"] | tp["lost"]) & (t1 > 3) | (t1 > 150), push_end)
@@ -1326,6 +1457,11 @@ class ScriptedExpert:
         nxt = jnp.where(retreat_done, jnp.where(last & ~redo, DONE, APPROACH), nxt)
         nxt = jnp.where(out_of_retries, DONE, nxt)  # give up: hold still with the gripper open
         changed = nxt != st
+        if self.has_aside:  # an object off the push's path in this world: no need to put it aside
+            skip = (st == APPROACH) & is_aside & ~g["aside_block"]
+            plan_step = plan_step + skip.astype(jnp.int32)
+            nxt = jnp.where(skip, APPROACH, nxt)
+            changed = changed | skip
         timer = jnp.where(changed, 0, t1)
 
         # latch values on entry to stages
@@ -1338,6 +1474,8 @@ class ScriptedExpert:
             latch = (enter(DESCEND) & is_tp)[:, None]
             push_goal = jnp.where(latch, tp["goal"], push_goal)
             push_from = jnp.where(latch, g["opos"][:, :2], push_from)
+        if self.has_aside:  # the put-aside spot, latched as the descent starts
+            push_goal = jnp.where((enter(DESCEND) & is_aside)[:, None], g["aside_xy"], push_goal)
         hold = jnp.where((enter(RELEASE) | enter(RETREAT) | enter(DONE) | enter(TURN))[:, None], eef, es.hold)
         # noise: resample the grasp on a retry
         key, k_act, k_re = jax.vmap(lambda k: tuple(jax.random.split(k, 3)))(es.key)

@@ -15,8 +15,8 @@ import pytest
 from flax import struct
 
 import mjx_envs
-from mjx_envs.expert import (APPROACH, CLOSE, DESCEND, DOOR_CLOSE, LIFT, PLACE_IN_SIDE, PLACE_IN_SITE, PLACE_ON_SITE,
-                             PULL, PULL_OPEN, PUSH, PUSH_CLOSE, RELEASE, RETREAT, RETRY, TABLE_PUSH, PickPlace,
+from mjx_envs.expert import (APPROACH, CLOSE, DESCEND, DOOR_CLOSE, LIFT, PLACE_ASIDE, PLACE_IN_SIDE, PLACE_IN_SITE,
+                             PLACE_ON_SITE, PULL, PULL_OPEN, PUSH, PUSH_CLOSE, RELEASE, RETREAT, RETRY, TABLE_PUSH, PickPlace,
                              ScriptedExpert, _geom_points, expert_policy, plan_for_goal, supported)
 
 
@@ -244,9 +244,9 @@ def test_table_push_stages(goal5):
     the plate's rim, the goal is latched inside the zone where the plate clears the cream cheese,
     the push drives the hand towards it, RETREAT at the goal, a push again when it ends outside."""
     env, ex = goal5
-    assert [s.mode for s in ex.plan] == [TABLE_PUSH]
+    assert [s.mode for s in ex.plan] == [PLACE_ASIDE, TABLE_PUSH]
     state = _settled_state(env, 2)
-    es = ex.init(state, jax.random.PRNGKey(0))
+    es = ex.init(state, jax.random.PRNGKey(0)).replace(plan_step=jnp.ones(2, jnp.int32))  # the push step
     act = jax.jit(ex.act)
     a, _ = act(es, state)
     assert bool(jnp.all(a[:, 6] == 1.0))  # fingers closed from the start
@@ -280,13 +280,57 @@ def test_table_push_stages(goal5):
     assert es2.stage.tolist() == [PUSH, PUSH]
     assert float(np.asarray(a[0, :2]) @ (goal - o)) > 0.0
     # the plate at its goal: RETREAT; the retreat over with the plate outside the zone: pushed again
-    plate = int(ex.obj_body[0])
+    plate = int(ex.obj_body[1])
     there = _moved(at_rear, plate, np.asarray(es1.push_goal))
     _, es3 = act(pushing, there)
     assert es3.stage.tolist() == [RETREAT, RETREAT]
     retreated = es3.replace(timer=jnp.full(2, 30, jnp.int32))
     _, es4 = act(retreated, at_rear)
     assert es4.stage.tolist() == [APPROACH, APPROACH] and es4.retries.tolist() == [1, 1]
+
+
+def test_put_aside_clears_the_table_push_path(goal5):
+    """libero_goal 5: the cream cheese stands on the plate's straight path to the front of the stove,
+    so it is put aside first (the bowl beside the plate's start, which the plate only grazes, is
+    not). The spot: the cheese's footprint clear of the path, of the other objects and within the
+    arm's reach; latched at DESCEND; a world whose cheese is already off the path skips the step."""
+    from mjx_envs.expert import _seg_dist
+
+    env, ex = goal5
+    assert [(s.obj, s.mode) for s in ex.plan] == [("cream_cheese_1", PLACE_ASIDE), ("plate_1", TABLE_PUSH)]
+    state = _settled_state(env, 2)
+    es = ex.init(state, jax.random.PRNGKey(0))
+    g = ex._geometry(es, state.data)
+    assert bool(jnp.all(g["aside_block"]))  # the cheese blocks at the start
+    spot = np.asarray(g["aside_xy"][0])
+    m, d = env.mj_model, state.data
+
+    def body(name):
+        return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, env.info.object(name).body)
+
+    cheese, plate, bowl = body("cream_cheese_1"), body("plate_1"), body("akita_black_bowl_1")
+    zone = env.info.region("main_table_stove_front_region")
+    centre = np.asarray(d.site_xpos[0, mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, zone.site), :2])
+    c_pts = np.asarray(g["pts"][0, :, :2]) - np.asarray(g["opos"][0, :2]) + spot  # the cheese moved there
+    p0 = np.asarray(d.xpos[0, plate, :2])
+    reach = float(np.linalg.norm(np.asarray(ex.tgt_pts[0][:, :2]), axis=1).max())
+    assert float(_seg_dist(c_pts, p0, centre).min()) > reach + 0.01
+    ob = list(ex.obst_body)
+    bowl_pts = np.asarray(ex.obst_pts[ob.index(bowl)])[:, :2] + np.asarray(d.xpos[0, bowl, :2])
+    assert float(np.linalg.norm(c_pts[:, None] - bowl_pts[None], axis=-1).min()) > 0.01
+    assert np.linalg.norm(spot - ex.base_xy) <= np.linalg.norm(p0 - ex.base_xy) + 1e-6
+    act = jax.jit(ex.act)
+    # the descent latches the spot; the transport carries the cheese to it
+    descending = es.replace(stage=jnp.full(2, APPROACH, jnp.int32), timer=jnp.full(2, 90, jnp.int32))
+    _, es1 = act(descending, state)
+    assert es1.stage.tolist() == [DESCEND, DESCEND]
+    np.testing.assert_allclose(np.asarray(es1.push_goal[0]), spot, atol=1e-6)
+    # the cheese already off the path (at the spot): straight on to the push
+    aside = _moved(state, cheese, spot)
+    _, es2 = act(es, aside)
+    assert es2.plan_step.tolist() == [1, 1] and es2.stage.tolist() == [APPROACH, APPROACH]
+    _, es3 = act(es, state)
+    assert es3.plan_step.tolist() == [0, 0]
 
 
 def test_box_points_cover_the_faces():
