@@ -654,7 +654,6 @@ class Worker:
         grasp_off = {"akita_black_bowl_1": [0.0, 0.045, 0.03],
                      "alphabet_soup_1": [0.0, 0.0, 0.045]}.get(target, [0.0, 0.0, 0.03])
         grasp_off = np.array(grasp_off)
-        grasp_dz = grasp_off[2]
 
         def policy(i, obs):
             if i == 0:
@@ -734,7 +733,7 @@ class Worker:
         return chosen
 
     def place_object(self, obj_name, pos):
-        np, mj = self.np, self.mujoco
+        mj = self.mujoco
         o = self.raw.objects_dict.get(obj_name)
         if o is None:
             return False
