@@ -485,7 +485,7 @@ def test_expert_turns_on_the_stove_libero_goal_task7():
 
 @pytest.mark.slow
 def test_expert_pushes_the_plate_to_the_front_of_the_stove_libero_goal_task5():
-    assert _success("libero_goal", 5, n=4) >= 0.25
+    assert _success("libero_goal", 5, n=4) >= 0.5
 
 
 @pytest.mark.slow
