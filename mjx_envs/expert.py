@@ -445,6 +445,11 @@ def _seg_dist(pts, a, b):
     return xp.linalg.norm(pts - (a + w[..., None] * ab), axis=-1)
 
 
+def _footprint_radius(pts, origin):
+    """Horizontal reach [N] of points pts [N, P, 3] from origin [N, 2] (the radius of the footprint disc)."""
+    return jnp.linalg.norm(pts[..., :2] - origin[:, None], axis=-1).max(-1)
+
+
 def _quat_mul(a, b):
     aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
@@ -947,7 +952,7 @@ class ScriptedExpert:
             a_xy, a_block = jax.lax.cond(jnp.any(aside & live[:, 0]), lambda: self._aside_target(out, tpos, tpts, spos),
                                          lambda: (es.push_goal, jnp.ones(n, bool)))
             out |= dict(txy=jnp.where(aside[:, None], jnp.where(live, a_xy, es.push_goal), out["txy"]),
-                        aside_xy=a_xy, aside_block=a_block | ~aside)
+                        aside_xy=a_xy, aside_block=a_block)
         return out
 
     def _aside_target(self, g, tpos, tpts, spos):
@@ -960,14 +965,13 @@ class ScriptedExpert:
         the pushed object and the zone are all excluded (the arm's reach)."""
         n = tpos.shape[0]
         o, pts = g["opos"][:, :2], g["pts"]
-        r_o = jnp.linalg.norm(pts[..., :2] - o[:, None], axis=-1).max(-1)
+        r_o = _footprint_radius(pts, o)
         p, c = tpos[:, :2], spos[:, :2]
-        r_p = jnp.linalg.norm(tpts[..., :2] - p[:, None], axis=-1).max(-1)
+        r_p = _footprint_radius(tpts, p)
         block = _seg_dist(pts[..., :2], p[:, None], c[:, None]).min(-1) < (1.0 - _ASIDE_DEPTH) * r_p
-        ang = np.arange(_ASIDE_ANGLES) * 2 * np.pi / _ASIDE_ANGLES
+        ang = np.tile(np.arange(_ASIDE_ANGLES) * 2 * np.pi / _ASIDE_ANGLES, len(_ASIDE_RADII))
         rad = np.repeat(np.asarray(_ASIDE_RADII), _ASIDE_ANGLES)
-        ring = jnp.asarray(np.stack([np.cos(np.tile(ang, len(_ASIDE_RADII))), np.sin(np.tile(ang, len(_ASIDE_RADII)))],
-                                    -1) * rad[:, None], jnp.float32)
+        ring = jnp.asarray(np.stack([np.cos(ang), np.sin(ang)], -1) * rad[:, None], jnp.float32)
         cand = o[:, None] + ring[None]  # [N, C, 2]
         d_path = _seg_dist(cand, p[:, None], c[:, None]) - (r_p + r_o)[:, None] - _ASIDE_ZONE
         ob, omask = g["obst"], g["obst_mask"]
@@ -1100,7 +1104,7 @@ class ScriptedExpert:
         n = k.shape[0]
         ar = jnp.arange(n)
         o, pts = g["opos"][:, :2], g["pts"]
-        reach = jnp.linalg.norm(pts[..., :2] - o[:, None], axis=-1).max(-1)
+        reach = _footprint_radius(pts, o)
         ts = jnp.asarray(self.tgt_site)[k]
         spos = d.site_xpos[ar, ts].astype(jnp.float32)
         sR = d.site_xmat[ar, ts].reshape(n, 3, 3).astype(jnp.float32)
@@ -1139,7 +1143,8 @@ class ScriptedExpert:
         s_d = jnp.einsum("nqj,nj->nq", rel, dd)
         s_c = jnp.abs(rel[..., 0] * -dd[:, 1:2] + rel[..., 1] * dd[:, 0:1])
         h = ob[..., 2] - z[:, None]
-        inside = omask & (h > 0.031) & (h < 0.13) & (s_c < _HAND_HALF_Y) & (jnp.abs(s_d) < _HAND_HALF_X + 0.006)
+        in_box = omask & (s_c < _HAND_HALF_Y) & (jnp.abs(s_d) < _HAND_HALF_X + 0.006)  # the box's plan view
+        inside = in_box & (h > 0.031) & (h < 0.13)
         need = jnp.arcsin(jnp.clip((s_d + _HAND_HALF_X + 0.006) / jnp.maximum(h, 0.031), 0.0, 1.0))
         lean = jnp.minimum(jnp.max(jnp.where(inside, need, 0.0), -1), _TPUSH_LEAN_MAX)
         # the hover: above the descent's end, moved forward along d until the upright hand's body
@@ -1147,7 +1152,7 @@ class ScriptedExpert:
         # beside the cabinet of libero_goal 5, which held the hand back 3 cm short of its hover);
         # the descent then runs down and back to its end, leaning
         h_hov = ob[..., 2] - (z + es.hover)[:, None]
-        in_hov = omask & (h_hov > 0.031) & (h_hov < 0.13) & (s_c < _HAND_HALF_Y) & (jnp.abs(s_d) < _HAND_HALF_X + 0.006)
+        in_hov = in_box & (h_hov > 0.031) & (h_hov < 0.13)
         shift = jnp.minimum(jnp.max(jnp.where(in_hov, s_d + _HAND_HALF_X + 0.006, 0.0), -1), 0.06)
         hover = pre.at[:, 2].add(es.hover).at[:, :2].add(dd * shift[:, None])
         # the fingers off the push line or past the footprint's rear: the object slid away sideways

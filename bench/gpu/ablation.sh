@@ -6,24 +6,24 @@
 # arms' optimizer steps; EXTRA adds learning_proof flags to both.
 export PYTHONUNBUFFERED=1
 END=$1; shift
-S=${STEPS:-1500}
+export EXTRA="--steps ${STEPS:-1500} ${EXTRA:-}"  # both arms, every stage
 mkdir -p /tmp/proof_base
 ln -sfn /tmp/proof/data /tmp/proof_base/data
 ln -sfn /tmp/proof/cache /tmp/proof_base/cache
 for st in "$@"; do
   case $st in
     data|cache)
-      EXTRA="--steps $S ${EXTRA:-}" bash bench/gpu/proof.sh $((END - SECONDS)) "$st" ;;
+      bash bench/gpu/proof.sh $((END - SECONDS)) "$st" ;;
     train)
       L=$((END - SECONDS))
-      EXTRA="--steps $S ${EXTRA:-}" bash bench/gpu/proof.sh $L train > /tmp/train_forewam.log 2>&1 &
-      EXTRA="--steps $S ${EXTRA:-}" ABLATION=base bash bench/gpu/proof.sh $L train > /tmp/train_base.log 2>&1 &
+      bash bench/gpu/proof.sh $L train > /tmp/train_forewam.log 2>&1 &
+      ABLATION=base bash bench/gpu/proof.sh $L train > /tmp/train_base.log 2>&1 &
       wait
       for a in forewam base; do echo "== train $a"; tail -n 8 /tmp/train_$a.log; done ;;
     eval)
       for a in forewam base; do
         echo "== eval $a"
-        EXTRA="--steps $S ${EXTRA:-}" ABLATION=$a bash bench/gpu/proof.sh $((END - SECONDS)) eval
+        ABLATION=$a bash bench/gpu/proof.sh $((END - SECONDS)) eval
       done ;;
     *) echo "[ablation] unknown stage $st (data, cache, train, eval)"; exit 2 ;;
   esac
