@@ -2,6 +2,7 @@
 checkpoint/resume exactness. Compiles dominate; the train-step tests share one compiled step."""
 
 import functools
+import json
 
 import jax
 import jax.numpy as jnp
@@ -167,6 +168,10 @@ def test_resume_is_exact(tmp_path):
     state, resumed = train(CFG, SyntheticData(CFG, 2, seed=5), n, ckpt, train_config=LOOP_TC, ckpt_every=k,
                            resume=True)
     assert [m["step"] for m in resumed] == list(range(k + 1, n + 1))
+    # metrics.jsonl holds every step once: the killed run's step past its checkpoint is not doubled.
+    logged = [json.loads(ln) for ln in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [m["step"] for m in logged] == list(range(1, n + 1))
+    assert [m["loss"] for m in logged] == [m["loss"] for m in ref]
     for a, b in zip(ref[k:], resumed):
         for key in ("loss", "loss_video", "loss_action", "loss_la", "grad_norm"):
             assert a[key] == b[key], (a["step"], key, a[key], b[key])  # bit-exact on the CPU
@@ -186,6 +191,19 @@ def test_resume_is_exact(tmp_path):
               resume=True)
     with pytest.raises(ValueError, match="total_steps"):
         train(CFG, SyntheticData(CFG, 2), n + 1, ckpt, train_config=LOOP_TC, resume=True)
+
+
+def test_metrics_file_drops_steps_a_resume_runs_again(tmp_path):
+    from forewam_jax.train.metrics import _drop_steps_after
+
+    f = tmp_path / "metrics.jsonl"
+    f.write_text('{"step": 1, "loss": 2.0}\n{"step": 2, "loss": 1.5}\n{"step": 3, "loss": 1.2}\n{"step": 4, "lo')
+    _drop_steps_after(str(f), 2)  # resumed from the step-2 checkpoint; the torn line goes too
+    assert f.read_text() == '{"step": 1, "loss": 2.0}\n{"step": 2, "loss": 1.5}\n'
+    _drop_steps_after(str(f), 2)  # nothing to drop: unchanged
+    assert f.read_text().count("\n") == 2
+    _drop_steps_after(str(tmp_path / "none.jsonl"), 0)  # no file yet: nothing happens
+    assert not (tmp_path / "none.jsonl").exists()
 
 
 def test_max_seconds_stops_with_a_checkpoint_and_resumes(tmp_path):

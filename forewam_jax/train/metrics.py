@@ -185,6 +185,32 @@ def read_scalars(logdir: str | os.PathLike) -> dict[str, list[tuple[int, float]]
 # per-step bookkeeping shared by the training loops
 
 
+def _drop_steps_after(path: str, start: int) -> None:
+    """Keep only the lines of a metrics JSONL file with ``step <= start``. A run killed after its last
+    checkpoint logged steps that its resumption (from ``start``) runs again; without this the file
+    would hold those steps twice. A torn last line (the kill came mid-write) goes too. The file is
+    replaced atomically, and only when something is dropped. (TensorBoard's event files are
+    append-only and keep the old points; its charts then show both.)"""
+    import json
+
+    if not os.path.exists(path):
+        return
+    with open(path) as f:
+        lines = f.readlines()
+    keep = []
+    for line in lines:
+        try:
+            if int(json.loads(line)["step"]) <= start:
+                keep.append(line if line.endswith("\n") else line + "\n")
+        except (ValueError, KeyError, TypeError):
+            pass
+    if keep != lines:
+        tmp = path + ".tmp"
+        with open(tmp, "w") as f:
+            f.writelines(keep)
+        os.replace(tmp, path)
+
+
 class RunLog:
     """What every training loop does with a step's metrics: a JSONL line and TensorBoard scalars in
     ``log_dir`` (if given; process 0 only), a tqdm bar (``progress``; default: stderr is a terminal),
@@ -200,6 +226,8 @@ class RunLog:
 
         main = jax.process_index() == 0
         self.total, self.log_every, self.fmt, self.name = total, log_every, fmt, name
+        if log_dir and main:
+            _drop_steps_after(os.path.join(log_dir, jsonl), start)
         self._f = open(os.path.join(log_dir, jsonl), "a") if log_dir and main else None
         self._tb = EventWriter(os.path.join(log_dir, tb)) if self._f is not None else None
         self._bar = None
