@@ -120,9 +120,15 @@ class CheckpointPolicy:
     and un-normalise the predicted actions, so the model sees inputs as in training.
     ``num_steps=None``: the checkpoint's meta ``flash.num_steps`` for a Flash (distilled) checkpoint
     (``python train.py --stage flash``), else ``config.num_denoise_steps`` (10).
+
+    ``dtype``, ``attention``, ``layer_unroll`` (None: the checkpoint's) run the same weights another
+    way: ``dtype`` is the compute dtype of matmuls and attention ("bfloat16" for speed on a GPU; the
+    actions then differ by bf16 rounding), ``attention`` and ``layer_unroll`` are execution-only
+    (config.EXECUTION_FIELDS; bench/NOTES.md has their speed). A set override shows in ``name``.
     """
 
-    def __init__(self, ckpt_dir: str, num_steps: int | None = None, text_cache: str | None = None):
+    def __init__(self, ckpt_dir: str, num_steps: int | None = None, text_cache: str | None = None, *,
+                 dtype: str | None = None, attention: str | None = None, layer_unroll: int | None = None):
         import os
         import sys
 
@@ -134,7 +140,11 @@ class CheckpointPolicy:
         if restored is None:
             raise ValueError(f"{ckpt_dir!r} holds no finished checkpoint")
         state, meta = restored
-        self.config = model_config_from_dict(meta["model_config"])
+        overrides = {k: v for k, v in (("dtype", dtype), ("attention", attention), ("layer_unroll", layer_unroll))
+                     if v is not None}
+        if dtype is not None and dtype not in ("bfloat16", "float32"):
+            raise ValueError(f"policy dtype must be bfloat16 or float32, got {dtype!r}")
+        self.config = model_config_from_dict(meta["model_config"]).replace(**overrides)
         h, w = self.config.image_size
         if h != w:
             raise ValueError(f"checkpoint {ckpt_dir} expects {h}x{w} views; the env renders square images")
@@ -145,7 +155,8 @@ class CheckpointPolicy:
             num_steps = flash.get("num_steps", self.config.num_denoise_steps)
         self.num_steps = int(num_steps)
         self.fn = make_policy_fn(self.config, self.num_steps, stochastic=bool(flash.get("stochastic", True)))
-        self.name = f"forewam:{os.path.basename(os.path.normpath(ckpt_dir))}@{meta['step']}:{self.num_steps}steps"
+        self.name = (f"forewam:{os.path.basename(os.path.normpath(ckpt_dir))}@{meta['step']}:{self.num_steps}steps"
+                     + "".join(f":{k}={v}" for k, v in overrides.items()))
         self.norm_stats = meta.get("norm_stats")
         self._contexts: dict[str, np.ndarray] = {}
         self._encoder = None
@@ -185,6 +196,7 @@ class CheckpointPolicy:
 
 
 def load_checkpoint_policy(ckpt_dir: str, num_steps: int | None = None,
-                           text_cache: str | None = None) -> CheckpointPolicy:
-    """``forewam:CKPT`` of evaluate.py (see :class:`CheckpointPolicy`)."""
-    return CheckpointPolicy(ckpt_dir, num_steps=num_steps, text_cache=text_cache)
+                           text_cache: str | None = None, **execution) -> CheckpointPolicy:
+    """``forewam:CKPT`` of evaluate.py (see :class:`CheckpointPolicy`; ``execution``: its dtype,
+    attention and layer_unroll overrides)."""
+    return CheckpointPolicy(ckpt_dir, num_steps=num_steps, text_cache=text_cache, **execution)

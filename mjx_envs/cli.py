@@ -45,6 +45,13 @@ def parser() -> argparse.ArgumentParser:
                          "LIBERO-Plus's added-object places), mixed (one of the two per episode, as LIBERO-Plus mixes them)")
     ap.add_argument("--render", default="auto", choices=("auto", "always", "never"),
                     help="auto: render only for image policies (forewam) or --video")
+    ap.add_argument("--policy-dtype", default=None, choices=("bfloat16", "float32"),
+                    help="forewam policies: compute dtype (default: the checkpoint's; bfloat16 is the fast one on a GPU)")
+    ap.add_argument("--attention", default=None, choices=("auto", "xla", "cudnn"),
+                    help="forewam policies: attention kernel (default: the checkpoint's, normally auto)")
+    ap.add_argument("--layer-unroll", type=int, default=None,
+                    help="forewam policies: DiT layers per scan iteration (30 unrolls the 1.3B model: faster at "
+                         "batch 1, compiles longer; default: the checkpoint's, 1)")
     ap.add_argument("--no-progress", action="store_true")
     return ap
 
@@ -58,7 +65,8 @@ def main(argv=None) -> int:
         image_size=args.image_size, tasks=tuple(args.tasks) if args.tasks else None,
         plus_categories=tuple(args.plus_categories) if args.plus_categories else None, bundle=args.bundle,
         text_cache=args.text_cache, render=args.render, robot_init=args.robot_init, layout=args.layout,
-        progress=not args.no_progress)
+        progress=not args.no_progress, policy_dtype=args.policy_dtype, attention=args.attention,
+        layer_unroll=args.layer_unroll)
     try:
         E.run_evaluation(cfg)
     except ValueError as e:

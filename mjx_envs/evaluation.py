@@ -72,6 +72,15 @@ class EvalConfig:
     layout: str = "mixed"  # layout axis: mixed (shift or added objects per episode, as LIBERO-Plus), shift, add
     render: str = "auto"  # auto: images only if the policy needs them or videos are written; always; never
     progress: bool = True
+    # forewam policies only, None = the checkpoint's: compute dtype, attention kernel, DiT layers per scan step
+    policy_dtype: str | None = None
+    attention: str | None = None
+    layer_unroll: int | None = None
+
+    def policy_execution(self) -> dict:
+        """The set forewam execution overrides, as CheckpointPolicy's keyword arguments."""
+        return {k: v for k, v in (("dtype", self.policy_dtype), ("attention", self.attention),
+                                  ("layer_unroll", self.layer_unroll)) if v is not None}
 
     def validate(self) -> None:
         if self.suite not in SUITE_CHOICES:
@@ -99,6 +108,16 @@ class EvalConfig:
             bad = [t for t in self.tasks if not 0 <= t < 10]
             if bad:
                 raise ValueError(f"--tasks must be task ids in 0..9, got {bad}")
+        if self.policy_dtype not in (None, "bfloat16", "float32"):
+            raise ValueError(f"--policy-dtype must be bfloat16 or float32, got {self.policy_dtype!r}")
+        if self.attention not in (None, "auto", "xla", "cudnn"):
+            raise ValueError(f"--attention must be auto, xla or cudnn, got {self.attention!r}")
+        if self.layer_unroll is not None and self.layer_unroll < 1:
+            raise ValueError(f"--layer-unroll must be >= 1, got {self.layer_unroll}")
+        if self.policy_execution() and not self.policy.startswith("forewam:"):
+            flags = ", ".join("--" + k.replace("_", "-") for k in ("policy_dtype", "attention", "layer_unroll")
+                              if getattr(self, k) is not None)
+            raise ValueError(f"{flags} apply to forewam:CKPT policies only, not --policy {self.policy}")
         if self.suite == "libero_plus" and self.perturb not in ("none", "all"):
             raise ValueError("--suite libero_plus takes its perturbations from LIBERO-Plus's task list; "
                              "use --plus-categories to select axes, not --perturb")
@@ -293,8 +312,9 @@ class ScriptedPolicy:
         return np.asarray(a)[:, None]
 
 
-def make_policy(spec: str, seed: int = 0, text_cache: str | None = None):
-    """``--policy`` string -> policy object (module docstring)."""
+def make_policy(spec: str, seed: int = 0, text_cache: str | None = None, execution: dict | None = None):
+    """``--policy`` string -> policy object (module docstring). ``execution``: a forewam policy's dtype,
+    attention and layer_unroll overrides (EvalConfig.policy_execution)."""
     if spec == "zero":
         return ZeroPolicy()
     if spec == "random":
@@ -311,7 +331,7 @@ def make_policy(spec: str, seed: int = 0, text_cache: str | None = None):
         if ":" in rest and rest.rsplit(":", 1)[1].isdigit():
             rest, s = rest.rsplit(":", 1)
             steps = int(s)
-        return load_checkpoint_policy(rest, num_steps=steps, text_cache=text_cache)
+        return load_checkpoint_policy(rest, num_steps=steps, text_cache=text_cache, **(execution or {}))
     raise ValueError(f"--policy must be zero, random, scripted, replay:FILE or forewam:CKPT[:STEPS]; got {spec!r}")
 
 
@@ -533,7 +553,7 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
         tmp = jsonl.with_suffix(".jsonl.tmp")
         tmp.write_text("".join(json.dumps(r) + "\n" for r in done.values()))
         os.replace(tmp, jsonl)
-    policy = policy if policy is not None else make_policy(cfg.policy, cfg.seed, cfg.text_cache)
+    policy = policy if policy is not None else make_policy(cfg.policy, cfg.seed, cfg.text_cache, cfg.policy_execution())
     image_size = getattr(policy, "image_size", None) or cfg.image_size
     # Render only when someone looks: a vision policy, videos, or --render always.
     render = {"always": True, "never": False}.get(cfg.render, getattr(policy, "needs_images", True) or cfg.video > 0)

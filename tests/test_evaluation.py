@@ -73,6 +73,9 @@ def test_evaluate_layout_axis_adds_objects(tmp_path, capsys):
     (["--policy", "replay:/nonexistent.hdf5"], "does not exist"),
     (["--suite", "libero_plus", "--perturb", "camera"], "--plus-categories"),
     (["--layout", "swap"], "invalid choice"),
+    (["--layer-unroll", "30"], "--layer-unroll apply to forewam:CKPT policies only"),
+    (["--policy-dtype", "float16"], "invalid choice"),
+    (["--policy", "forewam:/nonexistent", "--layer-unroll", "0"], "--layer-unroll must be >= 1"),
 ])
 def test_bad_flags(tmp_path, capsys, flags, msg):
     try:
@@ -162,6 +165,11 @@ def test_evaluate_forewam_checkpoint(tmp_path, capsys):
     assert main(args + ["--policy", f"forewam:{ck}:2", "--replan-steps", "2", "--out", str(out)]) == 0
     res = json.loads((out / "results.json").read_text())
     assert res["run"]["policy"].startswith("forewam:ckpt@1:2steps")
+    # The same checkpoint run another way: the override reaches the policy and its recorded name.
+    out2 = tmp_path / "ev_unrolled"
+    assert main(args + ["--policy", f"forewam:{ck}:2", "--replan-steps", "2", "--layer-unroll", "2",
+                        "--out", str(out2)]) == 0
+    assert json.loads((out2 / "results.json").read_text())["run"]["policy"] == res["run"]["policy"] + ":layer_unroll=2"
     assert len(res["episodes"]) == 3 and all(e["steps"] == 3 for e in res["episodes"])
     assert "fallback encoder" in capsys.readouterr().err
     assert main(["--policy", f"forewam:{tmp_path / 'nothing'}", "--out", str(tmp_path / "e2"), "--no-progress"]) == 2

@@ -123,3 +123,37 @@ def test_checkpoint_policy_normalises_like_the_loader(tmp_path):
     a = pol(obs, SimpleNamespace(instructions=["pick", "pick"], rng=jax.random.key(0)))
     np.testing.assert_allclose(seen["proprio"], normalize(raw, stats, "proprio"), rtol=1e-6)
     np.testing.assert_allclose(a[0, 0], np.asarray(stats["actions"]["std"]) + stats["actions"]["mean"], rtol=1e-6)
+
+
+def test_checkpoint_policy_execution_overrides(tmp_path):
+    """evaluate.py's --layer-unroll / --attention / --policy-dtype run the same weights another way:
+    unrolled layers give the same actions, bf16 compute gives bf16-close ones, and the run's policy
+    name records the override."""
+    from types import SimpleNamespace
+
+    from forewam_jax.policy import CheckpointPolicy
+    from forewam_jax.train.loop import SyntheticData, train
+
+    cfg = get_config("tiny")
+    ck = str(tmp_path / "ck")
+    train(cfg, SyntheticData(cfg, 2), 1, ck, log_every=0)
+    h = cfg.image_size[0]
+    rng = np.random.default_rng(0)
+    obs = {"agentview_image": rng.integers(0, 255, (2, h, h, 3), np.uint8),
+           "robot0_eye_in_hand_image": rng.integers(0, 255, (2, h, h, 3), np.uint8),
+           "proprio": rng.normal(size=(2, 8)).astype(np.float32)}
+    ctx = SimpleNamespace(instructions=["pick", "place"], rng=jax.random.key(1))
+    base = CheckpointPolicy(ck, num_steps=2)
+    unrolled = CheckpointPolicy(ck, num_steps=2, layer_unroll=2, attention="xla")
+    bf16 = CheckpointPolicy(ck, num_steps=2, dtype="bfloat16")
+    assert base.config.layer_unroll == 1 and unrolled.config.layer_unroll == 2
+    assert bf16.config.dtype == "bfloat16" and bf16.config.param_dtype == base.config.param_dtype
+    assert unrolled.name == base.name + ":attention=xla:layer_unroll=2" and bf16.name.endswith(":dtype=bfloat16")
+    a, a_unrolled, a_bf16 = base(obs, ctx), unrolled(obs, ctx), bf16(obs, ctx)
+    np.testing.assert_allclose(a_unrolled, a, atol=1e-5)
+    assert not np.array_equal(a_bf16, a)
+    np.testing.assert_allclose(a_bf16, a, atol=0.05 * float(np.abs(a).max()) + 1e-3)
+    with pytest.raises(ValueError, match="bfloat16 or float32"):
+        CheckpointPolicy(ck, dtype="float16")
+    with pytest.raises(ValueError, match="layer_unroll"):
+        CheckpointPolicy(ck, layer_unroll=0)
