@@ -5,14 +5,23 @@
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache PYTHONPATH=$PWD
 O=${OUT:-bench/results}
 CB=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL
+CB_NOLOOP=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL  # graphs without the loop bodies
 LAT=(python3 bench/latency.py --preset wan2.1-1.3b --batch 1 --dtype bfloat16 --repeats 20)
-declare -A T=([lat_b1_xla_u1]=150 [lat_b1_xla_u1_cmdbuf]=150 [train_wan_b4_blocks]=200 [lat_b1_cudnn_u30]=300)
+LAT64=(python3 bench/latency.py --preset wan2.1-1.3b --batch 64 --dtype bfloat16 --repeats 5)
+# Limits include compilation: the unrolled variants compile for about 50-75 s per function (2026-12-19).
+declare -A T=([lat_b1_xla_u1]=150 [lat_b1_xla_u1_cmdbuf]=150 [train_wan_b4_blocks]=200 [lat_b1_cudnn_u30]=300
+  [lat_b1_xla_u30]=300 [lat_b1_cudnn_u30_cmdbuf_noloop]=300 [lat_b64_cudnn_u30]=400 [train_wan_b8_blocks]=250)
 declare -A C=(
   [lat_b1_xla_u1]="${LAT[*]} --attention xla --unroll 1"
   [lat_b1_xla_u1_cmdbuf]="env XLA_FLAGS=$CB ${LAT[*]} --attention xla --unroll 1"
   [train_wan_b4_blocks]="python3 bench/train_step.py --preset wan2.1-1.3b --batch 4 --bf16 --remat blocks --repeats 3"
-  [lat_b1_cudnn_u30]="${LAT[*]} --attention cudnn --unroll 30")
-names=("$@"); [ ${#names[@]} -gt 0 ] || names=(lat_b1_xla_u1 lat_b1_xla_u1_cmdbuf train_wan_b4_blocks lat_b1_cudnn_u30)
+  [lat_b1_cudnn_u30]="${LAT[*]} --attention cudnn --unroll 30"
+  [lat_b1_xla_u30]="${LAT[*]} --attention xla --unroll 30"
+  [lat_b1_cudnn_u30_cmdbuf_noloop]="env XLA_FLAGS=$CB_NOLOOP ${LAT[*]} --attention cudnn --unroll 30"
+  [lat_b64_cudnn_u30]="${LAT64[*]} --attention cudnn --unroll 30"
+  [train_wan_b8_blocks]="python3 bench/train_step.py --preset wan2.1-1.3b --batch 8 --bf16 --remat blocks --repeats 3")
+# No names: the ones not yet run (bench/NOTES.md, "Next experiments"), most informative first.
+names=("$@"); [ ${#names[@]} -gt 0 ] || names=(lat_b1_xla_u30 lat_b64_cudnn_u30 lat_b1_cudnn_u30_cmdbuf_noloop train_wan_b8_blocks)
 nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null
 for n in "${names[@]}"; do
   [ -n "${C[$n]:-}" ] || { echo "[speed] unknown experiment $n (known: ${!C[*]})"; continue; }
