@@ -243,6 +243,9 @@ _SIDE_PRE = 0.18  # the insertion's waypoint: the grip this far in front of its 
 # the Panda hand's body about the grip site (hand frame, measured on the model): +-3.2 cm along x,
 # +-10 cm along y (the closing axis), from 3.1 to 12.3 cm behind the grip site
 _HAND_HALF_X, _HAND_HALF_Y = 0.032, 0.10
+# a generic grasp turns from its narrowest closing direction only where the hand or fingers would
+# overlap another body by more than this
+_GRASP_CLEAR = 0.0
 # the insertion's door rule (ScriptedExpert.act): the band along u_in beyond the hand's footprint in
 # which the door counts, and the hand's clearance from the door across u_in
 _DOOR_BAND, _DOOR_KEEP = 0.03, 0.015
@@ -780,6 +783,9 @@ class ScriptedExpert:
         self.tgt_body = np.array([body_of(t) if t else 0 for t in pushed], np.int32)
         self.tgt_pts = np.stack([cloud(t) if t else np.zeros((_MAX_POINTS, 3)) for t in pushed]).astype(np.float32)
         self.is_aside = np.array([s.mode == PLACE_ASIDE for s in self.plan], bool)
+        # steps after which the next approach keeps its height until over its hover point (the put
+        # aside's low 5 cm retreat is followed by the table push's own approach)
+        self.keep_height_after = self.is_pull | np.isin(self.place_mode, (PLACE_IN_SITE, PLACE_ON_OBJECT, PLACE_ON_SITE))
         self.has_aside = bool(self.is_aside.any())
         self.tgt_site = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, zone_sites[s.target].site)
                                   if s.mode in (PLACE_IN_SITE, PLACE_ON_SITE, PLACE_IN_SIDE, TABLE_PUSH, PLACE_ASIDE)
@@ -939,12 +945,12 @@ class ScriptedExpert:
             grip_in = d.xpos[ar, sr].astype(jnp.float32) + jnp.einsum("nij,nj->ni", rR, jnp.asarray(self.side_pt)[k])
             out |= dict(u_in=u_in, ceil=spos[:, 2] + jnp.asarray(self.cav_ceil)[k], grip_in=grip_in[:, :2],
                         surface=jnp.where(side, floor, surface), clear=jnp.where(side, floor, clear))
-        if self.has_rim or self.has_tpush:  # the obstacle clouds serve the rim-side and push-goal choices
-            op = jnp.einsum("nbij,bpj->nbpi", _quat_to_mat(d.xquat[:, self.obst_body].astype(jnp.float32)),
-                            jnp.asarray(self.obst_pts)) + d.xpos[:, self.obst_body].astype(jnp.float32)[:, :, None]
-            omask = jnp.asarray(self.obst_root)[None, :] != jnp.asarray(self.obj_root)[k][:, None]  # [N, B]
-            omask = jnp.broadcast_to(omask[:, :, None], op.shape[:3]).reshape(n, -1)
-            out |= dict(obst=op.reshape(n, -1, 3), obst_mask=omask)
+        # the obstacle clouds (every other body) serve the grasp-yaw, rim-side and push-goal choices
+        op = jnp.einsum("nbij,bpj->nbpi", _quat_to_mat(d.xquat[:, self.obst_body].astype(jnp.float32)),
+                        jnp.asarray(self.obst_pts)) + d.xpos[:, self.obst_body].astype(jnp.float32)[:, :, None]
+        omask = jnp.asarray(self.obst_root)[None, :] != jnp.asarray(self.obj_root)[k][:, None]  # [N, B]
+        omask = jnp.broadcast_to(omask[:, :, None], op.shape[:3]).reshape(n, -1)
+        out |= dict(obst=op.reshape(n, -1, 3), obst_mask=omask)
         if self.has_aside:  # put aside: the spot is chosen live while approaching, then latched
             aside = jnp.asarray(self.is_aside)[k]
             live = (es.stage == APPROACH)[:, None]
@@ -1011,16 +1017,36 @@ class ScriptedExpert:
         width = hi - lo
         ang = jnp.arange(_N_YAW) * jnp.pi / _N_YAW
         psi = _wrap_half(ang - jnp.pi / 2)  # hand yaw that closes along this direction
-        score = width + 0.015 * jnp.abs(psi)[None]
+        z = jnp.maximum(g["top"] - es.depth, g["bottom"] + 0.01)
+        # the hand's clearance from every other body at each closing direction: seen from above, the
+        # open fingers (+-5 cm along the closing axis by +-1.2 cm) from just above the grip to the
+        # hand's underside and the hand (+-10.5 cm by +-3.5 cm) above that (as the rim pinch
+        # scores its sides). A direction whose hand would stand on a neighbour (libero_10 1: the
+        # milk carton 5 cm beside the cream cheese, under the hand's end) gives way to the one,
+        # among those the fingers span (width <= 7 cm), that overlaps least (4 per metre of
+        # overlap against the width); with the narrowest one clear, the choice is as before.
+        vdirs = jnp.stack([-dirs[:, 1], dirs[:, 0]], -1)
+        pv_all = jnp.einsum("npj,yj->nyp", pts[..., :2], vdirs)
+        c_all = (dirs[None] * ((lo + hi) / 2)[..., None]
+                 + vdirs[None] * ((pv_all.min(-1) + pv_all.max(-1)) / 2)[..., None])  # [N, Y, 2]
+        ob = g["obst"]
+        rel = ob[:, None, :, :2] - c_all[:, :, None]  # [N, Y, Q, 2]
+        along = jnp.abs(jnp.einsum("nyqj,yj->nyq", rel, dirs))
+        across = jnp.abs(jnp.einsum("nyqj,yj->nyq", rel, vdirs))
+        dz = (ob[..., 2] - z[:, None])[:, None]
+        dd = jnp.where((dz > -0.005) & (dz < _FINGER_LEN), jnp.maximum(along - 0.05, across - 0.012),
+                       jnp.where((dz >= _FINGER_LEN) & (dz < 0.2), jnp.maximum(along - 0.105, across - 0.035), 1.0))
+        clear = jnp.min(jnp.where(g["obst_mask"][:, None], dd, 1.0), -1)  # [N, Y]
+        score = (width + 0.015 * jnp.abs(psi)[None] + 4.0 * jnp.maximum(_GRASP_CLEAR - clear, 0.0)
+                 + jnp.where(width > 0.07, 1.0, 0.0))
         j = jnp.argmin(score, -1)
         ar = jnp.arange(pts.shape[0])
         u = dirs[j]  # closing direction [N, 2]
-        v = jnp.stack([-u[:, 1], u[:, 0]], -1)
+        v = vdirs[j]
         cu = (lo[ar, j] + hi[ar, j]) / 2
-        pv = jnp.einsum("npj,nj->np", pts[..., :2], v)
+        pv = pv_all[ar, j]
         cv = (pv.min(-1) + pv.max(-1)) / 2
         xy = u * (cu + es.grasp_off[:, 0])[:, None] + v * (cv + es.grasp_off[:, 1])[:, None]
-        z = jnp.maximum(g["top"] - es.depth, g["bottom"] + 0.01)
         yaw = psi[j] + es.yaw_noise
         if not self.has_rim:
             return jnp.concatenate([xy, z[:, None]], -1), yaw
@@ -1353,10 +1379,12 @@ class ScriptedExpert:
             step_in = jnp.where(is_door & (eef[:, 2] < d_hover[:, 2] - es.hover + 0.03), 0.0, step_in)
         tgt = jnp.where(low[:, None], jnp.concatenate([eef[:, :2] + step_in[:, None] * (tgt[:, :2] - eef[:, :2]),
                                                         tgt[:, 2:]], -1), tgt)
-        # after a pull the hand starts above the open drawer: keep its height until over the hover
-        # point (a straight line down to it would sweep the hand across the drawer's walls)
-        after_pull = (k > 0) & jnp.asarray(self.is_pull)[jnp.maximum(k - 1, 0)]
-        high = (st == APPROACH) & after_pull & (far_xy > 0.02) & (eef[:, 2] > tgt[:, 2])
+        # after a pull the hand starts above the open drawer, after a pick-place above what it placed
+        # on or in: keep its height until over the hover point (a straight line down to it would
+        # sweep the hand across the drawer's walls, or hook the open fingers on a basket's rim and
+        # drag the basket along, with what is already in it: libero_10 1)
+        after_high = (k > 0) & jnp.asarray(self.keep_height_after)[jnp.maximum(k - 1, 0)]
+        high = (st == APPROACH) & after_high & (far_xy > 0.02) & (eef[:, 2] > tgt[:, 2])
         tgt = jnp.where(high[:, None], jnp.concatenate([tgt[:, :2], eef[:, 2:]], -1), tgt)
         err = tgt - eef
         is_turn = jnp.asarray(self.is_turn)[k]

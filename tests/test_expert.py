@@ -333,6 +333,75 @@ def test_put_aside_clears_the_table_push_path(goal5):
     assert es3.plan_step.tolist() == [0, 0]
 
 
+def test_approach_after_a_placement_keeps_its_height_until_over_the_next_object():
+    """libero_10 1 puts two objects in one basket. After the first, the hand leaves the basket at
+    its retreat height and descends only once over the second object's hover point: cutting down
+    on the way out, its open fingers hooked the basket's 14 cm rim and dragged the basket (with the
+    first object in it) towards the second (8 of 10 worlds failed). The first step's approach, from
+    the robot's start, still descends on its way."""
+    from mjx_envs.expert import APPROACH
+
+    env = mjx_envs.make("libero_10", 1, num_worlds=1, render=False)
+    ex = ScriptedExpert(env, noise=0.0)
+    assert [s.obj for s in ex.plan] == ["cream_cheese_1", "butter_1"] and list(ex.keep_height_after) == [True, True]
+    st = _settled_state(env, 1)
+    m = env.mj_model
+    basket = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, env.info.object("basket_1").body)
+    butter = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, env.info.object("butter_1").body)
+    bxy, target = np.asarray(st.data.xpos[0, basket, :2]), np.asarray(st.data.xpos[0, butter, :2])
+    es = ex.init(st, jax.random.PRNGKey(0)).replace(stage=jnp.full(1, APPROACH, jnp.int32))
+    act = jax.jit(ex.act)
+    quat = st.data.xquat[:, ex.hand]
+    high = np.r_[bxy, 0.66]  # over the basket, 8 cm above its rim
+    a1, _ = act(es.replace(plan_step=jnp.ones(1, jnp.int32)), _with_eef(ex, st, high, quat))
+    a0, _ = act(es, _with_eef(ex, st, high, quat))
+    over = np.r_[target, 0.66]  # over the butter
+    a_over, _ = act(es.replace(plan_step=jnp.ones(1, jnp.int32)), _with_eef(ex, st, over, quat))
+    a1, a0, a_over = np.asarray(a1[0]), np.asarray(a0[0]), np.asarray(a_over[0])
+    towards = (target - bxy) / np.linalg.norm(target - bxy)
+    assert a1[:2] @ towards > 0.3 and abs(a1[2]) < 0.05  # out of the basket at its height
+    assert a0[2] < -0.1  # the first approach descends while it travels
+    assert a_over[2] < -0.3  # over the second object: down
+
+
+def test_generic_grasp_moves_its_hand_off_a_neighbour():
+    """libero_10 1, init 0: closing across the cream cheese's narrow side (yaw 0, the choice
+    without neighbours) puts the hand's end on the milk carton beside it (the descent stalled 4 cm
+    up, four times). The grasp turns to the closing direction the fingers still span whose hand
+    overlaps the carton least; the butter, with no neighbour under the hand, keeps its narrowest
+    direction."""
+    env = mjx_envs.make("libero_10", 1, num_worlds=1, render=False)
+    ex = ScriptedExpert(env, noise=0.0)
+    st = _settled_state(env, 1)
+    m = env.mj_model
+    milk = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, env.info.object("milk_1").body)
+    es = ex.init(st, jax.random.PRNGKey(0))
+    g = ex._geometry(es, st.data)
+    gp, yaw = ex._grasp(es, g)
+    gp, yaw = np.asarray(gp[0]), float(yaw[0])
+    pts = np.asarray(g["pts"][0])
+    centre = (pts[:, :2].min(0) + pts[:, :2].max(0)) / 2
+    ob = np.asarray(g["obst"][0])
+    on_milk = np.asarray(ex.obst_body)[np.arange(ob.shape[0]) // ex.obst_pts.shape[1]] == milk
+    milk_pts = ob[on_milk & (ob[:, 2] > gp[2] + 0.045)]  # the carton at the hand's height
+
+    def hand_overlap(psi, at):  # carton points inside the hand's footprint at hand yaw psi
+        u = np.array([-np.sin(psi), np.cos(psi)])  # closing axis (yaw 0 closes along world y)
+        rel = milk_pts[:, :2] - at
+        return int(((np.abs(rel @ u) < 0.105) & (np.abs(rel @ np.array([-u[1], u[0]])) < 0.035)).sum())
+
+    default = hand_overlap(0.0, centre)
+    assert default > 20  # the neighbour-blind pose stands on the carton
+    assert hand_overlap(yaw, gp[:2]) < default / 2
+    assert abs(yaw) > 0.2  # turned
+    es_b = es.replace(plan_step=jnp.ones(1, jnp.int32))
+    g_b = ex._geometry(es_b, st.data)
+    gp_b, yaw_b = ex._grasp(es_b, g_b)
+    pts_b = np.asarray(g_b["pts"][0])
+    assert abs(float(yaw_b[0])) < 0.2
+    np.testing.assert_allclose(np.asarray(gp_b[0, :2]), (pts_b[:, :2].min(0) + pts_b[:, :2].max(0)) / 2, atol=0.01)
+
+
 def test_box_points_cover_the_faces():
     """A box geom's points lie on its faces about 1.5 cm apart, not only at its 8 corners (a
     drawer's 22 cm front panel seen as corners alone hides its middle from the rim-side scoring)."""
