@@ -6,9 +6,10 @@
 For every (suite, task): one env of --worlds worlds (init ids 0..N-1, cycled over the 50 LIBERO
 init states), the expert seeded with --seed, ``run_episode`` (10 wait steps, then the suite's max
 steps). Prints one row per task (successes / worlds, mean policy steps of the successful worlds,
-failed worlds, retries, wall time) and writes JSON (--out). Tasks without a plan are listed as
-unsupported. --bundle DIR loads ported scenes + init states from DIR/<suite>_task<k>/ (written by
-``python bench/env_throughput.py export-bundle``), so a GPU host needs no LIBERO sources.
+failed worlds, retries, wall time) and writes JSON (--out) after every task (``complete`` once all
+have run). Tasks without a plan are listed as unsupported. --bundle DIR loads ported scenes + init
+states from DIR/<suite>_task<k>/ (written by ``python bench/env_throughput.py export-bundle``), so a
+GPU host needs no LIBERO sources.
 By default each task runs in its own child process (--no-isolate: all in this process), because
 MJX-Warp buffers of several envs are not released (BENCHMARKS.md).
 """
@@ -120,18 +121,28 @@ def main(argv=None):
                         r = json.loads(out.read_text())
             rows.append(r)
             _print_row(r)
+            _write(args, device, jax.__version__, rows, complete=False)  # a stopped run keeps its rows
+    for s, v in _write(args, device, jax.__version__, rows, complete=True).items():
+        print(f"{s}: mean success {100 * v['success_rate']:.1f}% over {v['tasks']} supported tasks")
+    print(f"wrote {args.out}")
+
+
+def _write(args, device: str, jax_version: str, rows: list, complete: bool) -> dict:
+    """The JSON report (atomically replaced): rows so far, per-suite means, ``complete``."""
     ok = [r for r in rows if r.get("supported")]
     by_suite = {}
     for s in args.suites:
         rs = [r for r in ok if r["suite"] == s]
         if rs:
             by_suite[s] = {"tasks": len(rs), "success_rate": float(np.mean([r["success_rate"] for r in rs]))}
-            print(f"{s}: mean success {100 * by_suite[s]['success_rate']:.1f}% over {len(rs)} supported tasks")
-    out = {"device": device, "host": platform.node(), "jax": jax.__version__, "worlds": args.worlds,
-           "seed": args.seed, "noise": args.noise, "suites": by_suite, "rows": rows}
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=2))
-    print(f"wrote {args.out}")
+    out = {"device": device, "host": platform.node(), "jax": jax_version, "worlds": args.worlds,
+           "seed": args.seed, "noise": args.noise, "complete": complete, "suites": by_suite, "rows": rows}
+    path = Path(args.out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(out, indent=2))
+    tmp.replace(path)
+    return by_suite
 
 
 if __name__ == "__main__":
