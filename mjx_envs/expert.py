@@ -453,6 +453,21 @@ def _footprint_radius(pts, origin):
     return jnp.linalg.norm(pts[..., :2] - origin[:, None], axis=-1).max(-1)
 
 
+def _hand_clearance(ob, mask, cand, axis, z, finger_along):
+    """Clearance [N, C] of the open hand at C candidate grasps from the obstacle points ob [N, Q, 3]
+    (those with mask [N, Q]), seen from above: the smallest distance of a point outside its zone's
+    rectangle (negative inside). cand [N, C, 2]: grip xy; axis [C, 2]: closing axes; z [N]: grip
+    height. Zones: the fingers (+-finger_along along the axis by +-1.2 cm) from just below the grip
+    to the hand's underside (_FINGER_LEN up), the hand (+-10.5 cm by +-3.5 cm) from there 20 cm up."""
+    rel = ob[:, None, :, :2] - cand[:, :, None]  # [N, C, Q, 2]
+    along = jnp.abs(jnp.einsum("ncqj,cj->ncq", rel, axis))
+    across = jnp.abs(jnp.einsum("ncqj,cj->ncq", rel, jnp.stack([-axis[:, 1], axis[:, 0]], -1)))
+    dz = (ob[..., 2] - z[:, None])[:, None]  # [N, 1, Q]
+    d = jnp.where((dz > -0.005) & (dz < _FINGER_LEN), jnp.maximum(along - finger_along, across - 0.012),
+                  jnp.where((dz >= _FINGER_LEN) & (dz < 0.2), jnp.maximum(along - 0.105, across - 0.035), 1.0))
+    return jnp.min(jnp.where(mask[:, None], d, 1.0), -1)
+
+
 def _quat_mul(a, b):
     aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
@@ -1018,25 +1033,17 @@ class ScriptedExpert:
         ang = jnp.arange(_N_YAW) * jnp.pi / _N_YAW
         psi = _wrap_half(ang - jnp.pi / 2)  # hand yaw that closes along this direction
         z = jnp.maximum(g["top"] - es.depth, g["bottom"] + 0.01)
-        # the hand's clearance from every other body at each closing direction: seen from above, the
-        # open fingers (+-5 cm along the closing axis by +-1.2 cm) from just above the grip to the
-        # hand's underside and the hand (+-10.5 cm by +-3.5 cm) above that (as the rim pinch
-        # scores its sides). A direction whose hand would stand on a neighbour (libero_10 1: the
-        # milk carton 5 cm beside the cream cheese, under the hand's end) gives way to the one,
+        # the hand's clearance from every other body at each closing direction (_hand_clearance, as
+        # the rim pinch scores its sides; the open fingers reach +-5 cm along the closing axis). A
+        # direction whose hand would stand on a neighbour (libero_10 1: the milk carton 5 cm beside
+        # the cream cheese, under the hand's end) gives way to the one,
         # among those the fingers span (width <= 7 cm), that overlaps least (4 per metre of
         # overlap against the width); with the narrowest one clear, the choice is as before.
         vdirs = jnp.stack([-dirs[:, 1], dirs[:, 0]], -1)
         pv_all = jnp.einsum("npj,yj->nyp", pts[..., :2], vdirs)
         c_all = (dirs[None] * ((lo + hi) / 2)[..., None]
                  + vdirs[None] * ((pv_all.min(-1) + pv_all.max(-1)) / 2)[..., None])  # [N, Y, 2]
-        ob = g["obst"]
-        rel = ob[:, None, :, :2] - c_all[:, :, None]  # [N, Y, Q, 2]
-        along = jnp.abs(jnp.einsum("nyqj,yj->nyq", rel, dirs))
-        across = jnp.abs(jnp.einsum("nyqj,yj->nyq", rel, vdirs))
-        dz = (ob[..., 2] - z[:, None])[:, None]
-        dd = jnp.where((dz > -0.005) & (dz < _FINGER_LEN), jnp.maximum(along - 0.05, across - 0.012),
-                       jnp.where((dz >= _FINGER_LEN) & (dz < 0.2), jnp.maximum(along - 0.105, across - 0.035), 1.0))
-        clear = jnp.min(jnp.where(g["obst_mask"][:, None], dd, 1.0), -1)  # [N, Y]
+        clear = _hand_clearance(g["obst"], g["obst_mask"], c_all, dirs, z, 0.05)  # [N, Y]
         score = (width + 0.015 * jnp.abs(psi)[None] + 4.0 * jnp.maximum(_GRASP_CLEAR - clear, 0.0)
                  + jnp.where(width > 0.07, 1.0, 0.0))
         j = jnp.argmin(score, -1)
@@ -1211,18 +1218,8 @@ class ScriptedExpert:
         off = jnp.tile(jnp.array([0.0, _RIM_TURN, -_RIM_TURN]), _N_RIM)
         rd = jnp.stack([jnp.cos(th), jnp.sin(th)], -1)  # [R, 2] radial directions
         ha = jnp.stack([jnp.cos(th + off), jnp.sin(th + off)], -1)  # [R, 2] closing axes
-        hp = jnp.stack([-ha[:, 1], ha[:, 0]], -1)
         cand = c[:, None] + rd[None] * (r - 0.009)[:, None, None]  # [N, R, 2]
-        ob = g["obst"]  # [N, Q, 3]
-        rel = ob[:, None, :, :2] - cand[:, :, None]  # [N, R, Q, 2]
-        along = jnp.abs(jnp.einsum("nrqj,rj->nrq", rel, ha))
-        across = jnp.abs(jnp.einsum("nrqj,rj->nrq", rel, hp))
-        dz = (ob[..., 2] - bz[:, None])[:, None]  # [N, 1, Q]
-        d_fing = jnp.maximum(along - 0.037, across - 0.012)
-        d_hand = jnp.maximum(along - 0.105, across - 0.035)
-        d = jnp.where((dz > -0.005) & (dz < _FINGER_LEN), d_fing,
-                      jnp.where((dz >= _FINGER_LEN) & (dz < 0.2), d_hand, 1.0))
-        clear = jnp.min(jnp.where(g["obst_mask"][:, None], d, 1.0), -1)  # [N, R]
+        clear = _hand_clearance(g["obst"], g["obst_mask"], cand, ha, bz, 0.037)  # [N, R]
         # ties: prefer a radial axis (a turned one must gain 5 mm), then +y (no hand yaw)
         score = jnp.minimum(clear, 0.04) + 0.004 * rd[None, :, 1] - 0.005 * (off != 0)[None]
         ri = jnp.argmax(score, -1)

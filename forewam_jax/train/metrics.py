@@ -189,7 +189,7 @@ def _drop_steps_after(path: str, start: int) -> None:
     """Keep only the lines of a metrics JSONL file with ``step <= start``. A run killed after its last
     checkpoint logged steps that its resumption (from ``start``) runs again; without this the file
     would hold those steps twice. A torn last line (the kill came mid-write) goes too. The file is
-    replaced atomically, and only when something is dropped. (TensorBoard's event files are
+    replaced atomically, and only when it changes. (TensorBoard's event files are
     append-only and keep the old points; its charts then show both.)"""
     import json
 
