@@ -46,10 +46,10 @@ def _export_task(out: Path, suite: str, task: int) -> None:
     print(f"bundled {suite} task {task}: {sum(f.stat().st_size for f in dst.rglob('*') if f.is_file()) / 1e6:.1f} MB")
 
 
-def make_env(suite, task, n, image_size, render, bundle: Path | None):
+def make_env(suite, task, n, image_size, render, bundle: Path | None, **buffers):
     import mjx_envs
 
-    return mjx_envs.make(suite, task, num_worlds=n, image_size=image_size, render=render, bundle=bundle)
+    return mjx_envs.make(suite, task, num_worlds=n, image_size=image_size, render=render, bundle=bundle, **buffers)
 
 
 def smooth_actions(n: int, steps: int, seed: int = 0) -> np.ndarray:
@@ -74,7 +74,9 @@ def bench(env, steps: int) -> dict:
         jax.block_until_ready(obs)
         times.append(time.perf_counter() - t0)
     med = statistics.median(times)
-    return {"step_s": med, "first_step_s": first, "control_steps_per_s": n / med,
+    # contacts in the shared buffer after the last step (all worlds): sizes naconmax_per_world
+    nacon = int(np.asarray(state.data._impl.nacon).reshape(-1)[0])
+    return {"contacts_per_world": nacon / n, "step_s": med, "first_step_s": first, "control_steps_per_s": n / med,
             "failed_worlds": int(np.asarray(state.failed).sum()),
             "nonfinite_eef": int((~np.isfinite(np.asarray(obs["robot0_eef_pos"]))).any(-1).sum())}
 
@@ -101,35 +103,49 @@ def main(argv=None):
     ap.add_argument("--render-worlds", type=int, nargs="*", help="world counts of the render rows (default: --worlds)")
     ap.add_argument("--no-render", action="store_true", help="physics rows only")
     ap.add_argument("--bundle", type=Path, help="folder written by `export-bundle` (no LIBERO sources needed)")
+    ap.add_argument("--naconmax-per-world", type=int, default=None,
+                    help="contact buffer per world (default: the env's, mjx_envs.env.NACONMAX_PER_WORLD)")
+    ap.add_argument("--njmax", type=int, default=None, help="constraint rows per world (default: the env's)")
     ap.add_argument("--out", default="bench/results/env_throughput.json")
     args = ap.parse_args(argv)
+    buffers = {k: v for k, v in (("naconmax_per_world", args.naconmax_per_world), ("njmax", args.njmax))
+               if v is not None}
 
     dev = jax.devices()[0]
     device = f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
     print(f"device {device}  jax {jax.__version__}", flush=True)
-    cols = ["suite", "worlds", "mode", "step_ms", "control_steps/s", "obs/s", "frames/s", "failed", "first_s"]
+    cols = ["suite", "worlds", "mode", "step_ms", "control_steps/s", "obs/s", "frames/s", "failed", "contacts/world",
+            "first_s"]
     print(" | ".join(f"{c:>15}" for c in cols), flush=True)
     rows = []
     render_worlds = [] if args.no_render else (args.worlds if args.render_worlds is None else args.render_worlds)
     plan = [(n, "physics") for n in args.worlds] + [(n, "render") for n in render_worlds]
     for suite in args.suites:
         for n, mode in plan:
-            env = make_env(suite, args.task, n, args.image_size, mode == "render", args.bundle)
+            env = make_env(suite, args.task, n, args.image_size, mode == "render", args.bundle, **buffers)
             r = bench(env, args.steps)
-            r.update(suite=suite, worlds=n, mode=mode, image_size=args.image_size if mode == "render" else None)
+            r.update(suite=suite, worlds=n, mode=mode, image_size=args.image_size if mode == "render" else None,
+                     naconmax_per_world=env.naconmax // n, njmax=env.njmax)
             if mode == "render":
                 r["obs_per_s"] = r["control_steps_per_s"]
                 r["frames_per_s"] = 2 * r["control_steps_per_s"]
             rows.append(r)
             vals = [suite, n, mode, f"{r['step_s'] * 1e3:.1f}", f"{r['control_steps_per_s']:.1f}",
                     f"{r.get('obs_per_s', 0):.1f}", f"{r.get('frames_per_s', 0):.1f}", r["failed_worlds"],
-                    f"{r['first_step_s']:.1f}"]
+                    f"{r['contacts_per_world']:.1f}", f"{r['first_step_s']:.1f}"]
             print(" | ".join(f"{v:>15}" for v in vals), flush=True)
             del env
-    out = {"device": device, "host": platform.node(), "jax": jax.__version__, "steps": args.steps, "rows": rows}
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=2))
+            _write(args.out, {"device": device, "host": platform.node(), "jax": jax.__version__,
+                              "steps": args.steps, "rows": rows})  # after every row: a killed run keeps its rows
     print(f"wrote {args.out}")
+
+
+def _write(path: str, out: dict) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(out, indent=2))
+    tmp.replace(path)
 
 
 if __name__ == "__main__":

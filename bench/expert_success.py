@@ -77,6 +77,38 @@ def _print_row(r):
           f"{r['language']}", flush=True)
 
 
+def _child_cmd(args, suite: str, task: int, out: Path) -> list[str]:
+    return [sys.executable, __file__, "--_child", "--suites", suite, "--tasks", str(task),
+            "--worlds", str(args.worlds), "--seed", str(args.seed), "--noise", str(args.noise),
+            "--out", str(out)] + (["--bundle", str(args.bundle)] if args.bundle else [])
+
+
+def _child_row(args, suite: str, task: int, returncode: int, stderr: str, out: Path) -> dict:
+    if returncode != 0 or not out.exists():
+        return {"suite": suite, "task": task, "worlds": args.worlds, "supported": False,
+                "error": f"child exited {returncode}: {stderr.strip().splitlines()[-1:]}"}
+    return json.loads(out.read_text())
+
+
+def _previous_rows(args) -> dict:
+    """Rows of an earlier run of the same settings in --out, keyed by (suite, task) (for --resume).
+
+    Rows of tasks whose child crashed are not kept, so that a resumed run tries them again."""
+    path = Path(args.out)
+    if not path.exists():
+        return {}
+    try:
+        old = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise SystemExit(f"--resume: {path} is not valid JSON ({e}); move it away or drop --resume")
+    for key in ("worlds", "seed", "noise"):
+        if old.get(key) != getattr(args, key):
+            raise SystemExit(f"--resume: {path} was written with --{key} {old.get(key)}, "
+                             f"not {getattr(args, key)}; use another --out")
+    return {(r["suite"], r["task"]): r for r in old.get("rows", [])
+            if r.get("supported") or not str(r.get("error", "")).startswith("child exited")}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suites", nargs="+", default=list(SUITES), choices=SUITES)
@@ -86,9 +118,16 @@ def main(argv=None):
     ap.add_argument("--noise", type=float, default=1.0)
     ap.add_argument("--bundle", type=Path, help="folder written by `env_throughput.py export-bundle`")
     ap.add_argument("--no-isolate", action="store_true", help="run all tasks in this process")
+    ap.add_argument("--jobs", type=int, default=1,
+                    help="child processes at once (the first task runs alone to fill the kernel caches)")
+    ap.add_argument("--resume", action="store_true", help="keep the rows of tasks already in --out")
     ap.add_argument("--out", default="bench/results/expert_success.json")
     ap.add_argument("--_child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.jobs < 1:
+        ap.error(f"--jobs must be at least 1, got {args.jobs}")
+    if args.jobs > 1 and args.no_isolate:
+        ap.error("--jobs > 1 runs tasks in child processes; it cannot be combined with --no-isolate")
 
     if args._child:  # one task, JSON row to --out
         r = run_task(args.suites[0], args.tasks[0], args.worlds, args.seed, args.noise, args.bundle)
@@ -99,29 +138,47 @@ def main(argv=None):
 
     dev = jax.devices()[0]
     device = f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
-    print(f"device {device}  jax {jax.__version__}  worlds/task {args.worlds}  seed {args.seed}", flush=True)
+    print(f"device {device}  jax {jax.__version__}  worlds/task {args.worlds}  seed {args.seed}  "
+          f"jobs {args.jobs}", flush=True)
     print(f"{'suite':>15} {'task':>4} {'succ':>11} {'rate':>7} {'steps':>6} {'failed':>6} {'retries':>7} "
           f"{'wall_s':>8}  language", flush=True)
-    rows = []
-    for suite in args.suites:
-        for task in args.tasks:
-            if args.no_isolate:
-                r = run_task(suite, task, args.worlds, args.seed, args.noise, args.bundle)
-            else:
-                with tempfile.TemporaryDirectory() as tmp:
-                    out = Path(tmp) / "row.json"
-                    cmd = [sys.executable, __file__, "--_child", "--suites", suite, "--tasks", str(task),
-                           "--worlds", str(args.worlds), "--seed", str(args.seed), "--noise", str(args.noise),
-                           "--out", str(out)] + (["--bundle", str(args.bundle)] if args.bundle else [])
-                    p = subprocess.run(cmd, capture_output=True, text=True)
-                    if p.returncode != 0 or not out.exists():
-                        r = {"suite": suite, "task": task, "worlds": args.worlds, "supported": False,
-                             "error": f"child exited {p.returncode}: {p.stderr.strip().splitlines()[-1:]}"}
-                    else:
-                        r = json.loads(out.read_text())
-            rows.append(r)
-            _print_row(r)
-            _write(args, device, jax.__version__, rows, complete=False)  # a stopped run keeps its rows
+    keys = [(s, t) for s in args.suites for t in args.tasks]
+    done = _previous_rows(args) if args.resume else {}
+    for k in keys:
+        if k in done:
+            print(f"{k[0]:>15} {k[1]:>4}  (kept from {args.out})", flush=True)
+
+    def finish(k, r):
+        done[k] = r
+        _print_row(r)
+        # a stopped run keeps its rows; rows stay in (suite, task) order whatever finished first
+        _write(args, device, jax.__version__, [done[q] for q in keys if q in done], complete=False)
+
+    pending = [k for k in keys if k not in done]
+    with tempfile.TemporaryDirectory() as tmp:
+        if args.no_isolate:
+            for k in pending:
+                finish(k, run_task(k[0], k[1], args.worlds, args.seed, args.noise, args.bundle))
+        else:
+            running = {}  # key -> (Popen, row file, log file)
+            while pending or running:
+                limit = 1 if not done and running else args.jobs  # the first task alone
+                while pending and len(running) < limit:
+                    k = pending.pop(0)
+                    out = Path(tmp) / f"{k[0]}_{k[1]}.json"
+                    log = open(Path(tmp) / f"{k[0]}_{k[1]}.log", "w+")  # files, not pipes: a chatty child never blocks
+                    running[k] = (subprocess.Popen(_child_cmd(args, k[0], k[1], out), stdout=log,
+                                                   stderr=subprocess.STDOUT, text=True), out, log)
+                    if not done:
+                        break
+                for k, (proc, out, log) in list(running.items()):
+                    if proc.poll() is not None:
+                        del running[k]
+                        log.seek(0)
+                        finish(k, _child_row(args, k[0], k[1], proc.returncode, log.read(), out))
+                        log.close()
+                time.sleep(0.2)
+    rows = [done[k] for k in keys]
     for s, v in _write(args, device, jax.__version__, rows, complete=True).items():
         print(f"{s}: mean success {100 * v['success_rate']:.1f}% over {v['tasks']} supported tasks")
     print(f"wrote {args.out}")
