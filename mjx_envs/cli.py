@@ -52,6 +52,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--layer-unroll", type=int, default=None,
                     help="forewam policies: DiT layers per scan iteration (30 unrolls the 1.3B model: faster at "
                          "batch 1, compiles longer; default: the checkpoint's, 1)")
+    ap.add_argument("--jobs", type=int, default=1,
+                    help="worker processes at once, one task id each (overlaps env builds, compilation and host "
+                         "work; each loads its own policy)")
     ap.add_argument("--no-progress", action="store_true")
     return ap
 
@@ -66,12 +69,15 @@ def main(argv=None) -> int:
         plus_categories=tuple(args.plus_categories) if args.plus_categories else None, bundle=args.bundle,
         text_cache=args.text_cache, render=args.render, robot_init=args.robot_init, layout=args.layout,
         progress=not args.no_progress, policy_dtype=args.policy_dtype, attention=args.attention,
-        layer_unroll=args.layer_unroll)
+        layer_unroll=args.layer_unroll, jobs=args.jobs)
     try:
         E.run_evaluation(cfg)
     except ValueError as e:
         print(f"evaluate.py: error: {e}", file=sys.stderr)
         return 2
+    except RuntimeError as e:  # a --jobs worker failed (its log is named)
+        print(f"evaluate.py: error: {e}", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -15,6 +15,13 @@ after every batch, so a crash loses at most the batch in flight; ``--resume`` sk
 already there), ``results.json`` (summary + all episodes, written atomically at the end),
 ``success.png`` (success per axis and level) and ``videos/*.mp4``.
 
+``--jobs K`` runs the task ids in K worker processes at once (``python -m mjx_envs.evaluation
+CONFIG``, each an evaluation of one task id in ``out/jobs/task<k>/`` with its own log), the first
+alone so that it fills the Warp and XLA caches. One task's episodes are latency-bound at 50 worlds
+and pay an env build plus compilation; workers overlap that and their host-side work per control
+step. Finished workers' episodes are merged into ``episodes.jsonl``; ``--resume`` merges those of
+an interrupted run first. Each worker builds its own policy (a forewam checkpoint is loaded K times).
+
 Policies (``--policy``): ``zero``, ``random``, ``replay:FILE`` (actions from a LIBERO-layout HDF5
 ``data/demo_i/actions`` for init state i, or an .npy/.npz ``actions`` [T, 7] for all), ``scripted``
 (the privileged-state expert, ``mjx_envs.expert``) and ``forewam:CKPT[:STEPS]`` (a training
@@ -29,6 +36,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -76,6 +84,7 @@ class EvalConfig:
     policy_dtype: str | None = None
     attention: str | None = None
     layer_unroll: int | None = None
+    jobs: int = 1  # worker processes, one task id each (module docstring)
 
     def policy_execution(self) -> dict:
         """The set forewam execution overrides, as CheckpointPolicy's keyword arguments."""
@@ -89,7 +98,7 @@ class EvalConfig:
             raise ValueError(f"--perturb must be one of {PERTURB_CHOICES}, got {self.perturb!r}")
         if self.level not in P.LEVELS:
             raise ValueError(f"--level must be one of {P.LEVELS}, got {self.level}")
-        for name in ("episodes_per_task", "num_worlds", "replan_steps", "image_size"):
+        for name in ("episodes_per_task", "num_worlds", "replan_steps", "image_size", "jobs"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if self.max_steps is not None and self.max_steps < 1:
@@ -351,7 +360,7 @@ def _make_env(cfg: EvalConfig, task_scene: tuple, suite: str, task: int, n: int,
                          robot_init_joints=cfg.robot_init == "joints", scene=scene, init_states=rows)
 
 
-def _read_done(path: Path) -> dict[str, dict]:
+def _read_done(path: Path, quiet: bool = False) -> dict[str, dict]:
     done: dict[str, dict] = {}
     if not path.exists():
         return done
@@ -363,8 +372,9 @@ def _read_done(path: Path) -> dict[str, dict]:
             try:
                 rec = json.loads(line)
             except json.JSONDecodeError:
-                # a torn last line from a crash: everything before it is kept
-                print(f"[evaluate] ignoring unreadable line {i + 1} of {path}", file=sys.stderr)
+                # a torn last line from a crash (or one being written): everything before it is kept
+                if not quiet:
+                    print(f"[evaluate] ignoring unreadable line {i + 1} of {path}", file=sys.stderr)
                 continue
             done[rec["key"]] = rec
     return done
@@ -528,6 +538,85 @@ def _plot(summary: dict, path: Path) -> bool:
     return True
 
 
+def _run_workers(cfg: EvalConfig, out: Path, units: list[int], todo: list[EpisodeSpec], done: dict,
+                 write: Callable[[list[dict]], None], bar, videos: int) -> list[dict]:
+    """``--jobs``: one worker process per task id in ``units``, at most ``cfg.jobs`` at once, the first
+    alone. Each is ``run_evaluation`` of that task id (same plan, seeds and keys) in
+    ``out/jobs/task<k>/`` with ``resume``; a finished worker's new episodes go to ``write``. The
+    bar follows the workers' episode files. Returns the workers' env timings; a failed worker
+    raises RuntimeError naming its log after the others have finished."""
+    per_unit = {t: sum(1 for s in todo if s.task == t) for t in units}
+    env = dict(os.environ)
+    if "XLA_PYTHON_CLIENT_MEM_FRACTION" not in env:
+        env["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"  # K processes share the GPU
+    pending, running, seen, timings, failures = list(units), {}, {}, [], []
+    first_done, n_succ, t0 = False, [0, 0], time.time()  # n_succ: successes, run episodes (this call)
+    while pending or running:
+        while pending and len(running) < (cfg.jobs if first_done else 1):
+            t = pending.pop(0)
+            d = out / "jobs" / f"task{t}"
+            d.mkdir(parents=True, exist_ok=True)
+            nv = min(videos, per_unit[t])
+            videos -= nv
+            # episodes of this task already in the main file (an earlier serial run) are not redone
+            have = _read_done(d / "episodes.jsonl")
+            known = [r for k, r in done.items() if r["task"] == t and k not in have]
+            if known:
+                with open(d / "episodes.jsonl", "a") as f:
+                    f.write("".join(json.dumps(r) + "\n" for r in known))
+            seen.update((k, True) for k in have)
+            sub = dataclasses.replace(cfg, tasks=(t,), out=str(d), resume=True, jobs=1, progress=False, video=nv)
+            _write_json_atomic(d / "config.json", dataclasses.asdict(sub))
+            log = open(d / "log.txt", "a")
+            proc = subprocess.Popen(_worker_cmd(d / "config.json"), stdout=log, stderr=subprocess.STDOUT, env=env)
+            running[t] = (proc, d, log)
+        time.sleep(0.5)
+        for t, (proc, d, log) in list(running.items()):
+            finished = proc.poll() is not None
+            recs = _read_done(d / "episodes.jsonl", quiet=True)
+            new = [r for k, r in recs.items() if k not in done and k not in seen]
+            seen.update((r["key"], True) for r in new)
+            if new:
+                n_succ[0] += sum(bool(r["success"]) for r in new)
+                n_succ[1] += sum(not r.get("skipped") for r in new)
+                bar.update(len(new))
+                bar.set_postfix(success=f"{100 * n_succ[0] / max(n_succ[1], 1):.1f}%",
+                                eps_per_s=f"{n_succ[1] / max(time.time() - t0, 1e-9):.2f}")
+            if not finished:
+                continue
+            del running[t]
+            log.close()
+            first_done = True
+            merged = [r for k, r in recs.items() if k not in done]
+            write(merged)
+            done.update((r["key"], r) for r in merged)
+            for v in sorted((d / "videos").glob("*.mp4")):  # videos where a serial run puts them
+                (out / "videos").mkdir(exist_ok=True)
+                os.replace(v, out / "videos" / v.name)
+            if proc.returncode == 0:
+                timings += json.loads((d / "results.json").read_text())["summary"]["timings"]
+            else:
+                failures.append(f"task {t} (exit {proc.returncode}, log {d / 'log.txt'})")
+    if failures:
+        raise RuntimeError(f"evaluation worker(s) failed: {'; '.join(failures)}; their finished episodes are kept "
+                           "(rerun with --resume)")
+    return timings
+
+
+def _worker_cmd(config_path: Path) -> list[str]:
+    return [sys.executable, "-m", "mjx_envs.evaluation", str(config_path)]
+
+
+def _worker_main(config_path: str) -> int:
+    """``python -m mjx_envs.evaluation CONFIG.json``: one ``--jobs`` worker."""
+    d = json.loads(Path(config_path).read_text())
+    for k in ("tasks", "plus_categories"):
+        if d.get(k) is not None:
+            d[k] = tuple(d[k])
+    run_evaluation(EvalConfig(**d))
+    return 0
+
+
 def _batch_seed(seed: int, suite: str, task: int, first: int) -> int:
     """Env reset key of a batch: stable across processes (no Python hash randomisation)."""
     return (int(seed) * 1_000_003 + P.SUITE_INDEX.get(suite, 9) * 100_000 + int(task) * 10_000 + int(first)) % (2**31)
@@ -542,12 +631,19 @@ def _write_json_atomic(path: Path, obj) -> None:
 def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
     """Run (or resume) an evaluation; returns the summary (also in ``out/results.json``)."""
     cfg.validate()
+    if cfg.jobs > 1 and policy is not None:
+        raise ValueError("--jobs > 1 builds the policy in each worker from --policy; it cannot run a policy object")
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     jsonl = out / "episodes.jsonl"
-    if jsonl.exists() and not cfg.resume and jsonl.stat().st_size > 0:
-        raise ValueError(f"{jsonl} already holds episodes; pass --resume to continue that run or choose another --out")
+    worker_files = sorted((out / "jobs").glob("*/episodes.jsonl"))
+    if not cfg.resume and (jsonl.exists() and jsonl.stat().st_size > 0
+                           or any(f.stat().st_size > 0 for f in worker_files)):
+        raise ValueError(f"{jsonl if jsonl.exists() and jsonl.stat().st_size > 0 else worker_files[0]} already holds "
+                         "episodes; pass --resume to continue that run or choose another --out")
     done = _read_done(jsonl) if cfg.resume else {}
+    for f in worker_files if cfg.resume else ():  # an interrupted --jobs run: its workers' finished episodes
+        done.update({k: r for k, r in _read_done(f).items() if k not in done})
     if done or (cfg.resume and jsonl.exists()):
         # drop a torn last line (crash mid-write) so that appended records start on a fresh line
         tmp = jsonl.with_suffix(".jsonl.tmp")
@@ -603,6 +699,10 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
         groups: dict[tuple[str, int, bool], list[EpisodeSpec]] = {}
         for s in todo:
             groups.setdefault((s.suite, s.task, s.distractors), []).append(s)
+        units = sorted({s.task for s in todo})
+        if cfg.jobs > 1 and len(units) > 1:
+            timings = _run_workers(cfg, out, units, todo, done, write, bar, videos_left)
+            groups = {}
         for (suite, task, dist), group in groups.items():
             ok, why = policy.supports(suite, task) if hasattr(policy, "supports") else (True, "")
             if not ok:
@@ -666,3 +766,7 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
     _plot(summary, out / "success.png")
     print(format_table(summary))
     return summary
+
+
+if __name__ == "__main__":
+    sys.exit(_worker_main(sys.argv[1]))

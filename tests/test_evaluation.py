@@ -1,6 +1,7 @@
 """evaluate.py end to end on the CPU (2 worlds, 32x32, a few steps), resume, flags, planning."""
 
 import json
+import sys
 
 import numpy as np
 import pytest
@@ -189,3 +190,85 @@ def test_scripted_policy_skips_unsupported_tasks(tmp_path, capsys, monkeypatch):
     res = json.loads((out / "results.json").read_text())
     assert len(res["episodes"]) == 3 and all(e["skipped"] and "no plan" in e["reason"] for e in res["episodes"])
     assert res["summary"]["skipped"] == 3 and res["summary"]["overall"]["episodes"] == 0
+
+
+# ---- --jobs: worker processes, one task id each ------------------------------------------------
+def _fake_workers(monkeypatch, tmp_path, crash=()):
+    """Workers that write the episodes of their task as run_evaluation would (keys, fields, timings)
+    without simulating; task ids in ``crash`` write one episode and exit 3. Starts go to a log."""
+    started = tmp_path / "started.txt"
+    code = """
+import json, sys
+from pathlib import Path
+c = json.loads(Path(sys.argv[1]).read_text()); t = c["tasks"][0]; d = Path(c["out"])
+open(%r, "a").write(f"{t}\\n")
+have = {json.loads(l)["key"] for l in (d / "episodes.jsonl").read_text().splitlines()} if (d / "episodes.jsonl").exists() else set()
+recs = [dict(key=f"{c['suite']}/{t}/none/{e}", suite=c["suite"], task=t, episode=e, init_id=e, axis="none", level=None,
+             params={}, instruction="i", success=(e + t) %% 2 == 0, steps=e + 1, failed=False, reason="r")
+        for e in range(c["episodes_per_task"])]
+recs = [r for r in recs if r["key"] not in have]
+crash = t in %r
+with open(d / "episodes.jsonl", "a") as f:
+    for r in recs[:1] if crash else recs:
+        f.write(json.dumps(r) + "\\n")
+if crash:
+    sys.exit(3)
+if c["video"]:
+    (d / "videos").mkdir(exist_ok=True); (d / "videos" / f"ep_{t}.mp4").write_bytes(b"v")
+(d / "results.json").write_text(json.dumps({"summary": {"timings": [{"task": t}]}}))
+""" % (str(started), tuple(crash))
+    monkeypatch.setattr(E, "_worker_cmd", lambda path: [sys.executable, "-c", code, str(path)])
+    return started
+
+
+JOBS = ["--suite", "libero_object", "--tasks", "0", "1", "2", "--episodes-per-task", "3", "--no-progress",
+        "--jobs", "2"]
+
+
+@needs_sources
+def test_jobs_merge_every_worker_once(tmp_path, monkeypatch, capsys):
+    started = _fake_workers(monkeypatch, tmp_path)
+    out = tmp_path / "run"
+    assert main(JOBS + ["--out", str(out), "--video", "1"]) == 0
+    assert started.read_text().splitlines()[0] == "0"  # the first worker runs alone
+    keys = [json.loads(line)["key"] for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert sorted(keys) == sorted(f"libero_object/{t}/none/{e}" for t in range(3) for e in range(3))
+    res = json.loads((out / "results.json").read_text())
+    assert res["summary"]["overall"]["episodes"] == 9 and res["summary"]["overall"]["successes"] == 5
+    assert sorted(t["task"] for t in res["summary"]["timings"]) == [0, 1, 2]
+    assert [v.name for v in (out / "videos").glob("*.mp4")] == ["ep_0.mp4"]  # --video 1: one, moved up
+
+
+@needs_sources
+def test_jobs_failed_worker_keeps_the_rest_and_resumes(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "run"
+    started = _fake_workers(monkeypatch, tmp_path, crash={1, 2})
+    assert main(JOBS + ["--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "task 1 (exit 3" in err and str(out / "jobs" / "task1" / "log.txt") in err and "task 2 (exit 3" in err
+    assert len((out / "episodes.jsonl").read_text().splitlines()) == 5  # 3 + 1 + 1
+    # without --resume the folder is refused; with it only the four missing episodes run
+    assert main(JOBS + ["--out", str(out)]) == 2
+    assert "--resume" in capsys.readouterr().err
+    started.unlink()
+    _fake_workers(monkeypatch, tmp_path)
+    assert main(JOBS + ["--out", str(out), "--resume"]) == 0
+    assert "5 already done, 4 to run" in capsys.readouterr().err
+    assert started.read_text().splitlines() == ["1", "2"]
+    keys = [json.loads(line)["key"] for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert len(keys) == len(set(keys)) == 9
+
+
+@needs_sources
+def test_jobs_runs_real_workers_like_one_process(tmp_path, capsys):
+    """Two real workers (zero policy, 1 world, 2 steps) give the records of the one-process run."""
+    args = ["--suite", "libero_object", "--tasks", "0", "1", "--episodes-per-task", "1", "--num-worlds", "1",
+            "--max-steps", "2", "--wait-steps", "1", "--no-progress", "--policy", "zero"]
+    assert main(args + ["--out", str(tmp_path / "par"), "--jobs", "2"]) == 0
+    assert main(args + ["--out", str(tmp_path / "ser")]) == 0
+
+    def recs(d):
+        return sorted(((r["key"], r["success"], r["steps"], r["failed"])
+                       for r in json.loads((tmp_path / d / "results.json").read_text())["episodes"]))
+    assert recs("par") == recs("ser") and len(recs("par")) == 2
+    assert (tmp_path / "par" / "jobs" / "task1" / "log.txt").exists()
