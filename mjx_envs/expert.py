@@ -121,6 +121,11 @@ Grasp geometry (from the model, once, at ``__init__``)
     grip site to the hand's underside 4.5 cm above it) and the hand (+-10.5 x +-3.5 cm, above that).
     A drawer wall at the rim's height then blocks only a side where a finger would land on it, and
     the hand stays out from under the cabinet top and away from neighbouring ramekins / boxes.
+    Mugs (category 'mug' / 'cup', 10-11 cm across with the handle) are rim-pinched the same way at
+    their wall: the wall's circle is a least-squares fit to the cloud's upper half without the
+    points more than 1 cm off it (the handle; the footprint's centre would lie towards it), and the
+    handle's points count as an obstacle column at the fingers' height, so no finger lands on it.
+    A sideways insertion (the microwave) keeps its own handle grasp.
 
 Plans from goal predicates (``env.info.goal``)
     ('in', A, R)  R a region site (basket, drawer, caddy...): A's origin over the site centre,
@@ -199,6 +204,7 @@ _N_YAW = 18
 _MAX_POINTS = 160
 _OBST_POINTS = 192
 _FINGER_LEN = 0.045  # grip site to the hand's underside (m)
+_CUP_CATEGORIES = ("mug", "cup")  # rim-pinched at their wall, handle kept clear
 _RIM_OPEN = 0.25  # gripper current_action for a rim pinch's approach: 2.5 cm per finger
 _N_RIM = 8
 _RIM_TURN = 0.35  # rad a rim pinch's closing axis may turn from radial
@@ -451,6 +457,21 @@ def _seg_dist(pts, a, b):
 def _footprint_radius(pts, origin):
     """Horizontal reach [N] of points pts [N, P, 3] from origin [N, 2] (the radius of the footprint disc)."""
     return jnp.linalg.norm(pts[..., :2] - origin[:, None], axis=-1).max(-1)
+
+
+def _cup_circle(pts: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+    """A mug's wall from its cloud pts [P, 3] (root-body frame): centre xy [2], outer radius, and
+    the mask [P] of the points outside the wall (the handle). Least-squares circle through the
+    points of the upper half, refitted without the points more than 1 cm off it (the handle)."""
+    up = pts[pts[:, 2] > (pts[:, 2].min() + pts[:, 2].max()) / 2, :2]
+    keep = np.ones(len(up), bool)
+    for _ in range(4):
+        x, y = up[keep, 0], up[keep, 1]
+        sol = np.linalg.lstsq(np.stack([2 * x, 2 * y, np.ones_like(x)], 1), x * x + y * y, rcond=None)[0]
+        c, rad = sol[:2], float(np.sqrt(sol[2] + sol[0] ** 2 + sol[1] ** 2))
+        keep = np.abs(np.linalg.norm(up - c, axis=1) - rad) < 0.01
+    r_out = float(np.percentile(np.linalg.norm(up[keep] - c, axis=1), 95))  # the wall's outer face
+    return c, r_out, np.linalg.norm(pts[:, :2] - c, axis=1) > r_out + 0.004
 
 
 def _hand_clearance(ob, mask, cand, axis, z, finger_along):
@@ -778,10 +799,22 @@ class ScriptedExpert:
         self.obj_pts = np.stack([knob_cloud(s.obj) if tr else np.zeros((_MAX_POINTS, 3)) + x[2] if x
                                  else np.zeros((_MAX_POINTS, 3)) if dc else cloud(s.obj)
                                  for s, tr, x, dc in zip(self.plan, turn, dr, door)]).astype(np.float32)
-        self.grasp_mode = np.array([GRASP_BOWL_RIM if any(c in allobj[s.obj].category for c in ("bowl", "plate"))
+        # mugs (10-11 cm across, wider than the 8 cm gripper) are rim-pinched like bowls, except in a
+        # sideways insertion (its own handle grasp)
+        is_mug = [not sd and any(c in allobj[s.obj].category for c in _CUP_CATEGORIES)
+                  for s, sd in zip(self.plan, side)]
+        self.grasp_mode = np.array([GRASP_BOWL_RIM if mug or any(c in allobj[s.obj].category for c in ("bowl", "plate"))
                                     else GRASP_GENERIC
-                                    for s in self.plan], np.int32)
+                                    for s, mug in zip(self.plan, is_mug)], np.int32)
         self.has_rim = bool((self.grasp_mode == GRASP_BOWL_RIM).any())
+        # a mug's cup: the circle of its wall (root-body frame) and the handle's points outside it,
+        # which the rim side must keep the fingers and hand off like another body's
+        cups = [_cup_circle(self.obj_pts[k]) if mug else (np.zeros(2), 0.0, np.zeros(_MAX_POINTS, bool))
+                for k, mug in enumerate(is_mug)]
+        self.is_cup = np.array(is_mug, bool)
+        self.cup_c = np.array([c[0] for c in cups], np.float32)
+        self.cup_r = np.array([c[1] for c in cups], np.float32)
+        self.cup_handle = np.stack([c[2] for c in cups])
         self.place_mode = np.array([s.mode for s in self.plan], np.int32)
         self.is_turn = np.array(turn, bool)
         self.is_tpush = np.array([s.mode == TABLE_PUSH for s in self.plan], bool)
@@ -1204,7 +1237,20 @@ class ScriptedExpert:
         pts = g["pts"]
         c = (pts[..., :2].min(1) + pts[..., :2].max(1)) / 2
         r = jnp.max(jnp.linalg.norm(pts[..., :2] - c[:, None], axis=-1), -1)
+        k = g["k"]
+        cup = jnp.asarray(self.is_cup)[k]
+        obst, omask = g["obst"], g["obst_mask"]
+        if self.is_cup.any():  # a mug: its wall's circle, not the footprint's (the handle sticks out)
+            cc = jnp.asarray(self.cup_c)[k]
+            c_cup = g["opos"][:, :2] + jnp.einsum("nij,nj->ni", g["oR"][:, :2, :2], cc)
+            c = jnp.where(cup[:, None], c_cup, c)
+            r = jnp.where(cup, jnp.asarray(self.cup_r)[k], r)
         bz = jnp.maximum(g["top"] - 0.018 - (es.depth - 0.03) * 0.5, g["bottom"] + 0.009)
+        if self.is_cup.any():
+            # the handle as a column at the fingers' height: its top reaches the rim's, and the cloud's
+            # sparse samples of it may all lie lower
+            obst = jnp.concatenate([obst, pts.at[..., 2].set(jnp.maximum(pts[..., 2], bz[:, None]))], 1)
+            omask = jnp.concatenate([omask, jnp.asarray(self.cup_handle)[k] & cup[:, None]], 1)
         # rim side: of 8 radial directions, the one whose fingers and hand are farthest from every
         # other body's collision points. Seen from above, a rim pinch is two zones about the grasp
         # point, long along the closing (radial) direction: the half-open fingers (+-3.7 cm by
@@ -1219,7 +1265,7 @@ class ScriptedExpert:
         rd = jnp.stack([jnp.cos(th), jnp.sin(th)], -1)  # [R, 2] radial directions
         ha = jnp.stack([jnp.cos(th + off), jnp.sin(th + off)], -1)  # [R, 2] closing axes
         cand = c[:, None] + rd[None] * (r - 0.009)[:, None, None]  # [N, R, 2]
-        clear = _hand_clearance(g["obst"], g["obst_mask"], cand, ha, bz, 0.037)  # [N, R]
+        clear = _hand_clearance(obst, omask, cand, ha, bz, 0.037)  # [N, R]
         # ties: prefer a radial axis (a turned one must gain 5 mm), then +y (no hand yaw)
         score = jnp.minimum(clear, 0.04) + 0.004 * rd[None, :, 1] - 0.005 * (off != 0)[None]
         ri = jnp.argmax(score, -1)

@@ -15,7 +15,7 @@ import pytest
 from flax import struct
 
 import mjx_envs
-from mjx_envs.expert import (APPROACH, CLOSE, DESCEND, DOOR_CLOSE, LIFT, PLACE_ASIDE, PLACE_IN_SIDE, PLACE_IN_SITE,
+from mjx_envs.expert import (APPROACH, CLOSE, DESCEND, DOOR_CLOSE, GRASP_BOWL_RIM, GRASP_GENERIC, LIFT, PLACE_ASIDE, PLACE_IN_SIDE, PLACE_IN_SITE,
                              PLACE_ON_SITE, PULL, PULL_OPEN, PUSH, PUSH_CLOSE, RELEASE, RETREAT, RETRY, TABLE_PUSH, PickPlace,
                              ScriptedExpert, _geom_points, expert_policy, plan_for_goal, supported)
 
@@ -400,6 +400,37 @@ def test_generic_grasp_moves_its_hand_off_a_neighbour():
     pts_b = np.asarray(g_b["pts"][0])
     assert abs(float(yaw_b[0])) < 0.2
     np.testing.assert_allclose(np.asarray(gp_b[0, :2]), (pts_b[:, :2].min(0) + pts_b[:, :2].max(0)) / 2, atol=0.01)
+
+
+def test_mug_is_pinched_at_its_wall_away_from_its_handle():
+    """libero_10 4, init 0: the mugs are 10-11 cm across, wider than the gripper; a grasp across the
+    body slipped or tipped them (0/10 worlds on the CPU). They are rim-pinched like bowls: the grip
+    lies on the wall's circle (not on the footprint's, which the handle widens), and the fingers and
+    hand keep off the handle. The microwave insertion (libero_10 9) keeps its handle grasp."""
+    env = mjx_envs.make("libero_10", 4, num_worlds=1, render=False)
+    ex = ScriptedExpert(env, noise=0.0)
+    assert list(ex.grasp_mode) == [GRASP_BOWL_RIM, GRASP_BOWL_RIM] and ex.is_cup.all()
+    st = _settled_state(env, 1)
+    es = ex.init(st, jax.random.PRNGKey(0))
+    for k in range(2):
+        es_k = es.replace(plan_step=jnp.full(1, k, jnp.int32))
+        g = ex._geometry(es_k, st.data)
+        gp, _ = ex._grasp(es_k, g)
+        gp = np.asarray(gp[0])
+        pts = np.asarray(g["pts"][0])
+        handle = pts[np.asarray(ex.cup_handle[k])]
+        body = pts[~np.asarray(ex.cup_handle[k])]
+        assert len(handle) >= 5  # the handle was found, outside the wall
+        c = np.asarray(g["opos"][0, :2]) + np.asarray(g["oR"][0, :2, :2]) @ ex.cup_c[k]
+        wall = np.linalg.norm(body[:, :2] - c, axis=1)
+        rad = np.linalg.norm(gp[:2] - c)
+        assert np.percentile(wall, 60) - 0.015 < rad < wall.max()  # on the wall, not at the handle's reach
+        # the grip is not on the handle's side (at least 80 degrees from it round the wall)
+        h_dir, g_dir = handle[:, :2].mean(0) - c, gp[:2] - c
+        assert np.dot(g_dir, h_dir) / np.linalg.norm(g_dir) / np.linalg.norm(h_dir) < np.cos(np.radians(80))
+        assert gp[2] > pts[:, 2].max() - 0.03  # just below the rim
+    mw = ScriptedExpert(mjx_envs.make("libero_10", 9, num_worlds=1, render=False), noise=0.0)
+    assert mw.is_side[0] and mw.grasp_mode[0] == GRASP_GENERIC and not mw.is_cup[0]
 
 
 def test_box_points_cover_the_faces():
