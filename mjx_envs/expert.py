@@ -136,7 +136,9 @@ Plans from goal predicates (``env.info.goal``)
     ('on', A, B)  B an object (plate, bowl): A's origin over B's origin, release with A's bottom
                   ~1 cm above B's top.
     ('on', A, R)  R a region site (stove cook region, cabinet top, rack, table zone): A's origin over
-                  the site, bottom ~1 cm above the site's top face.
+                  the site, bottom ~1 cm above the site's top face. n objects on one site stand
+                  side by side: the i-th offset by (i - (n-1)/2) x (its narrow width + 1.5 cm)
+                  along its live narrow horizontal direction, its origin kept 1 cm inside the site.
     ('turnon' | 'turnoff', stove)  knob turn.
     ('close', R)  R a drawer region of a wooden/white/yellow cabinet: drawer push.
     ('open', R)   R a drawer region: drawer pull.
@@ -835,6 +837,15 @@ class ScriptedExpert:
         # aside's low 5 cm retreat is followed by the table push's own approach)
         self.keep_height_after = self.is_pull | np.isin(self.place_mode, (PLACE_IN_SITE, PLACE_ON_OBJECT, PLACE_ON_SITE))
         self.has_aside = bool(self.is_aside.any())
+        # several objects 'on' one region site (libero_10 8: both moka pots on the cook region): the
+        # i-th of n gets slot i - (n - 1) / 2, side by side across their narrow side (not all on
+        # the site's centre, where the second stood on the first)
+        self.site_slot = np.zeros(K, np.float32)
+        for k, s in enumerate(self.plan):
+            if s.mode == PLACE_ON_SITE:
+                same = [j for j, t in enumerate(self.plan) if t.mode == PLACE_ON_SITE and t.target == s.target]
+                self.site_slot[k] = same.index(k) - (len(same) - 1) / 2
+        self.has_slots = bool((self.site_slot != 0).any())
         self.tgt_site = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, zone_sites[s.target].site)
                                   if s.mode in (PLACE_IN_SITE, PLACE_ON_SITE, PLACE_IN_SIDE, TABLE_PUSH, PLACE_ASIDE)
                                   else 0
@@ -977,6 +988,18 @@ class ScriptedExpert:
         # and the region's far end (the drawer's front wall); traced only for plans that have one
         if self.in_drawer.any():
             txy = self._drawer_place_xy(k, d, spos, h, pts, opos, txy)
+        if self.has_slots:
+            # slot offset along A's live narrow horizontal direction (sign fixed towards +y, so both
+            # objects of one site agree), by A's narrow width + 1.5 cm; A's origin stays 1 cm inside
+            # the region (LIBERO's test is on the origin)
+            dirs = jnp.asarray(self.dirs)
+            proj = jnp.einsum("npj,dj->npd", pts[..., :2], dirs)
+            wid = proj.max(1) - proj.min(1)  # [N, D]
+            u = dirs[jnp.argmin(wid, -1)]
+            u = jnp.where(((u[:, 1] < 0) | ((u[:, 1] == 0) & (u[:, 0] < 0)))[:, None], -u, u)
+            off = u * (jnp.asarray(self.site_slot)[k] * (wid.min(-1) + 0.015))[:, None]
+            lim = jnp.maximum(h[:, :2] - 0.01, 0.0)
+            txy = txy + jnp.clip(off, -lim, lim)
         obj_top = tpts[..., 2].max(-1)
         surface = jnp.where(on_obj, obj_top, jnp.where(in_site, spos[:, 2] - h[:, 2] + 0.005, spos[:, 2] + h[:, 2]))
         clear = jnp.where(on_obj, obj_top, jnp.where(in_site, spos[:, 2] + h[:, 2], spos[:, 2] + h[:, 2]))

@@ -433,6 +433,29 @@ def test_mug_is_pinched_at_its_wall_away_from_its_handle():
     assert mw.is_side[0] and mw.grasp_mode[0] == GRASP_GENERIC and not mw.is_cup[0]
 
 
+def test_two_objects_on_one_region_stand_side_by_side():
+    """libero_10 8 ("put both moka pots on the stove"): both pots go 'on' the 15 cm cook region. The
+    plan sent both to its centre, where the first already stood (3/10 worlds on the CPU, most
+    'done' with the goal unmet); they now get slots side by side across their narrow side, origins
+    inside the region."""
+    env = mjx_envs.make("libero_10", 8, num_worlds=1, render=False)
+    ex = ScriptedExpert(env, noise=0.0)
+    assert list(ex.site_slot[:2]) == [-0.5, 0.5] and ex.site_slot[2] == 0
+    st = _settled_state(env, 1)
+    es = ex.init(st, jax.random.PRNGKey(0))
+    site = int(ex.tgt_site[0])
+    centre = np.asarray(st.data.site_xpos[0, site, :2])
+    half = np.abs(np.asarray(st.data.site_xmat[0, site]).reshape(3, 3) @ env.mj_model.site_size[site])[:2]
+    t = []
+    for k in range(2):
+        g = ex._geometry(es.replace(plan_step=jnp.full(1, k, jnp.int32)), st.data)
+        t.append(np.asarray(g["txy"][0]))
+        assert np.all(np.abs(t[-1] - centre) <= half - 0.0099)  # the origin inside the region
+    narrow = float(np.ptp(ex.obj_pts[0][:, :2] @ ex.dirs.T, axis=0).min())
+    assert np.linalg.norm(t[1] - t[0]) > narrow  # apart by more than a pot's narrow width
+    np.testing.assert_allclose((t[0] + t[1]) / 2, centre, atol=0.01)
+
+
 def test_box_points_cover_the_faces():
     """A box geom's points lie on its faces about 1.5 cm apart, not only at its 8 corners (a
     drawer's 22 cm front panel seen as corners alone hides its middle from the rim-side scoring)."""
