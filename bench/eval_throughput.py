@@ -38,17 +38,20 @@ def main(argv=None) -> int:
     ap.add_argument("--bundle", default=None)
     ap.add_argument("--render", nargs="+", default=["always"], choices=["always", "never"],
                     help="rows with and/or without the two 224x224 cameras")
+    ap.add_argument("--jobs", type=int, nargs="+", default=[1],
+                    help="worker processes (evaluate.py --jobs): rows for each value, same tasks")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
 
     from mjx_envs.evaluation import EvalConfig, run_evaluation
 
     rows = []
-    for n, render, suite in itertools.product(args.worlds, args.render, args.suites):
+    for jobs, n, render, suite in itertools.product(args.jobs, args.worlds, args.render, args.suites):
         out = tempfile.mkdtemp(prefix="evalbench_")
         cfg = EvalConfig(suite=suite, tasks=tuple(args.tasks), episodes_per_task=args.episodes_per_task,
                          num_worlds=n, policy=args.policy, perturb=args.perturb, image_size=args.image_size,
-                         max_steps=args.max_steps, out=out, bundle=args.bundle, render=render, progress=False)
+                         max_steps=args.max_steps, out=out, bundle=args.bundle, render=render, progress=False,
+                         jobs=jobs)
         t0 = time.time()
         s = run_evaluation(cfg)
         wall = time.time() - t0
@@ -58,7 +61,7 @@ def main(argv=None) -> int:
         eps = s["overall"]["episodes"]
         env_steps = sum(t["env_steps"] for t in tim)
         per_task = wall / max(len(tim), 1)
-        rows.append({"suite": suite, "tasks": len(tim), "worlds": n, "render": render, "episodes": eps, "wall_s": round(wall, 1),
+        rows.append({"suite": suite, "tasks": len(tim), "jobs": jobs, "worlds": n, "render": render, "episodes": eps, "wall_s": round(wall, 1),
                      "build_and_first_batch_s": round(first, 1),
                      "steady_batch_s": round(sum(steady_batches) / len(steady_batches), 2) if steady_batches else None,
                      "episodes_per_hour": round(3600 * eps / wall), "env_steps_per_s": round(env_steps / wall, 1),
@@ -67,12 +70,14 @@ def main(argv=None) -> int:
                      "projected_full_libero_min": round(40 * per_task / 60, 1) if args.episodes_per_task == 50 else None,
                      "timings": tim})
         shutil.rmtree(out, ignore_errors=True)
+        if args.json:
+            write_json(args.json, args, rows)  # after every row: a run stopped by a time limit keeps its rows
     print(f"device: {device_name()}  policy {args.policy}  image {args.image_size}")
-    print("| suite | tasks | worlds/batch | cameras | episodes | wall (s) | env build + first batch (s) | episodes/h | "
+    print("| suite | tasks | jobs | worlds/batch | cameras | episodes | wall (s) | env build + first batch (s) | episodes/h | "
           "world steps/s | full LIBERO projected (min) |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['suite']} | {r['tasks']} | {r['worlds']} | {'2 x ' + str(args.image_size) + chr(178) if r['render'] == 'always' else 'none'} | {r['episodes']} | {r['wall_s']} | "
+        print(f"| {r['suite']} | {r['tasks']} | {r['jobs']} | {r['worlds']} | {'2 x ' + str(args.image_size) + chr(178) if r['render'] == 'always' else 'none'} | {r['episodes']} | {r['wall_s']} | "
               f"{r['build_and_first_batch_s']} | {r['episodes_per_hour']:,} | {r['env_steps_per_s']:,} | "
               f"{r['projected_full_libero_min']} |")
     write_json(args.json, args, rows)
