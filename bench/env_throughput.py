@@ -15,7 +15,6 @@ warm-up step, each ended with block_until_ready. Prints a table and writes JSON 
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import statistics
 import sys
@@ -27,6 +26,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+
+from bench._report import save_json  # noqa: E402
 
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 
@@ -135,17 +136,9 @@ def main(argv=None):
                     f"{r['contacts_per_world']:.1f}", f"{r['first_step_s']:.1f}"]
             print(" | ".join(f"{v:>15}" for v in vals), flush=True)
             del env
-            _write(args.out, {"device": device, "host": platform.node(), "jax": jax.__version__,
-                              "steps": args.steps, "rows": rows})  # after every row: a killed run keeps its rows
+            save_json(args.out, {"device": device, "host": platform.node(), "jax": jax.__version__,
+                                 "steps": args.steps, "rows": rows})  # after every row: a killed run keeps its rows
     print(f"wrote {args.out}")
-
-
-def _write(path: str, out: dict) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(out, indent=2))
-    tmp.replace(path)
 
 
 if __name__ == "__main__":

@@ -29,6 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
+from bench._report import save_json  # noqa: E402
+
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 
 
@@ -194,11 +196,7 @@ def _write(args, device: str, jax_version: str, rows: list, complete: bool) -> d
             by_suite[s] = {"tasks": len(rs), "success_rate": float(np.mean([r["success_rate"] for r in rs]))}
     out = {"device": device, "host": platform.node(), "jax": jax_version, "worlds": args.worlds,
            "seed": args.seed, "noise": args.noise, "complete": complete, "suites": by_suite, "rows": rows}
-    path = Path(args.out)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(out, indent=2))
-    tmp.replace(path)
+    save_json(args.out, out)
     return by_suite
 
 

@@ -10,7 +10,6 @@ Random weights (latency does not depend on their values). Median of --repeats ti
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -25,6 +24,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from forewam_jax import build_context, cast_params, denoise_step, get_config, init_params, make_policy_fn, prefill  # noqa: E402
+from bench._report import save_json  # noqa: E402
 from forewam_jax.policy import encode_current  # noqa: E402
 
 
@@ -138,10 +138,7 @@ def write(args, device: str, rows: list) -> None:
     out = {"device": device, "host": platform.node(), "jax": jax.__version__, "preset": args.preset,
            "warmup": args.warmup, "repeats": args.repeats, "xla_flags": os.environ.get("XLA_FLAGS", ""),
            "rows": rows}
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(args.out).with_suffix(".tmp")
-    tmp.write_text(json.dumps(out, indent=2))
-    tmp.replace(args.out)
+    save_json(args.out, out)
 
 
 if __name__ == "__main__":

@@ -24,12 +24,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench._report import save_json  # noqa: E402
 
 
 def parse(argv=None):
@@ -64,12 +65,6 @@ def parse(argv=None):
 
 def _load(path: Path) -> dict:
     return json.loads(path.read_text()) if path.exists() else {}
-
-
-def _save(path: Path, obj: dict) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
 
 
 def stage_data(args, cfg) -> dict:
@@ -183,7 +178,7 @@ def main(argv=None) -> int:
         res["seconds"] = time.perf_counter() - t0 + (prev.get("seconds", 0.0) if name == "train" else 0.0)
         res["device"] = device_name()
         report["stages"][name] = res
-        _save(report_path, report)
+        save_json(report_path, report, indent=1)
     ev = report["stages"].get("eval")
     if ev:
         print(f"\n{'policy':<40} {'episodes':>8} {'success':>8}")

@@ -549,7 +549,7 @@ def _run_workers(cfg: EvalConfig, out: Path, units: list[int], todo: list[Episod
     env = dict(os.environ)
     if "XLA_PYTHON_CLIENT_MEM_FRACTION" not in env:
         env["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"  # K processes share the GPU
-    pending, running, seen, timings, failures = list(units), {}, {}, [], []
+    pending, running, seen, timings, failures = list(units), {}, set(), [], []
     first_done, n_succ, t0 = False, [0, 0], time.time()  # n_succ: successes, run episodes (this call)
     while pending or running:
         while pending and len(running) < (cfg.jobs if first_done else 1):
@@ -564,7 +564,7 @@ def _run_workers(cfg: EvalConfig, out: Path, units: list[int], todo: list[Episod
             if known:
                 with open(d / "episodes.jsonl", "a") as f:
                     f.write("".join(json.dumps(r) + "\n" for r in known))
-            seen.update((k, True) for k in have)
+            seen.update(have)
             sub = dataclasses.replace(cfg, tasks=(t,), out=str(d), resume=True, jobs=1, progress=False, video=nv)
             _write_json_atomic(d / "config.json", dataclasses.asdict(sub))
             log = open(d / "log.txt", "a")
@@ -575,7 +575,7 @@ def _run_workers(cfg: EvalConfig, out: Path, units: list[int], todo: list[Episod
             finished = proc.poll() is not None
             recs = _read_done(d / "episodes.jsonl", quiet=True)
             new = [r for k, r in recs.items() if k not in done and k not in seen]
-            seen.update((r["key"], True) for r in new)
+            seen.update(r["key"] for r in new)
             if new:
                 n_succ[0] += sum(bool(r["success"]) for r in new)
                 n_succ[1] += sum(not r.get("skipped") for r in new)

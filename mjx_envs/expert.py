@@ -970,6 +970,9 @@ class ScriptedExpert:
         oR = _quat_to_mat(d.xquat[ar, ob].astype(jnp.float32))
         pts = jnp.einsum("nij,npj->npi", oR, jnp.asarray(self.obj_pts)[k]) + opos[:, None]  # [N, P, 3]
         bottom, top = pts[..., 2].min(-1), pts[..., 2].max(-1)
+        # A's extent along each candidate closing direction (the grasp's and the slots' choices)
+        proj = jnp.einsum("npj,yj->nyp", pts[..., :2], jnp.asarray(self.dirs))  # [N, Y, P]
+        lo, hi = proj.min(-1), proj.max(-1)  # [N, Y]
 
         # target point (xy for A's origin) and surface z (where A's bottom goes) and clearance top
         tb = jnp.asarray(self.tgt_body)[k]
@@ -992,10 +995,8 @@ class ScriptedExpert:
             # slot offset along A's live narrow horizontal direction (sign fixed towards +y, so both
             # objects of one site agree), by A's narrow width + 1.5 cm; A's origin stays 1 cm inside
             # the region (LIBERO's test is on the origin)
-            dirs = jnp.asarray(self.dirs)
-            proj = jnp.einsum("npj,dj->npd", pts[..., :2], dirs)
-            wid = proj.max(1) - proj.min(1)  # [N, D]
-            u = dirs[jnp.argmin(wid, -1)]
+            wid = hi - lo  # [N, Y]
+            u = jnp.asarray(self.dirs)[jnp.argmin(wid, -1)]
             u = jnp.where(((u[:, 1] < 0) | ((u[:, 1] == 0) & (u[:, 0] < 0)))[:, None], -u, u)
             off = u * (jnp.asarray(self.site_slot)[k] * (wid.min(-1) + 0.015))[:, None]
             lim = jnp.maximum(h[:, :2] - 0.01, 0.0)
@@ -1004,7 +1005,7 @@ class ScriptedExpert:
         surface = jnp.where(on_obj, obj_top, jnp.where(in_site, spos[:, 2] - h[:, 2] + 0.005, spos[:, 2] + h[:, 2]))
         clear = jnp.where(on_obj, obj_top, jnp.where(in_site, spos[:, 2] + h[:, 2], spos[:, 2] + h[:, 2]))
         out = dict(k=k, opos=opos, oR=oR, pts=pts, bottom=bottom, top=top, txy=txy, surface=surface, clear=clear,
-                   grasp_mode=jnp.asarray(self.grasp_mode)[k])
+                   grasp_mode=jnp.asarray(self.grasp_mode)[k], lo=lo, hi=hi)
         if self.has_door:  # a sideways insertion: the fixture's into direction and its inside's floor / ceiling
             side = jnp.asarray(self.is_side)[k]
             sr = jnp.asarray(self.side_root)[k]
@@ -1083,8 +1084,7 @@ class ScriptedExpert:
         """Grasp point [N, 3] and hand yaw [N] from the object's live point cloud."""
         pts = g["pts"]
         dirs = jnp.asarray(self.dirs)  # [Y, 2]
-        proj = jnp.einsum("npj,yj->nyp", pts[..., :2], dirs)  # [N, Y, P]
-        lo, hi = proj.min(-1), proj.max(-1)
+        lo, hi = g["lo"], g["hi"]  # [N, Y]: extent along each direction (_geometry)
         width = hi - lo
         ang = jnp.arange(_N_YAW) * jnp.pi / _N_YAW
         psi = _wrap_half(ang - jnp.pi / 2)  # hand yaw that closes along this direction
