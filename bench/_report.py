@@ -2,18 +2,13 @@
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
 
 
 def save_json(path, obj, indent: int = 2) -> None:
-    """``obj`` as JSON to ``path``, atomically (a temporary file, then a rename): a run killed while
-    writing keeps the previous file whole. Creates the parent folders."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=indent))
-    tmp.replace(path)
+    """``obj`` as JSON to ``path``, atomically; creates the parent folders (mjx_envs.workers)."""
+    from mjx_envs.workers import write_json_atomic
+
+    write_json_atomic(path, obj, indent=indent)
 
 
 def device_name() -> str:

@@ -162,24 +162,24 @@ def main(argv=None):
             for k in pending:
                 finish(k, run_task(k[0], k[1], args.worlds, args.seed, args.noise, args.bundle))
         else:
-            running = {}  # key -> (Popen, row file, log file)
-            while pending or running:
-                limit = 1 if not done and running else args.jobs  # the first task alone
-                while pending and len(running) < limit:
-                    k = pending.pop(0)
-                    out = Path(tmp) / f"{k[0]}_{k[1]}.json"
-                    log = open(Path(tmp) / f"{k[0]}_{k[1]}.log", "w+")  # files, not pipes: a chatty child never blocks
-                    running[k] = (subprocess.Popen(_child_cmd(args, k[0], k[1], out), stdout=log,
-                                                   stderr=subprocess.STDOUT, text=True), out, log)
-                    if not done:
-                        break
-                for k, (proc, out, log) in list(running.items()):
-                    if proc.poll() is not None:
-                        del running[k]
-                        log.seek(0)
-                        finish(k, _child_row(args, k[0], k[1], proc.returncode, log.read(), out))
-                        log.close()
-                time.sleep(0.2)
+            from mjx_envs.workers import run_first_alone
+
+            files = {}  # key -> (row file, log file)
+
+            def start(k):
+                out = Path(tmp) / f"{k[0]}_{k[1]}.json"
+                log = open(Path(tmp) / f"{k[0]}_{k[1]}.log", "w+")  # files, not pipes: a chatty child never blocks
+                files[k] = (out, log)
+                return subprocess.Popen(_child_cmd(args, k[0], k[1], out), stdout=log, stderr=subprocess.STDOUT,
+                                        text=True)
+
+            def exited(k, rc):
+                out, log = files.pop(k)
+                log.seek(0)
+                finish(k, _child_row(args, k[0], k[1], rc, log.read(), out))
+                log.close()
+
+            run_first_alone(pending, args.jobs, start, exited, poll_s=0.2)
     rows = [done[k] for k in keys]
     for s, v in _write(args, device, jax.__version__, rows, complete=True).items():
         print(f"{s}: mean success {100 * v['success_rate']:.1f}% over {v['tasks']} supported tasks")

@@ -47,6 +47,7 @@ import numpy as np
 from mjx_envs import perturb as P
 from mjx_envs.env import NUM_WAIT_STEPS, EpisodeProtocol, run_episode
 from mjx_envs.tasks import MAX_STEPS, get_suite
+from mjx_envs.workers import run_first_alone, write_json_atomic
 
 __all__ = ["EvalConfig", "EpisodeSpec", "plan_episodes", "run_evaluation", "make_policy", "summarize",
            "SUITE_CHOICES", "PERTURB_CHOICES"]
@@ -549,54 +550,53 @@ def _run_workers(cfg: EvalConfig, out: Path, units: list[int], todo: list[Episod
     env = dict(os.environ)
     if "XLA_PYTHON_CLIENT_MEM_FRACTION" not in env:
         env["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"  # K processes share the GPU
-    pending, running, seen, timings, failures = list(units), {}, set(), [], []
-    first_done, n_succ, t0 = False, [0, 0], time.time()  # n_succ: successes, run episodes (this call)
-    while pending or running:
-        while pending and len(running) < (cfg.jobs if first_done else 1):
-            t = pending.pop(0)
-            d = out / "jobs" / f"task{t}"
-            d.mkdir(parents=True, exist_ok=True)
-            nv = min(videos, per_unit[t])
-            videos -= nv
-            # episodes of this task already in the main file (an earlier serial run) are not redone
-            have = _read_done(d / "episodes.jsonl")
-            known = [r for k, r in done.items() if r["task"] == t and k not in have]
-            if known:
-                with open(d / "episodes.jsonl", "a") as f:
-                    f.write("".join(json.dumps(r) + "\n" for r in known))
-            seen.update(have)
-            sub = dataclasses.replace(cfg, tasks=(t,), out=str(d), resume=True, jobs=1, progress=False, video=nv)
-            _write_json_atomic(d / "config.json", dataclasses.asdict(sub))
-            log = open(d / "log.txt", "a")
-            proc = subprocess.Popen(_worker_cmd(d / "config.json"), stdout=log, stderr=subprocess.STDOUT, env=env)
-            running[t] = (proc, d, log)
-        time.sleep(0.5)
-        for t, (proc, d, log) in list(running.items()):
-            finished = proc.poll() is not None
-            recs = _read_done(d / "episodes.jsonl", quiet=True)
-            new = [r for k, r in recs.items() if k not in done and k not in seen]
-            seen.update(r["key"] for r in new)
-            if new:
-                n_succ[0] += sum(bool(r["success"]) for r in new)
-                n_succ[1] += sum(not r.get("skipped") for r in new)
-                bar.update(len(new))
-                bar.set_postfix(success=f"{100 * n_succ[0] / max(n_succ[1], 1):.1f}%",
-                                eps_per_s=f"{n_succ[1] / max(time.time() - t0, 1e-9):.2f}")
-            if not finished:
-                continue
-            del running[t]
-            log.close()
-            first_done = True
-            merged = [r for k, r in recs.items() if k not in done]
-            write(merged)
-            done.update((r["key"], r) for r in merged)
-            for v in sorted((d / "videos").glob("*.mp4")):  # videos where a serial run puts them
-                (out / "videos").mkdir(exist_ok=True)
-                os.replace(v, out / "videos" / v.name)
-            if proc.returncode == 0:
-                timings += json.loads((d / "results.json").read_text())["summary"]["timings"]
-            else:
-                failures.append(f"task {t} (exit {proc.returncode}, log {d / 'log.txt'})")
+    seen, timings, failures, logs = set(), [], [], {}
+    n_succ, t0 = [0, 0], time.time()  # n_succ: successes, run episodes (this call)
+    budget = [videos]
+
+    def start(t):
+        d = out / "jobs" / f"task{t}"
+        d.mkdir(parents=True, exist_ok=True)
+        nv = min(budget[0], per_unit[t])
+        budget[0] -= nv
+        # episodes of this task already in the main file (an earlier serial run) are not redone
+        have = _read_done(d / "episodes.jsonl")
+        known = [r for k, r in done.items() if r["task"] == t and k not in have]
+        if known:
+            with open(d / "episodes.jsonl", "a") as f:
+                f.write("".join(json.dumps(r) + "\n" for r in known))
+        seen.update(have)
+        sub = dataclasses.replace(cfg, tasks=(t,), out=str(d), resume=True, jobs=1, progress=False, video=nv)
+        write_json_atomic(d / "config.json", dataclasses.asdict(sub))
+        logs[t] = open(d / "log.txt", "a")
+        return subprocess.Popen(_worker_cmd(d / "config.json"), stdout=logs[t], stderr=subprocess.STDOUT, env=env)
+
+    def progress(t):
+        recs = _read_done(out / "jobs" / f"task{t}" / "episodes.jsonl", quiet=True)
+        new = [r for k, r in recs.items() if k not in done and k not in seen]
+        seen.update(r["key"] for r in new)
+        if new:
+            n_succ[0] += sum(bool(r["success"]) for r in new)
+            n_succ[1] += sum(not r.get("skipped") for r in new)
+            bar.update(len(new))
+            bar.set_postfix(success=f"{100 * n_succ[0] / max(n_succ[1], 1):.1f}%",
+                            eps_per_s=f"{n_succ[1] / max(time.time() - t0, 1e-9):.2f}")
+
+    def exited(t, rc):
+        d = out / "jobs" / f"task{t}"
+        logs.pop(t).close()
+        merged = [r for k, r in _read_done(d / "episodes.jsonl", quiet=True).items() if k not in done]
+        write(merged)
+        done.update((r["key"], r) for r in merged)
+        for v in sorted((d / "videos").glob("*.mp4")):  # videos where a serial run puts them
+            (out / "videos").mkdir(exist_ok=True)
+            os.replace(v, out / "videos" / v.name)
+        if rc == 0:
+            timings.extend(json.loads((d / "results.json").read_text())["summary"]["timings"])
+        else:
+            failures.append(f"task {t} (exit {rc}, log {d / 'log.txt'})")
+
+    run_first_alone(units, cfg.jobs, start, exited, on_poll=progress)
     if failures:
         raise RuntimeError(f"evaluation worker(s) failed: {'; '.join(failures)}; their finished episodes are kept "
                            "(rerun with --resume)")
@@ -620,12 +620,6 @@ def _worker_main(config_path: str) -> int:
 def _batch_seed(seed: int, suite: str, task: int, first: int) -> int:
     """Env reset key of a batch: stable across processes (no Python hash randomisation)."""
     return (int(seed) * 1_000_003 + P.SUITE_INDEX.get(suite, 9) * 100_000 + int(task) * 10_000 + int(first)) % (2**31)
-
-
-def _write_json_atomic(path: Path, obj) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
 
 
 def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
@@ -675,7 +669,7 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
     todo = [s for s in specs if s.key not in done]
     meta = {"config": dataclasses.asdict(cfg), "policy": getattr(policy, "name", str(cfg.policy)),
             "episodes_planned": len(specs), "render": render}
-    _write_json_atomic(out / "run.json", meta)
+    write_json_atomic(out / "run.json", meta)
     print(f"[evaluate] {len(specs)} episodes planned, {len(specs) - len(todo)} already done, {len(todo)} to run "
           f"({cfg.num_worlds} worlds per batch, policy {meta['policy']})", file=sys.stderr)
 
@@ -762,11 +756,14 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
     summary = summarize(records)
     summary["wall_seconds"] = round(time.time() - t0, 1)
     summary["timings"] = timings
-    _write_json_atomic(out / "results.json", {"run": meta, "summary": summary, "episodes": records})
+    write_json_atomic(out / "results.json", {"run": meta, "summary": summary, "episodes": records})
     _plot(summary, out / "success.png")
     print(format_table(summary))
     return summary
 
 
 if __name__ == "__main__":
+    if len(sys.argv) != 2:
+        sys.exit("usage: python -m mjx_envs.evaluation CONFIG.json  (one evaluate.py --jobs worker; "
+                 "run evaluate.py instead)")
     sys.exit(_worker_main(sys.argv[1]))
