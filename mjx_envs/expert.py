@@ -384,6 +384,8 @@ class ExpertState:
     hold: jax.Array  # [N, 3] eef position to hold (release/retreat/done)
     push_goal: jax.Array  # [N, 2] a table push's goal / a put-aside spot for the object's origin (latched at DESCEND)
     push_from: jax.Array  # [N, 2] the object's origin at that DESCEND (the pushed segment's start)
+    slot_u: jax.Array  # [N, K, 2] objects sharing one 'on' site stand side by side along this (set at init)
+    slot_w: jax.Array  # [N, K] each plan step's object's upright width along slot_u (0 outside a group)
 
 
 def _geom_points(m: mujoco.MjModel, d: mujoco.MjData, g: int) -> np.ndarray:
@@ -840,11 +842,20 @@ class ScriptedExpert:
         # several objects 'on' one region site (libero_10 8: both moka pots on the cook region): the
         # i-th of n gets slot i - (n - 1) / 2, side by side across their narrow side (not all on
         # the site's centre, where the second stood on the first)
+        # The slots' axis is the first object's narrow direction *upright on the table* (ExpertState
+        # slot_u, taken at init; the hand keeps its yaw while carrying): the live direction of a
+        # pot hanging tilted in the hand flipped between x and y, and the pots met in the middle.
+        # Of a pair, the second goes beside where the first actually stands (slot_prev).
         self.site_slot = np.zeros(K, np.float32)
+        self.slot_first = np.zeros(K, np.int32)  # plan step of the group's first object
+        self.slot_prev = np.full(K, -1, np.int32)  # a pair's second: the first's plan step
         for k, s in enumerate(self.plan):
             if s.mode == PLACE_ON_SITE:
                 same = [j for j, t in enumerate(self.plan) if t.mode == PLACE_ON_SITE and t.target == s.target]
                 self.site_slot[k] = same.index(k) - (len(same) - 1) / 2
+                self.slot_first[k] = same[0]
+                if len(same) == 2 and k == same[1]:
+                    self.slot_prev[k] = same[0]
         self.has_slots = bool((self.site_slot != 0).any())
         self.tgt_site = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, zone_sites[s.target].site)
                                   if s.mode in (PLACE_IN_SITE, PLACE_ON_SITE, PLACE_IN_SIDE, TABLE_PUSH, PLACE_ASIDE)
@@ -955,9 +966,28 @@ class ScriptedExpert:
         zi = jnp.zeros(n, jnp.int32)
         zf = jnp.zeros(n, jnp.float32)
         eef = state.data.site_xpos[:, self.site].astype(jnp.float32)
+        slot_u, slot_w = self._slot_axes(state.data)
         return ExpertState(plan_step=zi, stage=zi, timer=zi, t=zi, retries=zi, key=keys[1:], yaw=zf,
                            ref_bottom=zf, ref_eef_z=zf, hold=eef, push_goal=jnp.zeros((n, 2), jnp.float32),
-                           push_from=jnp.zeros((n, 2), jnp.float32), **s)
+                           push_from=jnp.zeros((n, 2), jnp.float32), slot_u=slot_u, slot_w=slot_w, **s)
+
+    def _slot_axes(self, d):
+        """slot_u [N, K, 2]: the narrow horizontal direction of each shared site's first object as it
+        stands now (at init: upright), sign towards +y so the group agrees; slot_w [N, K]: every
+        plan step's object's extent along it (0 for steps outside a group)."""
+        n = d.qpos.shape[0]
+        if not self.has_slots:
+            return jnp.zeros((n, self.K, 2), jnp.float32), jnp.zeros((n, self.K), jnp.float32)
+        ob = jnp.asarray(self.obj_body)
+        pts = jnp.einsum("nkij,kpj->nkpi", _quat_to_mat(d.xquat[:, ob].astype(jnp.float32)),
+                         jnp.asarray(self.obj_pts)) + d.xpos[:, ob].astype(jnp.float32)[:, :, None]  # [N, K, P, 3]
+        proj = jnp.einsum("nkpj,yj->nkyp", pts[..., :2], jnp.asarray(self.dirs))
+        u = jnp.asarray(self.dirs)[jnp.argmin(proj.max(-1) - proj.min(-1), -1)]  # [N, K, 2] each own
+        u = u[:, jnp.asarray(self.slot_first)]  # ... then each group's first object's
+        u = jnp.where(((u[..., 1] < 0) | ((u[..., 1] == 0) & (u[..., 0] < 0)))[..., None], -u, u)
+        along = jnp.einsum("nkpj,nkj->nkp", pts[..., :2], u)
+        w = jnp.where(jnp.asarray(self.site_slot != 0)[None], along.max(-1) - along.min(-1), 0.0)
+        return u, w
 
     # ------------------------------------------------------------------------------------------
     def _geometry(self, es, d):
@@ -992,15 +1022,20 @@ class ScriptedExpert:
         if self.in_drawer.any():
             txy = self._drawer_place_xy(k, d, spos, h, pts, opos, txy)
         if self.has_slots:
-            # slot offset along A's live narrow horizontal direction (sign fixed towards +y, so both
-            # objects of one site agree), by A's narrow width + 1.5 cm; A's origin stays 1 cm inside
-            # the region (LIBERO's test is on the origin)
-            wid = hi - lo  # [N, Y]
-            u = jnp.asarray(self.dirs)[jnp.argmin(wid, -1)]
-            u = jnp.where(((u[:, 1] < 0) | ((u[:, 1] == 0) & (u[:, 0] < 0)))[:, None], -u, u)
-            off = u * (jnp.asarray(self.site_slot)[k] * (wid.min(-1) + 0.015))[:, None]
+            # slot i of n at (i - (n - 1) / 2) * (upright width along slot_u + 1.5 cm) from the site's
+            # centre; a pair's second instead stands that far from the first's live origin, on
+            # whichever side leaves it nearer the centre (the first may have settled off its slot).
+            # Origins stay 1 cm inside the region (LIBERO's test is on the origin).
+            u, w = es.slot_u[ar, k], es.slot_w[ar, k]
+            s_u = jnp.asarray(self.site_slot)[k] * (w + 0.015)
+            prev = jnp.asarray(self.slot_prev)[k]
+            pj = jnp.maximum(prev, 0)
+            a_u = jnp.einsum("ni,ni->n", d.xpos[ar, jnp.asarray(self.obj_body)[pj], :2].astype(jnp.float32) - txy, u)
+            need = 0.5 * (es.slot_w[ar, pj] + w) + 0.015
+            beside = jnp.where(jnp.abs(a_u + need) <= jnp.abs(a_u - need), a_u + need, a_u - need)
+            s_u = jnp.where(prev >= 0, beside, s_u)
             lim = jnp.maximum(h[:, :2] - 0.01, 0.0)
-            txy = txy + jnp.clip(off, -lim, lim)
+            txy = txy + jnp.clip(u * s_u[:, None], -lim, lim)
         obj_top = tpts[..., 2].max(-1)
         surface = jnp.where(on_obj, obj_top, jnp.where(in_site, spos[:, 2] - h[:, 2] + 0.005, spos[:, 2] + h[:, 2]))
         clear = jnp.where(on_obj, obj_top, jnp.where(in_site, spos[:, 2] + h[:, 2], spos[:, 2] + h[:, 2]))

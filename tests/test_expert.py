@@ -436,24 +436,41 @@ def test_mug_is_pinched_at_its_wall_away_from_its_handle():
 def test_two_objects_on_one_region_stand_side_by_side():
     """libero_10 8 ("put both moka pots on the stove"): both pots go 'on' the 15 cm cook region. The
     plan sent both to its centre, where the first already stood (3/10 worlds on the CPU, most
-    'done' with the goal unmet); they now get slots side by side across their narrow side, origins
-    inside the region."""
+    'done' with the goal unmet). They now get slots side by side along the first pot's narrow
+    direction as it stands upright at init (a pot hanging tilted in the hand flipped the live
+    direction, and the pots met in the middle), and the second goes beside wherever the first
+    actually stands, origins inside the region."""
     env = mjx_envs.make("libero_10", 8, num_worlds=1, render=False)
     ex = ScriptedExpert(env, noise=0.0)
     assert list(ex.site_slot[:2]) == [-0.5, 0.5] and ex.site_slot[2] == 0
+    assert list(ex.slot_prev[:2]) == [-1, 0]
     st = _settled_state(env, 1)
     es = ex.init(st, jax.random.PRNGKey(0))
     site = int(ex.tgt_site[0])
     centre = np.asarray(st.data.site_xpos[0, site, :2])
     half = np.abs(np.asarray(st.data.site_xmat[0, site]).reshape(3, 3) @ env.mj_model.site_size[site])[:2]
-    t = []
-    for k in range(2):
-        g = ex._geometry(es.replace(plan_step=jnp.full(1, k, jnp.int32)), st.data)
-        t.append(np.asarray(g["txy"][0]))
-        assert np.all(np.abs(t[-1] - centre) <= half - 0.0099)  # the origin inside the region
+    u, w = np.asarray(es.slot_u[0, 0]), np.asarray(es.slot_w[0])
+    np.testing.assert_allclose(np.asarray(es.slot_u[0, 1]), u)  # one axis for the pair
     narrow = float(np.ptp(ex.obj_pts[0][:, :2] @ ex.dirs.T, axis=0).min())
-    assert np.linalg.norm(t[1] - t[0]) > narrow  # apart by more than a pot's narrow width
-    np.testing.assert_allclose((t[0] + t[1]) / 2, centre, atol=0.01)
+    assert abs(w[0] - narrow) < 0.01 and abs(w[1] - narrow) < 0.01 and w[2] == 0  # upright widths
+
+    def target(k, data):
+        g = ex._geometry(es.replace(plan_step=jnp.full(1, k, jnp.int32)), data)
+        return np.asarray(g["txy"][0])
+
+    t0 = target(0, st.data)
+    np.testing.assert_allclose(t0, centre - u * (w[0] + 0.015) / 2, atol=1e-5)
+    # the first pot tilted 60 degrees in the hand: its slot does not move
+    b0 = int(ex.obj_body[0])
+    tilt = jnp.asarray([np.cos(np.pi / 6), np.sin(np.pi / 6), 0.0, 0.0], jnp.float32)
+    np.testing.assert_allclose(target(0, st.data.replace(xquat=st.data.xquat.at[0, b0].set(tilt))), t0, atol=1e-6)
+    need = (w[0] + w[1]) / 2 + 0.015
+    for a_u, side in ((-(w[0] + 0.015) / 2, 1.0), (0.03, -1.0)):  # first pot on its slot / settled off it
+        p = st.data.xpos.at[0, b0, :2].set(jnp.asarray(centre + a_u * u, jnp.float32))
+        t1 = target(1, st.data.replace(xpos=p))
+        assert np.all(np.abs(t1 - centre) <= half - 0.0099)  # the origin inside the region
+        assert np.sign((t1 - centre) @ u) == side  # on the side with room
+        np.testing.assert_allclose(abs((t1 - centre) @ u - a_u), need, atol=1e-5)  # a pot's width apart
 
 
 def test_box_points_cover_the_faces():
