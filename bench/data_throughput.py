@@ -20,7 +20,6 @@ writes JSON (--out) with the device.
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import sys
 import tempfile
@@ -30,6 +29,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
+
+from bench._report import save_json  # noqa: E402
 
 
 def bench_generate(args, tmp: Path) -> dict:
@@ -115,26 +116,29 @@ def main(argv=None) -> int:
 
     dev = jax.devices()[0]
     rows = []
-    with tempfile.TemporaryDirectory() as td:
-        tmp = Path(td)
-        if not args.skip_generate:
-            rows.append(bench_generate(args, tmp))
-        rows.append(bench_loader(args, tmp))
-    print(f"device: {dev.device_kind} ({dev.platform}), host {platform.node()}")
-    for r in rows:
+
+    def report(r):
+        rows.append(r)
         if r["what"] == "generate":
             print(f"generate  {r['suite']}/{r['task']} worlds {r['worlds']} {r['image_size']}px: {r['demos']} demos "
                   f"({r['failures']} failed) in {r['wall_s']} s -> {r['demos_per_min']} demos/min, "
-                  f"{r['env_steps_per_s']} env steps/s [{r['status']}]")
+                  f"{r['env_steps_per_s']} env steps/s [{r['status']}]", flush=True)
         else:
             print(f"cache     {r['preset']}: {r['examples']} starts in {r['cache_build_s']} s -> "
                   f"{r['cache_starts_per_s']} starts/s, {r['cache_mb']} MB")
             print(f"loader    {r['preset']} batch {r['batch_size']}: {r['examples_per_s']} examples/s "
-                  f"({r['batch_mb']} MB/batch)")
+                  f"({r['batch_mb']} MB/batch)", flush=True)
+        if args.out:  # after every stage: a run cut short keeps what it measured
+            save_json(args.out, {"device": str(dev.device_kind), "platform": dev.platform, "host": platform.node(),
+                                 "args": vars(args), "rows": rows}, indent=1)
+
+    print(f"device: {dev.device_kind} ({dev.platform}), host {platform.node()}", flush=True)
+    with tempfile.TemporaryDirectory() as td:
+        tmp = Path(td)
+        if not args.skip_generate:
+            report(bench_generate(args, tmp))
+        report(bench_loader(args, tmp))
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps({"device": str(dev.device_kind), "platform": dev.platform,
-                                              "args": vars(args), "rows": rows}, indent=1))
         print(f"wrote {args.out}")
     return 0
 

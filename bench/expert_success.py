@@ -95,7 +95,8 @@ def _child_row(args, suite: str, task: int, returncode: int, stderr: str, out: P
 def _previous_rows(args) -> dict:
     """Rows of an earlier run of the same settings in --out, keyed by (suite, task) (for --resume).
 
-    Rows of tasks whose child crashed are not kept, so that a resumed run tries them again."""
+    All of them: main() reruns this run's tasks whose child crashed and keeps the rest, also rows of
+    tasks outside this run's --suites/--tasks (a report filled in over several calls)."""
     path = Path(args.out)
     if not path.exists():
         return {}
@@ -107,8 +108,11 @@ def _previous_rows(args) -> dict:
         if old.get(key) != getattr(args, key):
             raise SystemExit(f"--resume: {path} was written with --{key} {old.get(key)}, "
                              f"not {getattr(args, key)}; use another --out")
-    return {(r["suite"], r["task"]): r for r in old.get("rows", [])
-            if r.get("supported") or not str(r.get("error", "")).startswith("child exited")}
+    return {(r["suite"], r["task"]): r for r in old.get("rows", [])}
+
+
+def _crashed(row) -> bool:
+    return not row.get("supported") and str(row.get("error", "")).startswith("child exited")
 
 
 def main(argv=None):
@@ -146,6 +150,7 @@ def main(argv=None):
           f"{'wall_s':>8}  language", flush=True)
     keys = [(s, t) for s in args.suites for t in args.tasks]
     done = _previous_rows(args) if args.resume else {}
+    done = {k: r for k, r in done.items() if not (k in keys and _crashed(r))}  # crashed: run again
     for k in keys:
         if k in done:
             print(f"{k[0]:>15} {k[1]:>4}  (kept from {args.out})", flush=True)
@@ -154,7 +159,7 @@ def main(argv=None):
         done[k] = r
         _print_row(r)
         # a stopped run keeps its rows; rows stay in (suite, task) order whatever finished first
-        _write(args, device, jax.__version__, [done[q] for q in keys if q in done], complete=False)
+        _write(args, device, jax.__version__, _ordered(done), complete=False)
 
     pending = [k for k in keys if k not in done]
     with tempfile.TemporaryDirectory() as tmp:
@@ -180,17 +185,22 @@ def main(argv=None):
                 log.close()
 
             run_first_alone(pending, args.jobs, start, exited, poll_s=0.2)
-    rows = [done[k] for k in keys]
-    for s, v in _write(args, device, jax.__version__, rows, complete=True).items():
+    for s, v in _write(args, device, jax.__version__, _ordered(done), complete=True).items():
         print(f"{s}: mean success {100 * v['success_rate']:.1f}% over {v['tasks']} supported tasks")
     print(f"wrote {args.out}")
 
 
+def _ordered(done: dict) -> list:
+    """Rows in (suite, task) order, whatever order they ran or were asked for in."""
+    return [done[k] for k in sorted(done, key=lambda k: (SUITES.index(k[0]), k[1]))]
+
+
 def _write(args, device: str, jax_version: str, rows: list, complete: bool) -> dict:
-    """The JSON report (atomically replaced): rows so far, per-suite means, ``complete``."""
+    """The JSON report (atomically replaced): rows so far (also kept ones of other tasks), per-suite
+    means over every suite with rows, ``complete`` (all of this run's tasks done)."""
     ok = [r for r in rows if r.get("supported")]
     by_suite = {}
-    for s in args.suites:
+    for s in SUITES:
         rs = [r for r in ok if r["suite"] == s]
         if rs:
             by_suite[s] = {"tasks": len(rs), "success_rate": float(np.mean([r["success_rate"] for r in rs]))}

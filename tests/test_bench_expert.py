@@ -69,3 +69,20 @@ def test_bad_job_flags(flags, msg, capsys):
     with pytest.raises(SystemExit):
         es.main(["--out", "x.json", *flags])
     assert msg in capsys.readouterr().err
+
+
+def test_resume_keeps_rows_of_other_tasks_and_orders_rows_by_task(monkeypatch, tmp_path):
+    """A report filled in over several device calls: the second call's --tasks (here given out of
+    order, the slow task first) add rows; the first call's rows stay, and rows are in task order."""
+    out = tmp_path / "r.json"
+    _fake_children(monkeypatch, tmp_path)
+    es.main(["--suites", "libero_object", "--tasks", "0", "2", "--worlds", "4", "--out", str(out)])
+    es.main(["--suites", "libero_object", "libero_goal", "--tasks", "3", "1", "--worlds", "4", "--out", str(out),
+             "--resume", "--jobs", "2"])
+    rep = json.loads(out.read_text())
+    assert [(r["suite"], r["task"]) for r in rep["rows"]] == [
+        ("libero_object", 0), ("libero_object", 1), ("libero_object", 2), ("libero_object", 3),
+        ("libero_goal", 1), ("libero_goal", 3)]
+    assert rep["complete"]
+    assert rep["suites"]["libero_object"] == {"tasks": 4, "success_rate": pytest.approx(6 / 16)}
+    assert rep["suites"]["libero_goal"]["tasks"] == 2

@@ -35,3 +35,31 @@ def test_bundle_serves_scene_init_states_and_bddl_without_sources(tmp_path, monk
     assert "alphabet_soup" in str(prob.goal) and "basket" in str(prob.goal)
     assert supported(suite, task)  # the scripted expert plans from the bundled BDDL
     tasks._problem.cache_clear()
+
+
+def test_generate_with_a_bundle_never_asks_the_sources(tmp_path, monkeypatch):
+    """On the GPU host (no network, no LIBERO sources) `generate_task(..., bundle=B)` asked
+    `supported()`, which read the BDDL from the sources and so tried to download them first (pip's
+    retries against a dead network, 2026-12-20). With a bundle it goes straight to the bundled env."""
+    import mjx_envs.expert as expert
+    from forewam_jax.data import record
+
+    def asked(*a, **k):
+        raise AssertionError("the LIBERO sources were asked for")
+
+    monkeypatch.setattr(expert, "supported", asked)
+
+    class Built(Exception):
+        pass
+
+    def make_env(suite, task, n, size, bundle):
+        assert bundle == tmp_path / "bundle"
+        raise Built
+
+    monkeypatch.setattr(record, "make_env", make_env)
+    with pytest.raises(Built):
+        record.generate_task("libero_object", 0, episodes=1, num_worlds=1, image_size=32, out=tmp_path / "out",
+                             bundle=tmp_path / "bundle", progress=False)
+    with pytest.raises(AssertionError, match="sources were asked"):  # without one it does check
+        record.generate_task("libero_object", 0, episodes=1, num_worlds=1, image_size=32, out=tmp_path / "out",
+                             progress=False)
