@@ -6,8 +6,8 @@
 For every (suite, task): one env of --worlds worlds (init ids 0..N-1, cycled over the 50 LIBERO
 init states), the expert seeded with --seed, ``run_episode`` (10 wait steps, then the suite's max
 steps). Prints one row per task (successes / worlds, mean policy steps of the successful worlds,
-failed worlds, retries, wall time) and writes JSON (--out) after every task (``complete`` once all
-have run). Tasks without a plan are listed as unsupported. --bundle DIR loads ported scenes + init
+failed worlds, retries, wall time; then where the failures ended, as plan step/stage counts) and
+writes JSON (--out) after every task (``complete`` once all have run; rows also carry the plan). Tasks without a plan are listed as unsupported. --bundle DIR loads ported scenes + init
 states from DIR/<suite>_task<k>/ (written by ``python bench/env_throughput.py export-bundle``), so a
 GPU host needs no LIBERO sources.
 By default each task runs in its own child process (--no-isolate: all in this process), because
@@ -44,7 +44,7 @@ def run_task(suite: str, task: int, n: int, seed: int, noise: float, bundle: Pat
     import jax
 
     from mjx_envs.env import run_episode
-    from mjx_envs.expert import ScriptedExpert, expert_policy
+    from mjx_envs.expert import PLAN_MODE_NAMES, STAGES, ScriptedExpert, expert_policy
 
     t0 = time.perf_counter()
     env = make_env(suite, task, n, bundle)
@@ -60,11 +60,19 @@ def run_task(suite: str, task: int, n: int, seed: int, noise: float, bundle: Pat
     es = policy.expert_state
     succ = np.asarray(r["success"])
     steps = np.asarray(r["steps"])
+    # where the failed worlds were when the episode ended: "plan step k (what)/stage" -> count
+    plan = [f"{k}: {PLAN_MODE_NAMES.get(s.mode, s.mode)} {s.obj} -> {s.target}" for k, s in enumerate(expert.plan)]
+    last = [f"{int(k)}/{STAGES[int(st)]}" for k, st in zip(np.asarray(es.plan_step), np.asarray(es.stage))]
+    failed_at = {}
+    for i in np.flatnonzero(~succ):
+        failed_at[last[i]] = failed_at.get(last[i], 0) + 1
     row.update(supported=True, successes=int(succ.sum()), success_rate=float(succ.mean()),
                failed=int(np.asarray(r["failed"]).sum()),
                mean_steps_success=float(steps[succ].mean()) if succ.any() else None,
                retries=int(np.asarray(es.retries).sum()),
                final_stage=np.asarray(es.stage).tolist(), success_per_world=succ.astype(int).tolist(),
+               plan=plan, final_plan_step=np.asarray(es.plan_step).tolist(),
+               failed_at=dict(sorted(failed_at.items(), key=lambda kv: -kv[1])),
                wall_s=time.perf_counter() - t0)
     return row
 
@@ -77,6 +85,9 @@ def _print_row(r):
     print(f"{r['suite']:>15} {r['task']:>4} {r['successes']:>5}/{r['worlds']:<5} {100 * r['success_rate']:6.1f}% "
           f"{(f'{ms:.0f}' if ms is not None else '-'):>6} {r['failed']:>6} {r['retries']:>7} {r['wall_s']:8.0f}  "
           f"{r['language']}", flush=True)
+    if r.get("failed_at"):  # failures by the plan step and stage they ended in
+        print(f"{'':>21}failed at (plan step/stage): "
+              + ", ".join(f"{k} x{v}" for k, v in r["failed_at"].items()), flush=True)
 
 
 def _child_cmd(args, suite: str, task: int, out: Path) -> list[str]:

@@ -225,6 +225,9 @@ PUSH_CLOSE = 12
 PULL_OPEN = 13
 DOOR_CLOSE = 14
 TABLE_PUSH = 15
+PLAN_MODE_NAMES = {PLACE_IN_SITE: "in", PLACE_ON_OBJECT: "on", PLACE_ON_SITE: "on", PLACE_IN_SIDE: "in (sideways)",
+                   PLACE_ASIDE: "put aside", TURN_ON: "turn on", TURN_OFF: "turn off", PUSH_CLOSE: "push closed",
+                   PULL_OPEN: "pull open", DOOR_CLOSE: "close the door", TABLE_PUSH: "push"}
 # a table push (a flat object slid over the table into a table zone; a rim pinch of a plate slips
 # on the lift): the closed fingers (5.4 cm across the push, 2.2 cm along it) behind the object's
 # footprint, the hand leaning forward over the object (its body clears what stands behind)
