@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 
-
 def save_json(path, obj, indent: int = 2) -> None:
     """``obj`` as JSON to ``path``, atomically; creates the parent folders (mjx_envs.workers)."""
     from mjx_envs.workers import write_json_atomic

@@ -7,8 +7,9 @@ For every (suite, task): one env of --worlds worlds (init ids 0..N-1, cycled ove
 init states), the expert seeded with --seed, ``run_episode`` (10 wait steps, then the suite's max
 steps). Prints one row per task (successes / worlds, mean policy steps of the successful worlds,
 failed worlds, retries, wall time; then where the failures ended, as plan step/stage counts) and
-writes JSON (--out) after every task (``complete`` once all have run; rows also carry the plan). Tasks without a plan are listed as unsupported. --bundle DIR loads ported scenes + init
-states from DIR/<suite>_task<k>/ (written by ``python bench/env_throughput.py export-bundle``), so a
+writes JSON (--out) after every task (``complete`` once all have run; rows also carry the plan).
+Tasks without a plan are listed as unsupported. --bundle DIR loads ported scenes + init states
+from DIR/<suite>_task<k>/ (written by ``python bench/env_throughput.py export-bundle``), so a
 GPU host needs no LIBERO sources.
 By default each task runs in its own child process (--no-isolate: all in this process), because
 MJX-Warp buffers of several envs are not released (BENCHMARKS.md).

@@ -137,8 +137,9 @@ Plans from goal predicates (``env.info.goal``)
                   ~1 cm above B's top.
     ('on', A, R)  R a region site (stove cook region, cabinet top, rack, table zone): A's origin over
                   the site, bottom ~1 cm above the site's top face. n objects on one site stand
-                  side by side: the i-th offset by (i - (n-1)/2) x (its narrow width + 1.5 cm)
-                  along its live narrow horizontal direction, its origin kept 1 cm inside the site.
+                  side by side: the i-th offset by (i - (n-1)/2) x (its width + 1.5 cm) along the
+                  first object's narrow horizontal direction as it stood upright at init (a pair's
+                  second: that far from where the first settled), origins kept 1 cm inside the site.
     ('turnon' | 'turnoff', stove)  knob turn.
     ('close', R)  R a drawer region of a wooden/white/yellow cabinet: drawer push.
     ('open', R)   R a drawer region: drawer pull.
@@ -351,8 +352,13 @@ def _opened(init) -> set[str]:
     return {a[1] for a in init if a[0].lower() == "open" and len(a) == 2}
 
 
-def supported(suite: str, task: int) -> bool:
-    """Whether the scripted expert has a plan for this task (decided from the BDDL problem alone)."""
+def supported(suite: str, task: int, bundle=None) -> bool:
+    """Whether the scripted expert has a plan for this task (decided from the BDDL problem alone;
+    with ``bundle``, the bundle's BDDL, so a machine without the LIBERO sources never asks them)."""
+    if bundle is not None:
+        from mjx_envs.scene import register_bundle_bddl
+
+        register_bundle_bddl(bundle, suite, task)
     prob = get_task(suite, task).problem()
     cats = dict(prob.objects) | dict(prob.fixtures)
     try:
@@ -843,12 +849,11 @@ class ScriptedExpert:
         self.keep_height_after = self.is_pull | np.isin(self.place_mode, (PLACE_IN_SITE, PLACE_ON_OBJECT, PLACE_ON_SITE))
         self.has_aside = bool(self.is_aside.any())
         # several objects 'on' one region site (libero_10 8: both moka pots on the cook region): the
-        # i-th of n gets slot i - (n - 1) / 2, side by side across their narrow side (not all on
-        # the site's centre, where the second stood on the first)
-        # The slots' axis is the first object's narrow direction *upright on the table* (ExpertState
-        # slot_u, taken at init; the hand keeps its yaw while carrying): the live direction of a
-        # pot hanging tilted in the hand flipped between x and y, and the pots met in the middle.
-        # Of a pair, the second goes beside where the first actually stands (slot_prev).
+        # i-th of n gets slot i - (n - 1) / 2 (not all on the site's centre, where the second stood
+        # on the first). The slots' axis is the first object's narrow direction *upright on the
+        # table* (ExpertState slot_u, taken at init; the hand keeps its yaw while carrying): the
+        # live direction of a pot hanging tilted in the hand flipped between x and y, and the pots
+        # met in the middle. Of a pair, the second goes beside where the first actually stands.
         self.site_slot = np.zeros(K, np.float32)
         self.slot_first = np.zeros(K, np.int32)  # plan step of the group's first object
         self.slot_prev = np.full(K, -1, np.int32)  # a pair's second: the first's plan step
@@ -1003,7 +1008,7 @@ class ScriptedExpert:
         oR = _quat_to_mat(d.xquat[ar, ob].astype(jnp.float32))
         pts = jnp.einsum("nij,npj->npi", oR, jnp.asarray(self.obj_pts)[k]) + opos[:, None]  # [N, P, 3]
         bottom, top = pts[..., 2].min(-1), pts[..., 2].max(-1)
-        # A's extent along each candidate closing direction (the grasp's and the slots' choices)
+        # A's extent along each candidate closing direction (the grasp's choice)
         proj = jnp.einsum("npj,yj->nyp", pts[..., :2], jnp.asarray(self.dirs))  # [N, Y, P]
         lo, hi = proj.min(-1), proj.max(-1)  # [N, Y]
 

@@ -929,11 +929,17 @@ def task_scene(suite: str, task: int, bundle: str | Path | None = None, *, distr
     if not sub.exists():
         raise ValueError(f"bundle {bundle}: no {d.name}/{sub.name}/ (the layout perturbation's distractor slots; "
                          "re-export the bundle with `python bench/env_throughput.py export-bundle`)")
-    if (d / "problem.bddl").exists():
+    register_bundle_bddl(bundle, suite, task)
+    return load_scene(sub), np.load(d / "init_states.npy")
+
+
+def register_bundle_bddl(bundle: str | Path, suite: str, task: int) -> None:
+    """Plan this task from the bundle's BDDL (if it carries one) instead of the LIBERO sources."""
+    path = bundle_dir(bundle, suite, task) / "problem.bddl"
+    if path.exists():
         from mjx_envs.tasks import register_bundled_bddl
 
-        register_bundled_bddl(suite, get_task(suite, task).name, d / "problem.bddl")
-    return load_scene(sub), np.load(d / "init_states.npy")
+        register_bundled_bddl(suite, get_task(suite, task).name, path)
 
 
 def apply_libero_options(opt) -> None:

@@ -40,26 +40,38 @@ def test_bundle_serves_scene_init_states_and_bddl_without_sources(tmp_path, monk
 def test_generate_with_a_bundle_never_asks_the_sources(tmp_path, monkeypatch):
     """On the GPU host (no network, no LIBERO sources) `generate_task(..., bundle=B)` asked
     `supported()`, which read the BDDL from the sources and so tried to download them first (pip's
-    retries against a dead network, 2026-12-20). With a bundle it goes straight to the bundled env."""
-    import mjx_envs.expert as expert
+    retries against a dead network, 2026-12-20). With a bundle it plans from the bundle's BDDL."""
     from forewam_jax.data import record
 
-    def asked(*a, **k):
-        raise AssertionError("the LIBERO sources were asked for")
+    export_bundle_task(tmp_path / "bundle", "libero_object", 0)
+    asked = []
 
-    monkeypatch.setattr(expert, "supported", asked)
+    def gone(*a, **k):
+        asked.append(a)
+        raise sources.SourceError("no LIBERO sources here (test)")
+
+    for name in ("libero_root", "bddl_path", "init_states"):
+        monkeypatch.setattr(sources, name, gone)
+    monkeypatch.setattr(tasks, "_BUNDLED_BDDL", {})
+    tasks._problem.cache_clear()
 
     class Built(Exception):
         pass
 
     def make_env(suite, task, n, size, bundle):
-        assert bundle == tmp_path / "bundle"
-        raise Built
+        raise Built(bundle)
 
     monkeypatch.setattr(record, "make_env", make_env)
-    with pytest.raises(Built):
-        record.generate_task("libero_object", 0, episodes=1, num_worlds=1, image_size=32, out=tmp_path / "out",
-                             bundle=tmp_path / "bundle", progress=False)
-    with pytest.raises(AssertionError, match="sources were asked"):  # without one it does check
-        record.generate_task("libero_object", 0, episodes=1, num_worlds=1, image_size=32, out=tmp_path / "out",
-                             progress=False)
+    run = lambda bundle: record.generate_task("libero_object", 0, episodes=1, num_worlds=1,  # noqa: E731
+                                              image_size=32, out=tmp_path / "out", bundle=bundle, progress=False)
+    try:
+        with pytest.raises(Built):
+            run(tmp_path / "bundle")
+        assert asked == []  # the plan came from the bundle's BDDL
+        monkeypatch.setattr(tasks, "_BUNDLED_BDDL", {})
+        tasks._problem.cache_clear()
+        with pytest.raises(Built):  # without one it asks (and, failing, leaves it to the expert)
+            run(None)
+        assert asked
+    finally:
+        tasks._problem.cache_clear()

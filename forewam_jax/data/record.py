@@ -139,9 +139,8 @@ def generate_task(suite: str, task: int, *, episodes: int, num_worlds: int, imag
     try:
         from mjx_envs.expert import supported
 
-        # with a bundle the BDDL is in the bundle, not the LIBERO sources (which a GPU host without
-        # network cannot fetch): the expert's constructor decides below
-        if bundle is None and not supported(suite, task):
+        # with a bundle, from the bundle's BDDL: a GPU host without network cannot fetch the sources
+        if not supported(suite, task, bundle):
             print_fn(f"[generate] {suite} task {task} ({info.language!r}): the scripted expert has no plan "
                      "for this task, skipped")
             return row | {"status": "unsupported"}
