@@ -1,0 +1,39 @@
+# bash bench/gpu/tables.sh END_S STAGES... : the GPU tables of the env (#3), evaluation (#5) and expert (#6)
+# benchmarks in time-limited stages, after the four bring-up calls (README.md). Each stage gets the
+# seconds left until END_S (counted from the call's start); its JSON stays in /tmp/res (where
+# --resume finds it in the next call) and is copied to $OUT after every stage.
+#   expert : bench/expert_success.py at 50 worlds, --resume (call again to go on); EXPERT_SUITES, JOBS
+#   env    : bench/env_throughput.py at 4096 worlds (render rows at 1024), one process per suite
+#            (ENV_SUITES); contact and constraint buffers from LIBERO's peaks (NACON, NJMAX; mjx_envs/env.py)
+#   eval   : bench/eval_throughput.py, evaluate.py --jobs EVAL_JOBS on EVAL_TASKS of libero_object, then --jobs 1 on BASE_TASKS
+source bench/gpu/setup.sh >/dev/null
+export PYTHONUNBUFFERED=1
+END=$1; shift
+mkdir -p /tmp/res
+quiet() { grep -v -i "warn\|cuda_timer\|absl"; }
+# the children's flags through a variable: a literal pattern would match this call's own command line
+kill_children() { local p=--_chil m=mjx_envs.evaluatio; pkill -f -- "${p}d"; pkill -f -- "${m}n /"; }
+for st in "$@"; do
+  L=$((END - SECONDS)); echo "[gpu] $st: $L s left"; [ $L -gt 30 ] || break
+  case $st in
+    expert)
+      timeout $L python3 bench/expert_success.py --bundle /tmp/bundle --worlds 50 --jobs ${JOBS:-7} --resume \
+        --suites ${EXPERT_SUITES:-libero_goal libero_spatial libero_object} --out /tmp/res/expert_success.json 2>&1 | quiet
+      kill_children ;;
+    env)
+      for s in ${ENV_SUITES:-libero_object libero_10 libero_spatial libero_goal}; do
+        L=$((END - SECONDS)); [ $L -gt 30 ] || break
+        timeout $L python3 bench/env_throughput.py --bundle /tmp/bundle --suites $s --worlds 4096 --render-worlds 1024 \
+          --steps 10 --image-size 224 --naconmax-per-world ${NACON:-320} --njmax ${NJMAX:-1024} \
+          --out /tmp/res/env_throughput_4096_$s.json 2>&1 | quiet
+      done ;;
+    eval)  # the --jobs row first (the one a user runs), then the one-process baseline on fewer tasks
+      timeout $L python3 bench/eval_throughput.py --bundle /tmp/bundle --suites libero_object --tasks ${EVAL_TASKS:-0 1 2 3 4 5 6 7} \
+        --worlds 50 --jobs ${EVAL_JOBS:-8} --json /tmp/res/eval_throughput_jobs.json 2>&1 | quiet
+      kill_children; L=$((END - SECONDS)); [ $L -gt 30 ] || break
+      timeout $L python3 bench/eval_throughput.py --bundle /tmp/bundle --suites libero_object --tasks ${BASE_TASKS:-0 1} \
+        --worlds 50 --jobs 1 --json /tmp/res/eval_throughput_jobs1.json 2>&1 | quiet ;;
+    *) echo "[gpu] unknown stage $st (expert, env, eval)" ;;
+  esac
+  cp /tmp/res/*.json $OUT/ 2>/dev/null; echo "[gpu] after $st: ${SECONDS}s"
+done
