@@ -30,9 +30,10 @@ for st in "$@"; do
     eval)  # the --jobs row first (the one a user runs), then the one-process baseline on fewer tasks
       timeout $L python3 bench/eval_throughput.py --bundle /tmp/bundle --suites libero_object --tasks ${EVAL_TASKS:-0 1 2 3 4 5 6 7} \
         --worlds 50 --jobs ${EVAL_JOBS:-8} --json /tmp/res/eval_throughput_jobs.json 2>&1 | quiet
-      kill_children; L=$((END - SECONDS)); [ $L -gt 30 ] || break
-      timeout $L python3 bench/eval_throughput.py --bundle /tmp/bundle --suites libero_object --tasks ${BASE_TASKS:-0 1} \
-        --worlds 50 --jobs 1 --json /tmp/res/eval_throughput_jobs1.json 2>&1 | quiet ;;
+      kill_children; L=$((END - SECONDS))
+      # no `break` here: it would leave the loop before the copy to $OUT below
+      [ $L -le 30 ] || timeout $L python3 bench/eval_throughput.py --bundle /tmp/bundle --suites libero_object \
+        --tasks ${BASE_TASKS:-0 1} --worlds 50 --jobs 1 --json /tmp/res/eval_throughput_jobs1.json 2>&1 | quiet ;;
     *) echo "[gpu] unknown stage $st (expert, env, eval)" ;;
   esac
   cp /tmp/res/*.json $OUT/ 2>/dev/null; echo "[gpu] after $st: ${SECONDS}s"
