@@ -79,8 +79,9 @@ Primitives (one per-world stage machine; every stage has a timeout)
     the push; 11 PUSH: the hand runs 3 cm ahead of that contact, re-aimed every step, the push
     direction steered back to the line from where the plate was at DESCEND to its goal (pure
     pursuit, 5 cm ahead: a disc pushed at one point drifts sideways). The hand's body leans
-    forward only as far as obstacle points inside its box need (a cabinet's drawer handles
-    behind the plate); a leaning finger presses the rim's overhang down and tips the plate.
+    forward only as far as fixture points inside its box behind the grip need (a cabinet's
+    drawer handles behind the plate; not a movable object beside the path, which the hand
+    shoves); a leaning finger presses the rim's overhang down and tips the plate.
     The push ends at the goal (1 cm), when the fingers lose the plate (3 cm off the line or past
     its rear) or after 150 steps; RETREAT up; a plate not inside the zone (5 mm in from its
     bounds) is pushed again (a retry). The hover is moved forward along the push until the
@@ -920,6 +921,9 @@ class ScriptedExpert:
         self.obst_root = np.array([int(m.body_rootid[b]) for b in ob_ids], np.int32)
         self.obst_pts = np.stack([_object_cloud(m, d, by_body[b], b, rng, _OBST_POINTS) for b in ob_ids]).astype(np.float32)
         self.obj_root = np.array([int(m.body_rootid[b]) for b in self.obj_body], np.int32)
+        # obstacle bodies that cannot be shoved (no free joint at their root: fixtures and their parts)
+        free_roots = {int(m.jnt_bodyid[j]) for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE}
+        self.obst_fixed = np.array([r not in free_roots for r in self.obst_root], bool)
         # hand "down" orientation: 180 deg about x (fingers close along world y), wxyz
         self.q_down = np.array([0.0, 1.0, 0.0, 0.0], np.float32)
 
@@ -1065,7 +1069,8 @@ class ScriptedExpert:
                         jnp.asarray(self.obst_pts)) + d.xpos[:, self.obst_body].astype(jnp.float32)[:, :, None]
         omask = jnp.asarray(self.obst_root)[None, :] != jnp.asarray(self.obj_root)[k][:, None]  # [N, B]
         omask = jnp.broadcast_to(omask[:, :, None], op.shape[:3]).reshape(n, -1)
-        out |= dict(obst=op.reshape(n, -1, 3), obst_mask=omask)
+        fixed = jnp.repeat(jnp.asarray(self.obst_fixed), op.shape[2])  # [B * P]
+        out |= dict(obst=op.reshape(n, -1, 3), obst_mask=omask, obst_fixed=fixed)
         if self.has_aside:  # put aside: the spot is chosen live while approaching, then latched
             aside = jnp.asarray(self.is_aside)[k]
             live = (es.stage == APPROACH)[:, None]
@@ -1227,8 +1232,8 @@ class ScriptedExpert:
         * Hand: the closed fingers behind the footprint's rear point along d, _TPUSH_LIFT above the
           object's bottom, their 5.4 cm side across d (a turned paddle pushes a disc off
           sideways); PUSH drives them _TPUSH_LEAD ahead of that contact, re-aimed every step. The
-          hand's body leans forward only as far as obstacle points inside its box need (a
-          cabinet's drawer handles behind the object); a leaning finger presses a plate's
+          hand's body leans forward only as far as fixture points inside its box behind the grip
+          need (a cabinet's drawer handles behind the object); a leaning finger presses a plate's
           overhanging rim down and tips it.
         Returns dict(pre, hover, push [N, 3], d [N, 2], yaw, lean [N], goal [N, 2] (live),
         there, in_zone, lost [N] bool)."""
@@ -1270,13 +1275,16 @@ class ScriptedExpert:
         push = jnp.concatenate([contact + dd * jnp.minimum(_TPUSH_LEAD, dist_goal)[:, None], z[:, None]], -1)
         # lean: the hand's body (+-_HAND_HALF_X along d, +-_HAND_HALF_Y across, 3.1-13 cm above the
         # grip) tilts forward about the grip just enough that its back clears, with 6 mm to spare,
-        # the obstacle points inside that box
+        # the fixture points inside that box behind the grip. (Not for points ahead, which a forward
+        # lean cannot clear, nor for movable objects, which the hand shoves: libero_goal 5's bowl
+        # beside the path entered the box mid-push, the hand leaned 0.6 rad at once, rose off the
+        # plate and tipped it with the leaning finger.)
         rel = ob[..., :2] - contact[:, None]
         s_d = jnp.einsum("nqj,nj->nq", rel, dd)
         s_c = jnp.abs(rel[..., 0] * -dd[:, 1:2] + rel[..., 1] * dd[:, 0:1])
         h = ob[..., 2] - z[:, None]
         in_box = omask & (s_c < _HAND_HALF_Y) & (jnp.abs(s_d) < _HAND_HALF_X + 0.006)  # the box's plan view
-        inside = in_box & (h > 0.031) & (h < 0.13)
+        inside = in_box & (h > 0.031) & (h < 0.13) & g["obst_fixed"][None] & (s_d < 0)
         need = jnp.arcsin(jnp.clip((s_d + _HAND_HALF_X + 0.006) / jnp.maximum(h, 0.031), 0.0, 1.0))
         lean = jnp.minimum(jnp.max(jnp.where(inside, need, 0.0), -1), _TPUSH_LEAN_MAX)
         # the hover: above the descent's end, moved forward along d until the upright hand's body

@@ -17,7 +17,7 @@ from flax import struct
 import mjx_envs
 from mjx_envs.expert import (APPROACH, CLOSE, DESCEND, DOOR_CLOSE, GRASP_BOWL_RIM, GRASP_GENERIC, LIFT, PLACE_ASIDE, PLACE_IN_SIDE, PLACE_IN_SITE,
                              PLACE_ON_SITE, PULL, PULL_OPEN, PUSH, PUSH_CLOSE, RELEASE, RETREAT, RETRY, TABLE_PUSH, PickPlace,
-                             ScriptedExpert, _geom_points, expert_policy, plan_for_goal, supported)
+                             ScriptedExpert, _geom_points, _quat_to_mat, expert_policy, plan_for_goal, supported)
 
 
 @struct.dataclass
@@ -287,6 +287,43 @@ def test_table_push_stages(goal5):
     retreated = es3.replace(timer=jnp.full(2, 30, jnp.int32))
     _, es4 = act(retreated, at_rear)
     assert es4.stage.tolist() == [APPROACH, APPROACH] and es4.retries.tolist() == [1, 1]
+
+
+def test_table_push_leans_only_for_fixtures_behind_the_grip(goal5):
+    """The push's lean clears the cabinet's drawer handles behind the plate at the start; a movable
+    object inside the hand's box (libero_goal 5's bowl beside the path) does not make it lean: such
+    a lean came on mid-push at full tilt, lifted the fingers off the plate and tipped it."""
+    env, ex = goal5
+    state = _settled_state(env, 2)
+    es = ex.init(state, jax.random.PRNGKey(0)).replace(plan_step=jnp.ones(2, jnp.int32))  # APPROACH: live goal
+
+    def push_geometry(st):
+        g = ex._geometry(es, st.data)
+        return g, ex._table_push(es, g, st.data, es.stage, st.data.site_xpos[:, ex.site])
+
+    g, tp = push_geometry(state)
+    assert float(tp["lean"][0]) > 0.1  # the drawer handles behind the plate's start
+    # the plate halfway to its goal, away from the cabinet; the bowl beside the hand's contact point
+    plate = int(ex.obj_body[1])
+    o, goal = np.asarray(g["opos"][:, :2]), np.asarray(tp["goal"])
+    half = _moved(state, plate, o + 0.5 * (goal - o))
+    g, tp = push_geometry(half)
+    d = np.asarray(tp["d"])
+    contact = np.asarray(tp["pre"][:, :2]) + 0.012 * d
+    across = np.stack([-d[:, 1], d[:, 0]], -1)
+    bowl = mujoco.mj_name2id(env.mj_model, mujoco.mjtObj.mjOBJ_BODY, env.info.object("akita_black_bowl_1").body)
+    beside = _moved(half, bowl, contact + 0.08 * across)
+    g, tp_b = push_geometry(beside)
+    # (the bowl's points do reach into the hand's box, at its height, behind the grip as well)
+    pts = np.asarray(ex.obst_pts[list(ex.obst_body).index(bowl)])
+    R = np.asarray(_quat_to_mat(beside.data.xquat[0, bowl][None]))[0]
+    wp = pts @ R.T + np.asarray(beside.data.xpos[0, bowl])
+    rel = wp[:, :2] - contact[0]
+    s_d, s_c, h = rel @ d[0], np.abs(rel @ across[0]), wp[:, 2] - float(tp_b["pre"][0, 2])
+    in_box = (s_c < 0.10) & (np.abs(s_d) < 0.038) & (h > 0.031) & (h < 0.13)
+    assert in_box.sum() > 0 and (in_box & (s_d < 0)).sum() > 0
+    np.testing.assert_allclose(np.asarray(tp_b["lean"]), np.asarray(tp["lean"]), atol=1e-6)
+    assert float(tp_b["lean"][0]) < 0.05
 
 
 def test_put_aside_clears_the_table_push_path(goal5):
