@@ -100,7 +100,13 @@ def test_added_objects_rest_where_placed_and_change_only_that_world(env):
     np.testing.assert_allclose(q[1, qa[on, 0]], goal[on, 0], atol=5e-3)
     np.testing.assert_allclose(q[1, qa[on, 1]], goal[on, 1], atol=5e-3)
     np.testing.assert_allclose(q[1, qa[on, 2]], goal[on, 2] - P.DROP_CLEARANCE, atol=4e-3)
-    assert np.abs(v[1, env._slot_dadr[on]]).max() < 0.05
+    # at rest: slow (linear velocity) and no drift over 10 more steps. (Not the angular velocity:
+    # one lying on its side chatters about its line contact at up to ~0.1 rad/s either way, yet
+    # its pose holds to 1e-4 over a second.)
+    assert np.abs(v[1, env._slot_dadr[on]][:, :3]).max() < 0.05
+    for _ in range(10):
+        s, _ = env.step(s, a)
+    np.testing.assert_allclose(np.asarray(s.data.qpos)[1, qa[on]], q[1, qa[on]], atol=1e-3)
     for w in (0, 2):
         np.testing.assert_allclose(q[w][qa], t.distractor_park, atol=2e-2)  # pinned after each step
     np.testing.assert_allclose(q[1, qa[~on]], t.distractor_park[~on], atol=2e-2)
