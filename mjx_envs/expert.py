@@ -921,9 +921,10 @@ class ScriptedExpert:
         self.obst_root = np.array([int(m.body_rootid[b]) for b in ob_ids], np.int32)
         self.obst_pts = np.stack([_object_cloud(m, d, by_body[b], b, rng, _OBST_POINTS) for b in ob_ids]).astype(np.float32)
         self.obj_root = np.array([int(m.body_rootid[b]) for b in self.obj_body], np.int32)
-        # obstacle bodies that cannot be shoved (no free joint at their root: fixtures and their parts)
+        # obstacle points [B * P] of bodies that cannot be shoved (no free joint at their root: fixtures
+        # and their parts), in the order of _geometry's flattened 'obst'
         free_roots = {int(m.jnt_bodyid[j]) for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE}
-        self.obst_fixed = np.array([r not in free_roots for r in self.obst_root], bool)
+        self.obst_fixed = np.repeat([r not in free_roots for r in self.obst_root], _OBST_POINTS)
         # hand "down" orientation: 180 deg about x (fingers close along world y), wxyz
         self.q_down = np.array([0.0, 1.0, 0.0, 0.0], np.float32)
 
@@ -1069,8 +1070,7 @@ class ScriptedExpert:
                         jnp.asarray(self.obst_pts)) + d.xpos[:, self.obst_body].astype(jnp.float32)[:, :, None]
         omask = jnp.asarray(self.obst_root)[None, :] != jnp.asarray(self.obj_root)[k][:, None]  # [N, B]
         omask = jnp.broadcast_to(omask[:, :, None], op.shape[:3]).reshape(n, -1)
-        fixed = jnp.repeat(jnp.asarray(self.obst_fixed), op.shape[2])  # [B * P]
-        out |= dict(obst=op.reshape(n, -1, 3), obst_mask=omask, obst_fixed=fixed)
+        out |= dict(obst=op.reshape(n, -1, 3), obst_mask=omask)
         if self.has_aside:  # put aside: the spot is chosen live while approaching, then latched
             aside = jnp.asarray(self.is_aside)[k]
             live = (es.stage == APPROACH)[:, None]
@@ -1284,7 +1284,7 @@ class ScriptedExpert:
         s_c = jnp.abs(rel[..., 0] * -dd[:, 1:2] + rel[..., 1] * dd[:, 0:1])
         h = ob[..., 2] - z[:, None]
         in_box = omask & (s_c < _HAND_HALF_Y) & (jnp.abs(s_d) < _HAND_HALF_X + 0.006)  # the box's plan view
-        inside = in_box & (h > 0.031) & (h < 0.13) & g["obst_fixed"][None] & (s_d < 0)
+        inside = in_box & (h > 0.031) & (h < 0.13) & jnp.asarray(self.obst_fixed)[None] & (s_d < 0)
         need = jnp.arcsin(jnp.clip((s_d + _HAND_HALF_X + 0.006) / jnp.maximum(h, 0.031), 0.0, 1.0))
         lean = jnp.minimum(jnp.max(jnp.where(inside, need, 0.0), -1), _TPUSH_LEAN_MAX)
         # the hover: above the descent's end, moved forward along d until the upright hand's body
