@@ -379,6 +379,117 @@ def test_lerobot_folder_converts(tmp_path):
     assert np.array_equal(d.obs("eye_in_hand_rgb"), imgs[1][:, ::-1, ::-1])
 
 
+def _lerobot_v3(root, *, lengths=(4, 3, 5), tasks=("open the drawer", "close the drawer", "open the drawer")):
+    """A LeRobot v3.0 folder in LeRobot's LIBERO naming: agentview 'observation.images.image' as PNG in the
+    parquet, wrist 'observation.images.image2' as one mp4 holding every episode; episodes 0 and 1 in data
+    file 0 (rows shuffled), episode 2 in data file 1. Returns per episode (agentview, wrist level, state, action)."""
+    pa = pytest.importorskip("pyarrow")
+    import cv2
+    import pyarrow.parquet as pq
+
+    (root / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
+    feats = {"observation.images.image": {"dtype": "image", "shape": [3, 16, 16]},
+             "observation.images.image2": {"dtype": "video", "shape": [16, 16, 3]},
+             "observation.state": {"dtype": "float32", "shape": [8]}, "action": {"dtype": "float32", "shape": [7]}}
+    (root / "meta" / "info.json").write_text(json.dumps({
+        "codebase_version": "v3.0", "fps": 10, "chunks_size": 1000, "features": feats,
+        "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+        "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"}))
+    names = sorted(set(tasks))
+    pq.write_table(pa.table({"task_index": list(range(len(names))), "task": names}), root / "meta" / "tasks.parquet")
+    rng = np.random.default_rng(1)
+    vid = root / "videos" / "observation.images.image2" / "chunk-000" / "file-000.mp4"
+    vid.parent.mkdir(parents=True)
+    w = cv2.VideoWriter(str(vid), cv2.VideoWriter_fourcc(*"mp4v"), 10, (16, 16))
+    ref, rows, frame, meta = {}, {0: [], 1: []}, 0, []
+    for e, (n, task) in enumerate(zip(lengths, tasks)):
+        agent = rng.integers(0, 256, (n, 16, 16, 3), dtype=np.uint8)
+        st, ac = rng.normal(size=(n, 8)).astype(np.float32), rng.uniform(-1, 1, (n, 7)).astype(np.float32)
+        level = 20 * (frame + np.arange(n))  # one grey level per video frame: alignment survives mp4 compression
+        for v in level:
+            w.write(np.full((16, 16, 3), v, np.uint8))
+        ref[e] = (agent, level, st, ac)
+        f = 0 if e < 2 else 1
+        rows[f] += [{"observation.images.image": {"bytes": cv2.imencode(".png", agent[j][..., ::-1])[1].tobytes(),
+                                                  "path": None},
+                     "observation.state": st[j], "action": ac[j], "episode_index": e, "frame_index": j,
+                     "task_index": names.index(task)} for j in range(n)]
+        meta.append({"episode_index": e, "tasks": [task], "length": n, "data/chunk_index": 0, "data/file_index": f,
+                     "videos/observation.images.image2/chunk_index": 0,
+                     "videos/observation.images.image2/file_index": 0,
+                     "videos/observation.images.image2/from_timestamp": frame / 10,
+                     "videos/observation.images.image2/to_timestamp": (frame + n) / 10,
+                     "stats/action/mean": list(ac.mean(0))})
+        frame += n
+    w.release()
+    for f, r in rows.items():
+        r = [r[i] for i in rng.permutation(len(r))]  # frame_index, not row order, orders an episode
+        p = root / "data" / "chunk-000" / f"file-{f:03d}.parquet"
+        p.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(pa.table({k: [x[k] for x in r] for k in r[0]}), p)
+    pq.write_table(pa.table({k: [m[k] for m in meta] for k in meta[0]}),
+                   root / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
+    return ref
+
+
+def test_lerobot_v3_packed_episodes_convert(tmp_path):
+    from forewam_jax.data.__main__ import main
+    from forewam_jax.data.lerobot import LeRobotFolder
+
+    ref = _lerobot_v3(tmp_path / "lr")
+    folder = LeRobotFolder(tmp_path / "lr")
+    assert folder.layout == "v3" and folder.agentview_key == "observation.images.image"
+    assert folder.wrist_key == "observation.images.image2" and [e.index for e in folder.episodes] == [0, 1, 2]
+    assert main(["convert-lerobot", str(tmp_path / "lr"), "--out", str(tmp_path / "out")]) == 0
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["close_the_drawer_demo.hdf5",
+                                                                     "open_the_drawer_demo.hdf5"]
+    ds = read_dataset(tmp_path / "out" / "open_the_drawer_demo.hdf5")
+    assert ds.language == "open the drawer" and [d.attrs["episode_index"] for d in ds] == [0, 2]
+    for d, e in zip(ds, (0, 2)):
+        agent, level, st, ac = ref[e]
+        assert np.array_equal(d.actions(), ac) and np.array_equal(d.proprio(), st)
+        assert np.array_equal(d.obs("agentview_rgb"), agent[:, ::-1, ::-1])
+        wrist = d.obs("eye_in_hand_rgb").reshape(len(level), -1).mean(1)
+        assert np.all(np.abs(wrist - level) < 8), (e, wrist, level)  # the episode's own frames of the shared mp4
+    assert len(read_dataset(tmp_path / "out" / "close_the_drawer_demo.hdf5")) == 1
+
+
+def test_lerobot_convert_resumes_and_loses_nothing(tmp_path):
+    from forewam_jax.data.lerobot import convert_lerobot
+
+    _lerobot_v3(tmp_path / "lr")
+    bad = tmp_path / "lr" / "data" / "chunk-000" / "file-001.parquet"  # episode 2: the last of "open the drawer"
+    good = bad.read_bytes()
+    bad.write_bytes(good[: len(good) // 2])
+    with pytest.raises(ValueError, match="file-001.parquet"):
+        convert_lerobot(tmp_path / "lr", tmp_path / "out")
+    # the task finished before the error is written; the one in flight leaves nothing behind
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["close_the_drawer_demo.hdf5"]
+    before = (tmp_path / "out" / "close_the_drawer_demo.hdf5").stat().st_mtime_ns
+    bad.write_bytes(good)
+    files = convert_lerobot(tmp_path / "lr", tmp_path / "out")
+    assert sorted(p.name for p in files) == ["close_the_drawer_demo.hdf5", "open_the_drawer_demo.hdf5"]
+    assert (tmp_path / "out" / "close_the_drawer_demo.hdf5").stat().st_mtime_ns == before  # skipped, not redone
+    assert len(read_dataset(tmp_path / "out" / "open_the_drawer_demo.hdf5")) == 2
+
+
+def test_lerobot_view_and_metadata_errors(tmp_path):
+    from forewam_jax.data.lerobot import LeRobotFolder
+
+    _lerobot_v3(tmp_path / "lr")
+    with pytest.raises(ValueError, match="wrist_key 'cam' is not an image/video feature"):
+        LeRobotFolder(tmp_path / "lr", wrist_key="cam")
+    f = LeRobotFolder(tmp_path / "lr", agentview_key="observation.images.image2", wrist_key="observation.images.image")
+    assert (f.agentview_key, f.wrist_key) == ("observation.images.image2", "observation.images.image")
+    info = json.loads((tmp_path / "lr" / "meta" / "info.json").read_text())
+    info["features"]["observation.images.cam"] = info["features"].pop("observation.images.image2")
+    (tmp_path / "lr" / "meta" / "info.json").write_text(json.dumps(info))
+    with pytest.raises(ValueError, match="--wrist-key"):
+        LeRobotFolder(tmp_path / "lr")
+    with pytest.raises(ValueError, match="not a LeRobot dataset folder"):
+        LeRobotFolder(tmp_path)
+
+
 # ------------------------------------------------------------------------------------------------ generate
 
 

@@ -1,4 +1,4 @@
-"""python -m forewam_jax.data {generate, stats, cache} (see forewam_jax/data/__init__.py)."""
+"""python -m forewam_jax.data {generate, stats, cache, convert-lerobot} (see forewam_jax/data/__init__.py)."""
 
 from __future__ import annotations
 
@@ -34,6 +34,13 @@ def main(argv=None) -> int:
     c.add_argument("--dtype", default="float16", choices=["float16", "float32"])
     c.add_argument("--batch-size", type=int, default=8)
     c.add_argument("--text-fallback", action="store_true", help="embed instructions with the fallback encoder")
+    lr = sub.add_parser("convert-lerobot", help="a LeRobot dataset folder (v2.x or v3.0) -> DIR/<task>_demo.hdf5")
+    lr.add_argument("root", help="the LeRobot folder (with meta/info.json)")
+    lr.add_argument("--out", required=True)
+    lr.add_argument("--agentview-key", help="image feature of the agentview (default: found by name)")
+    lr.add_argument("--wrist-key", help="image feature of the wrist camera (default: the one named *wrist* or image2)")
+    lr.add_argument("--no-rotate180", action="store_true",
+                    help="keep the images as stored (default: rotate by 180 degrees, openpi/LeRobot LIBERO -> robosuite)")
     args = ap.parse_args(argv)
 
     if args.cmd == "generate":
@@ -77,6 +84,13 @@ def main(argv=None) -> int:
 
             p = build_text_cache(args.data, out / "text.safetensors", TextEncoder.fallback(cfg.video.text_dim))
             print(f"text cache {p}")
+        return 0
+    if args.cmd == "convert-lerobot":
+        from forewam_jax.data.lerobot import convert_lerobot
+
+        files = convert_lerobot(args.root, args.out, rotate180=not args.no_rotate180, agentview_key=args.agentview_key,
+                                wrist_key=args.wrist_key, progress=True)
+        print(f"{len(files)} task files in {args.out}")
         return 0
     return 2
 

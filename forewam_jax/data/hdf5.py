@@ -47,7 +47,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["write_demos", "read_dataset", "Dataset", "Demo", "IMAGE_KEYS", "FORMAT", "list_dataset_files"]
+__all__ = ["write_demos", "DemoWriter", "read_dataset", "Dataset", "Demo", "IMAGE_KEYS", "FORMAT", "list_dataset_files"]
 
 FORMAT = "forewam-libero-demos/1"
 IMAGE_KEYS = ("agentview_rgb", "eye_in_hand_rgb")  # the two policy views, in model order
@@ -119,7 +119,105 @@ def _as_demo(d: Mapping, i: int) -> dict:
     return out
 
 
-def write_demos(path: str | os.PathLike, demos: Sequence[Mapping], *, language: str,
+class DemoWriter:
+    """One LIBERO-layout file written demo by demo: ``add(demo)`` appends ``data/demo_<i>``, ``close()``
+    moves the finished file into place atomically (``path.tmp-<pid>`` then ``os.replace``), ``abort()``
+    deletes the partial file. As a context manager it closes on success and aborts on an exception, so
+    an interrupted write never leaves a file at ``path`` (an existing one stays as it was).
+
+    Several writers can be open at once (a converter that meets episodes of many tasks in storage
+    order keeps one per task), and each holds one demo in memory at a time."""
+
+    def __init__(self, path: str | os.PathLike, *, language: str, problem_info: Mapping | None = None,
+                 env_args: Mapping | None = None, bddl_file: str = "", attrs: Mapping | None = None,
+                 image_compression: str | None = "lzf"):
+        h5py = _h5py()
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._tmp = self.path.with_name(f"{self.path.name}.tmp-{os.getpid()}")
+        self._compression = image_compression
+        self._n = self._total = 0
+        pinfo = dict(problem_info or {})
+        pinfo["language_instruction"] = language
+        self._f = h5py.File(self._tmp, "w")
+        try:
+            g = self._g = self._f.create_group("data")
+            g.attrs["env_args"] = json.dumps(dict(env_args or {}))
+            g.attrs["problem_info"] = json.dumps(pinfo)
+            g.attrs["bddl_file_name"] = bddl_file
+            g.attrs["macros_image_convention"] = "opengl"
+            g.attrs["forewam_format"] = FORMAT
+            for k, v in (attrs or {}).items():
+                g.attrs[k] = _encode_attr(v)
+        except BaseException:
+            self.abort()
+            raise
+
+    def __len__(self) -> int:
+        return self._n
+
+    def add(self, demo: Mapping) -> int:
+        """Append one demo (the layout of :func:`write_demos`); returns its index."""
+        if self._f is None:
+            raise ValueError(f"{self.path}: the writer is already closed")
+        i = self._n
+        d = _as_demo(demo, i)
+        dg = self._g.create_group(f"demo_{i}")
+        t = d["actions"].shape[0]
+        dg.attrs["num_samples"] = t
+        for k, v in d["attrs"].items():
+            dg.attrs[k] = _encode_attr(v)
+        dg.create_dataset("actions", data=d["actions"])
+        for k in ("states", "robot_states", "rewards", "dones"):
+            if k in d:
+                dg.create_dataset(k, data=d[k])
+        og = dg.create_group("obs")
+        for k, v in d["obs"].items():
+            if v.ndim == 4 and v.dtype == np.uint8 and t > 0:
+                og.create_dataset(k, data=v, chunks=(1,) + v.shape[1:], compression=self._compression)
+            else:
+                og.create_dataset(k, data=v)
+        self._n += 1
+        self._total += t
+        return i
+
+    def close(self) -> Path:
+        """Finish the file and move it to ``path``."""
+        if self._f is None:
+            raise ValueError(f"{self.path}: the writer is already closed")
+        try:
+            self._g.attrs["num_demos"] = self._n
+            self._g.attrs["total"] = self._total
+            self._f.close()
+            self._f = None
+            os.replace(self._tmp, self.path)
+        except BaseException:
+            self.abort()
+            raise
+        return self.path
+
+    def abort(self) -> None:
+        """Drop the partial file (``path`` itself is not touched)."""
+        if self._f is not None:
+            try:
+                self._f.close()
+            except Exception:
+                pass
+            self._f = None
+        if self._tmp.exists():
+            self._tmp.unlink()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, *exc):
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+
+def write_demos(path: str | os.PathLike, demos: Iterable[Mapping], *, language: str,
                 problem_info: Mapping | None = None, env_args: Mapping | None = None, bddl_file: str = "",
                 attrs: Mapping | None = None, image_compression: str | None = "lzf") -> Path:
     """Write demos in LIBERO's layout, atomically (``path.tmp-<pid>`` then ``os.replace``).
@@ -128,50 +226,13 @@ def write_demos(path: str | os.PathLike, demos: Sequence[Mapping], *, language: 
     "dones" (default: uint8 zeros with 1 at the last step), "attrs": {...} (demo attributes)}.
     ``language`` goes into ``problem_info["language_instruction"]``; ``attrs``: extra file attributes.
     Images (4-D uint8 obs) are chunked per frame and compressed with ``image_compression`` (lossless;
-    None = raw like the LIBERO release). Everything reads back bit-exactly."""
-    h5py = _h5py()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    demos = [_as_demo(d, i) for i, d in enumerate(demos)]
-    pinfo = dict(problem_info or {})
-    pinfo["language_instruction"] = language
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    try:
-        with h5py.File(tmp, "w") as f:
-            g = f.create_group("data")
-            g.attrs["env_args"] = json.dumps(dict(env_args or {}))
-            g.attrs["problem_info"] = json.dumps(pinfo)
-            g.attrs["bddl_file_name"] = bddl_file
-            g.attrs["macros_image_convention"] = "opengl"
-            g.attrs["forewam_format"] = FORMAT
-            for k, v in (attrs or {}).items():
-                g.attrs[k] = _encode_attr(v)
-            total = 0
-            for i, d in enumerate(demos):
-                dg = g.create_group(f"demo_{i}")
-                t = d["actions"].shape[0]
-                total += t
-                dg.attrs["num_samples"] = t
-                for k, v in d["attrs"].items():
-                    dg.attrs[k] = _encode_attr(v)
-                dg.create_dataset("actions", data=d["actions"])
-                for k in ("states", "robot_states", "rewards", "dones"):
-                    if k in d:
-                        dg.create_dataset(k, data=d[k])
-                og = dg.create_group("obs")
-                for k, v in d["obs"].items():
-                    if v.ndim == 4 and v.dtype == np.uint8 and t > 0:
-                        og.create_dataset(k, data=v, chunks=(1,) + v.shape[1:], compression=image_compression)
-                    else:
-                        og.create_dataset(k, data=v)
-            g.attrs["num_demos"] = len(demos)
-            g.attrs["total"] = total
-        os.replace(tmp, path)
-    except BaseException:
-        if tmp.exists():
-            tmp.unlink()
-        raise
-    return path
+    None = raw like the LIBERO release). Everything reads back bit-exactly. ``demos`` may be a generator:
+    each demo is written as it comes (:class:`DemoWriter`)."""
+    with DemoWriter(path, language=language, problem_info=problem_info, env_args=env_args, bddl_file=bddl_file,
+                    attrs=attrs, image_compression=image_compression) as w:
+        for d in demos:
+            w.add(d)
+    return w.path
 
 
 # ------------------------------------------------------------------------------------------------
