@@ -49,6 +49,7 @@ from __future__ import annotations
 import json
 import re
 import sys
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -161,7 +162,7 @@ class LeRobotFolder:
     Read the episodes in the order of ``episodes``: data and video files are then read once each."""
 
     def __init__(self, root, *, agentview_key: str | None = None, wrist_key: str | None = None):
-        pq = _pq()
+        self._pq = _pq()
         self.root = root = Path(root)
         info_p = root / "meta" / "info.json"
         if not info_p.exists():
@@ -177,16 +178,19 @@ class LeRobotFolder:
             raise ValueError(f"{root}: need a state ('observation.state' or 'state') and an action ('action' or "
                              f"'actions') feature; features are {sorted(feats)}")
         self.agentview_key, self.wrist_key = self._views(agentview_key, wrist_key)
+        views = (self.agentview_key, self.wrist_key)
+        self._image_views = [k for k in views if self.features[k]["dtype"] == "image"]  # bytes in the parquet
+        self._video_views = [k for k in views if self.features[k]["dtype"] == "video"]  # mp4 files
         self.fps = float(info.get("fps") or 0)
         meta = root / "meta"
         if (meta / "episodes.jsonl").exists():
             self.layout = "v2"
             tasks = {int(t["task_index"]): t["task"] for t in _jsonl(meta / "tasks.jsonl")} \
                 if (meta / "tasks.jsonl").exists() else {}
-            self.episodes = self._episodes_v2(_jsonl(meta / "episodes.jsonl"), tasks, pq)
+            self.episodes = self._episodes_v2(_jsonl(meta / "episodes.jsonl"), tasks)
         elif (meta / "episodes").is_dir():
             self.layout = "v3"
-            self.episodes = self._episodes_v3(self._tasks_v3(pq), pq)
+            self.episodes = self._episodes_v3(self._tasks_v3())
         else:
             raise ValueError(f"{root}: neither meta/episodes.jsonl (LeRobot v2.x) nor meta/episodes/ (v3.0)")
         self._table = (None, None)  # the data file read last: (path, pyarrow.Table)
@@ -216,9 +220,6 @@ class LeRobotFolder:
             agent = rest[0]
         return agent, wrist
 
-    def _video_views(self):
-        return [k for k in (self.agentview_key, self.wrist_key) if self.features[k]["dtype"] == "video"]
-
     def _path(self, template_key: str, **fmt) -> Path:
         tpl = self.info.get(template_key)
         if not tpl:
@@ -229,49 +230,49 @@ class LeRobotFolder:
             raise ValueError(f"{self.root}/meta/info.json: {template_key} {tpl!r} has a field we do not know "
                              f"({e!r}); known: {sorted(fmt)}") from e
 
-    def _episodes_v2(self, rows, tasks, pq):
+    def _episodes_v2(self, rows, tasks):
         chunks = int(self.info.get("chunks_size") or 1000)
         out = []
         for r in rows:
             e = int(r["episode_index"])
-            fmt = {"episode_chunk": e // chunks, "episode_index": e, "chunk_index": e // chunks, "file_index": e}
+            fmt = {"episode_chunk": e // chunks, "episode_index": e}
             p = self._path("data_path", **fmt)
             task = (r.get("tasks") or [None])[0]
             if task is None:  # older sets: the task index is only in the episode's rows
                 if not p.exists():
                     raise ValueError(f"{p}: data file of episode {e} not found")
-                ti = _parquet(pq.read_table, p, columns=["task_index"]).column("task_index")
+                ti = _parquet(self._pq.read_table, p, columns=["task_index"]).column("task_index")
                 task = tasks.get(int(ti[0].as_py()), "") if len(ti) else ""
-            videos = {k: (self._path("video_path", video_key=k, **fmt), 0) for k in self._video_views()}
+            videos = {k: (self._path("video_path", video_key=k, **fmt), 0) for k in self._video_views}
             out.append(LeRobotEpisode(e, task, int(r["length"]) if "length" in r else None, p, videos))
         return out
 
-    def _tasks_v3(self, pq) -> dict[int, str]:
+    def _tasks_v3(self) -> dict[int, str]:
         p = self.root / "meta" / "tasks.parquet"
         if not p.exists():
             return {}
-        t = _parquet(pq.read_table, p).to_pydict()
+        t = _parquet(self._pq.read_table, p).to_pydict()
         names = t.get("task") or t.get("__index_level_0__")
         if "task_index" not in t or names is None:
             raise ValueError(f"{p}: expected columns 'task_index' and 'task', got {sorted(t)}")
         return {int(i): s for i, s in zip(t["task_index"], names)}
 
-    def _episodes_v3(self, tasks, pq):
+    def _episodes_v3(self, tasks):
         files = sorted((self.root / "meta" / "episodes").rglob("*.parquet"))
         if not files:
             raise ValueError(f"{self.root}/meta/episodes: no parquet files")
         want = ["episode_index", "tasks", "length", "data/chunk_index", "data/file_index"]
-        for k in self._video_views():
+        for k in self._video_views:
             want += [f"videos/{k}/chunk_index", f"videos/{k}/file_index", f"videos/{k}/from_timestamp"]
-        if self._video_views() and self.fps <= 0:
+        if self._video_views and self.fps <= 0:
             raise ValueError(f"{self.root}/meta/info.json: video features need 'fps' to place episodes in their files")
         out = []
         for f in files:
-            names = _parquet(pq.read_schema, f).names
+            names = _parquet(self._pq.read_schema, f).names
             missing = [c for c in want if c not in names and c not in ("tasks", "length")]
             if missing:
                 raise ValueError(f"{f}: episode metadata lacks columns {missing}")
-            t = _parquet(pq.read_table, f, columns=[c for c in want if c in names]).to_pydict()
+            t = _parquet(self._pq.read_table, f, columns=[c for c in want if c in names]).to_pydict()
             task_lists = t.get("tasks", [None] * len(t["episode_index"]))
             for i, e in enumerate(t["episode_index"]):
                 tl = task_lists[i]
@@ -281,7 +282,7 @@ class LeRobotFolder:
                 p = self._path("data_path", chunk_index=t["data/chunk_index"][i], file_index=t["data/file_index"][i],
                                episode_chunk=t["data/chunk_index"][i], episode_index=e)
                 videos = {}
-                for k in self._video_views():
+                for k in self._video_views:
                     vp = self._path("video_path", video_key=k, chunk_index=t[f"videos/{k}/chunk_index"][i],
                                     file_index=t[f"videos/{k}/file_index"][i])
                     videos[k] = (vp, int(round(float(t[f"videos/{k}/from_timestamp"][i]) * self.fps)))
@@ -292,19 +293,17 @@ class LeRobotFolder:
 
     # -- data
     def _rows(self, ep: LeRobotEpisode) -> dict:
-        pq = _pq()
-        cols = [self.state_key, self.action_key] + \
-               [k for k in (self.agentview_key, self.wrist_key) if self.features[k]["dtype"] == "image"]
+        cols = [self.state_key, self.action_key, *self._image_views]
         path, table = self._table
         if path != ep.data_path:
             if not ep.data_path.exists():
                 raise ValueError(f"{ep.data_path}: data file of episode {ep.index} not found")
-            names = _parquet(pq.read_schema, ep.data_path).names
+            names = _parquet(self._pq.read_schema, ep.data_path).names
             extra = [c for c in ("episode_index", "frame_index", "task_index") if c in names]
             missing = [c for c in cols if c not in names]
             if missing:
                 raise ValueError(f"{ep.data_path}: no column(s) {missing}; columns are {names}")
-            table = _parquet(pq.read_table, ep.data_path, columns=cols + extra)
+            table = _parquet(self._pq.read_table, ep.data_path, columns=cols + extra)
             self._table = (ep.data_path, table)
         if self.layout == "v3":
             import pyarrow.compute as pc
@@ -323,7 +322,7 @@ class LeRobotFolder:
             raise ValueError(f"{ep.data_path}: episode {ep.index} has {n} rows, its metadata says {ep.length}")
         imgs = {}
         for k in (self.agentview_key, self.wrist_key):
-            if self.features[k]["dtype"] == "image":
+            if k in self._image_views:
                 imgs[k] = np.stack([_decode_image(v, f"{ep.data_path}:{k}[{j}]") for j, v in enumerate(rows[k])])
             else:
                 vp, start = ep.videos[k]
@@ -361,9 +360,7 @@ def convert_lerobot(root, out_dir, *, rotate180: bool = True, agentview_key: str
     file, written now or before."""
     folder = LeRobotFolder(root, agentview_key=agentview_key, wrist_key=wrist_key)
     out_dir = Path(out_dir)
-    left: dict[str, int] = {}
-    for ep in folder.episodes:
-        left[ep.task] = left.get(ep.task, 0) + 1
+    left = Counter(ep.task for ep in folder.episodes)  # episodes still to read, per task
     files = {t: out_dir / task_file_name(t) for t in left}
     clash = {}
     for t, p in files.items():
