@@ -10,12 +10,15 @@ Task 0 of each suite (--suites), init states cycled over the worlds, smooth rand
 [-1, 1]. Each row: one env of N worlds; `physics` = env.step with render=False, `render` = env.step
 with both 224x224 (or --image-size) cameras. Times are medians over --steps jitted steps after one
 warm-up step, each ended with block_until_ready. Prints a table and writes JSON with the device.
+`mem_gb`: on a GPU the device memory in use when the row ends (CUDA's count, so JAX and Warp buffers
+alike; XLA_PYTHON_CLIENT_PREALLOCATE=false makes it the real need), on the CPU the process's peak RSS.
 """
 
 from __future__ import annotations
 
 import argparse
 import platform
+import resource
 import statistics
 import sys
 import time
@@ -53,6 +56,22 @@ def make_env(suite, task, n, image_size, render, bundle: Path | None, **buffers)
     return mjx_envs.make(suite, task, num_worlds=n, image_size=image_size, render=render, bundle=bundle, **buffers)
 
 
+def memory_in_use() -> dict:
+    """Memory at the end of a row, in GB: ``{"device_used_gb", "jax_peak_gb"}`` on a GPU (CUDA's
+    used = total - free, which counts Warp's buffers that JAX does not see), else ``{"host_peak_rss_gb"}``."""
+    dev = jax.devices()[0]
+    if dev.platform == "gpu":
+        import warp as wp
+
+        d = wp.get_device(f"cuda:{dev.id}")
+        out = {"device_used_gb": (d.total_memory - d.free_memory) / 1e9}
+        stats = dev.memory_stats() or {}
+        if "peak_bytes_in_use" in stats:
+            out["jax_peak_gb"] = stats["peak_bytes_in_use"] / 1e9
+        return out
+    return {"host_peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6}  # Linux: kB
+
+
 def smooth_actions(n: int, steps: int, seed: int = 0) -> np.ndarray:
     rng = np.random.default_rng(seed)
     a = np.cumsum(rng.normal(0, 0.3, (steps + 1, n, 7)), axis=0)
@@ -79,7 +98,8 @@ def bench(env, steps: int) -> dict:
     nacon = int(np.asarray(state.data._impl.nacon).reshape(-1)[0])
     return {"contacts_per_world": nacon / n, "step_s": med, "first_step_s": first, "control_steps_per_s": n / med,
             "failed_worlds": int(np.asarray(state.failed).sum()),
-            "nonfinite_eef": int((~np.isfinite(np.asarray(obs["robot0_eef_pos"]))).any(-1).sum())}
+            "nonfinite_eef": int((~np.isfinite(np.asarray(obs["robot0_eef_pos"]))).any(-1).sum()),
+            **memory_in_use()}
 
 
 def main(argv=None):
@@ -116,7 +136,7 @@ def main(argv=None):
     device = f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
     print(f"device {device}  jax {jax.__version__}", flush=True)
     cols = ["suite", "worlds", "mode", "step_ms", "control_steps/s", "obs/s", "frames/s", "failed", "contacts/world",
-            "first_s"]
+            "first_s", "mem_gb"]
     print(" | ".join(f"{c:>15}" for c in cols), flush=True)
     rows = []
     render_worlds = [] if args.no_render else (args.worlds if args.render_worlds is None else args.render_worlds)
@@ -133,7 +153,8 @@ def main(argv=None):
             rows.append(r)
             vals = [suite, n, mode, f"{r['step_s'] * 1e3:.1f}", f"{r['control_steps_per_s']:.1f}",
                     f"{r.get('obs_per_s', 0):.1f}", f"{r.get('frames_per_s', 0):.1f}", r["failed_worlds"],
-                    f"{r['contacts_per_world']:.1f}", f"{r['first_step_s']:.1f}"]
+                    f"{r['contacts_per_world']:.1f}", f"{r['first_step_s']:.1f}",
+                    f"{r.get('device_used_gb', r.get('host_peak_rss_gb', 0)):.2f}"]
             print(" | ".join(f"{v:>15}" for v in vals), flush=True)
             del env
             save_json(args.out, {"device": device, "host": platform.node(), "jax": jax.__version__,
