@@ -11,12 +11,13 @@ Task 0 of each suite (--suites), init states cycled over the worlds, smooth rand
 with both 224x224 (or --image-size) cameras. Times are medians over --steps jitted steps after one
 warm-up step, each ended with block_until_ready. Prints a table and writes JSON with the device.
 `mem_gb`: on a GPU the device memory in use when the row ends (CUDA's count, so JAX and Warp buffers
-alike; XLA_PYTHON_CLIENT_PREALLOCATE=false makes it the real need), on the CPU the process's peak RSS.
+alike; JAX's preallocation is off unless XLA_PYTHON_CLIENT_PREALLOCATE says otherwise), on the CPU the process's peak RSS.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import resource
 import statistics
@@ -25,6 +26,8 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+# Warp allocates its buffers (and CUDA graphs) outside JAX's pool: JAX must not take 75% of the card
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
