@@ -11,7 +11,9 @@ Task 0 of each suite (--suites), init states cycled over the worlds, smooth rand
 with both 224x224 (or --image-size) cameras. Times are medians over --steps jitted steps after one
 warm-up step, each ended with block_until_ready. Prints a table and writes JSON with the device.
 `mem_gb`: on a GPU the device memory in use when the row ends (CUDA's count, so JAX and Warp buffers
-alike; JAX's preallocation is off unless XLA_PYTHON_CLIENT_PREALLOCATE says otherwise), on the CPU the process's peak RSS.
+alike; JAX's preallocation is off unless XLA_PYTHON_CLIENT_PREALLOCATE says otherwise), on the CPU the
+process's peak RSS. Both can include earlier rows of the same process (the RSS peak always; on the GPU
+what an earlier env did not release), so give one world count per process for a per-row figure.
 """
 
 from __future__ import annotations
@@ -60,8 +62,9 @@ def make_env(suite, task, n, image_size, render, bundle: Path | None, **buffers)
 
 
 def memory_in_use() -> dict:
-    """Memory at the end of a row, in GB: ``{"device_used_gb", "jax_peak_gb"}`` on a GPU (CUDA's
-    used = total - free, which counts Warp's buffers that JAX does not see), else ``{"host_peak_rss_gb"}``."""
+    """Memory in GB when a row ends: ``{"device_used_gb", "jax_peak_gb"}`` on a GPU (CUDA's used =
+    total - free, which counts Warp's buffers that JAX does not see), else ``{"host_peak_rss_gb"}``.
+    The two peaks are since the process started, not per row."""
     dev = jax.devices()[0]
     if dev.platform == "gpu":
         import warp as wp
