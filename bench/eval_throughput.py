@@ -40,18 +40,22 @@ def main(argv=None) -> int:
                     help="rows with and/or without the two 224x224 cameras")
     ap.add_argument("--jobs", type=int, nargs="+", default=[1],
                     help="worker processes (evaluate.py --jobs): rows for each value, same tasks")
+    ap.add_argument("--merge", nargs="+", default=["on"], choices=["on", "off"],
+                    help="rows with tasks of one scene sharing one env (evaluate.py's default) and/or one env per "
+                         "task (--no-merge-tasks)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
 
     from mjx_envs.evaluation import EvalConfig, run_evaluation
 
     rows = []
-    for jobs, n, render, suite in itertools.product(args.jobs, args.worlds, args.render, args.suites):
+    for merge, jobs, n, render, suite in itertools.product(args.merge, args.jobs, args.worlds, args.render,
+                                                           args.suites):
         out = tempfile.mkdtemp(prefix="evalbench_")
         cfg = EvalConfig(suite=suite, tasks=tuple(args.tasks), episodes_per_task=args.episodes_per_task,
                          num_worlds=n, policy=args.policy, perturb=args.perturb, image_size=args.image_size,
                          max_steps=args.max_steps, out=out, bundle=args.bundle, render=render, progress=False,
-                         jobs=jobs)
+                         jobs=jobs, merge_tasks=merge == "on")
         t0 = time.time()
         s = run_evaluation(cfg)
         wall = time.time() - t0
@@ -60,8 +64,9 @@ def main(argv=None) -> int:
         steady_batches = [b for t in tim for b in t["batch_s"][1:]]
         eps = s["overall"]["episodes"]
         env_steps = sum(t["env_steps"] for t in tim)
-        per_task = wall / max(len(tim), 1)
-        rows.append({"suite": suite, "tasks": len(tim), "jobs": jobs, "worlds": n, "render": render, "episodes": eps, "wall_s": round(wall, 1),
+        n_tasks = len({(t["suite"], k) for t in tim for k in t.get("tasks", [t["task"]])})
+        per_task = wall / max(n_tasks, 1)
+        rows.append({"suite": suite, "tasks": n_tasks, "envs": len(tim), "merge": merge, "jobs": jobs, "worlds": n, "render": render, "episodes": eps, "wall_s": round(wall, 1),
                      "build_and_first_batch_s": round(first, 1),
                      "steady_batch_s": round(sum(steady_batches) / len(steady_batches), 2) if steady_batches else None,
                      "episodes_per_hour": round(3600 * eps / wall), "env_steps_per_s": round(env_steps / wall, 1),
@@ -73,11 +78,11 @@ def main(argv=None) -> int:
         if args.json:
             write_json(args.json, args, rows)  # after every row: a run stopped by a time limit keeps its rows
     print(f"device: {device_name()}  policy {args.policy}  image {args.image_size}")
-    print("| suite | tasks | jobs | worlds/batch | cameras | episodes | wall (s) | env build + first batch (s) | episodes/h | "
+    print("| suite | tasks | envs (merge) | jobs | worlds/batch | cameras | episodes | wall (s) | env build + first batch (s) | episodes/h | "
           "world steps/s | full LIBERO projected (min) |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['suite']} | {r['tasks']} | {r['jobs']} | {r['worlds']} | {'2 x ' + str(args.image_size) + chr(178) if r['render'] == 'always' else 'none'} | {r['episodes']} | {r['wall_s']} | "
+        print(f"| {r['suite']} | {r['tasks']} | {r['envs']} ({r['merge']}) | {r['jobs']} | {r['worlds']} | {'2 x ' + str(args.image_size) + chr(178) if r['render'] == 'always' else 'none'} | {r['episodes']} | {r['wall_s']} | "
               f"{r['build_and_first_batch_s']} | {r['episodes_per_hour']:,} | {r['env_steps_per_s']:,} | "
               f"{r['projected_full_libero_min']} |")
     write_json(args.json, args, rows)

@@ -127,6 +127,8 @@ class CheckpointPolicy:
     (config.EXECUTION_FIELDS; bench/NOTES.md has their speed). A set override shows in ``name``.
     """
 
+    multi_task = True  # reads observations and per-world instructions only: worlds may mix tasks
+
     def __init__(self, ckpt_dir: str, num_steps: int | None = None, text_cache: str | None = None, *,
                  dtype: str | None = None, attention: str | None = None, layer_unroll: int | None = None):
         import os

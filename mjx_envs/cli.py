@@ -55,6 +55,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--jobs", type=int, default=1,
                     help="worker processes at once, one task id each (overlaps env builds, compilation and host "
                          "work; each loads its own policy)")
+    ap.add_argument("--no-merge-tasks", action="store_true",
+                    help="one env per task, also where tasks share a scene (libero_spatial, libero_goal; by default "
+                         "they share one env and a batch may mix them)")
     ap.add_argument("--no-progress", action="store_true")
     return ap
 
@@ -69,7 +72,7 @@ def main(argv=None) -> int:
         plus_categories=tuple(args.plus_categories) if args.plus_categories else None, bundle=args.bundle,
         text_cache=args.text_cache, render=args.render, robot_init=args.robot_init, layout=args.layout,
         progress=not args.no_progress, policy_dtype=args.policy_dtype, attention=args.attention,
-        layer_unroll=args.layer_unroll, jobs=args.jobs)
+        layer_unroll=args.layer_unroll, jobs=args.jobs, merge_tasks=not args.no_merge_tasks)
     try:
         E.run_evaluation(cfg)
     except ValueError as e:

@@ -64,6 +64,15 @@ Episode bookkeeping in :class:`State` (all [N])
     observations then come from the frozen end-of-step data (2 substeps later than the last
     regular observation, then constant).
 
+Several tasks in one env
+    ``make(suite, task=[...])`` puts tasks whose ported scenes are identical (``scene_signature``;
+    the ten tasks of libero_spatial share one scene, as do those of libero_goal) into one env: one
+    MJX model, one compilation, one render context, and each world runs its own task
+    (``State.task_index``: its init-state rows, its goal predicates, ``env.instructions(state)``).
+    A world of such an env evolves as the same world of its task's own env. Layout shifts need equal
+    placement groups (libero_goal's agree; libero_spatial's differ where the bowl starts on another
+    object).
+
 Perturbations (LIBERO-Plus's axes, ``mjx_envs.perturb``)
     ``reset(..., perturb=P)`` takes a per-world :class:`~mjx_envs.perturb.Perturbation` and keeps it in
     ``State.perturb``: robot-init offsets, layout shifts and placed distractors act in ``reset_fn``
@@ -113,7 +122,7 @@ from mjx_envs.predicates import GoalPredicates, compile_goal
 from mjx_envs.scene import POLICY_CAMERAS, PortSettings, build_scene, fixture_placement_arrays, task_scene
 from mjx_envs.tasks import MAX_STEPS, get_task
 
-__all__ = ["LiberoEnv", "State", "EnvParams", "make", "EpisodeProtocol", "run_episode", "quat2axisangle",
+__all__ = ["LiberoEnv", "State", "EnvParams", "make", "scene_signature", "EpisodeProtocol", "run_episode", "quat2axisangle",
            "NACONMAX_PER_WORLD", "NJMAX_PER_WORLD", "NUM_WAIT_STEPS", "WAIT_ACTION", "srgb_textures_to_linear"]
 
 NACONMAX_PER_WORLD = 512
@@ -135,8 +144,10 @@ class State:
     data: mjx.Data of all worlds (after the last substep).  ctrl: ControllerState [N, ...].
     body_pos [N, nbody, 3], body_quat [N, nbody, 4]: per-world model poses (fixture placement).
     step [N] int32: env steps taken.  goal, success, done, failed [N] bool (module docstring).
-    init_id [N] int32: the LIBERO init-state row.  rng [N, 2] uint32: per-world PRNG keys.
-    perturb: the worlds' :class:`mjx_envs.perturb.Perturbation` (nominal unless given to reset).
+    init_id [N] int32: the LIBERO init-state row (of the world's task).  rng [N, 2] uint32: per-world
+    PRNG keys.  perturb: the worlds' :class:`mjx_envs.perturb.Perturbation` (nominal unless given to
+    reset).  task_index [N] int32: the world's task as an index into ``env.task_ids`` (0 in a
+    one-task env).
     """
 
     data: Any
@@ -151,6 +162,7 @@ class State:
     init_id: jax.Array
     rng: jax.Array
     perturb: _perturb.Perturbation
+    task_index: jax.Array
 
 
 @struct.dataclass
@@ -158,7 +170,8 @@ class EnvParams:
     """Device arrays the pure cores need (passed as jit arguments, not baked in as constants).
 
     mx: MJX model.  template: single-world mjx.Data (buffers sized for all worlds).
-    init_qpos [n_init, nq], init_qvel [n_init, nv], init_time [n_init]: LIBERO init states.
+    init_qpos [R, nq], init_qvel [R, nv], init_time [R]: LIBERO init states of all the env's tasks,
+    task after task (task k's rows start at ``env.init_offsets[k]``).
     """
 
     mx: Any
@@ -245,20 +258,84 @@ def _quat_yaw(a: jax.Array) -> jax.Array:
     return jnp.stack([jnp.cos(a / 2), jnp.zeros_like(a), jnp.zeros_like(a), jnp.sin(a / 2)], -1)
 
 
-class LiberoEnv:
-    """One LIBERO task with ``num_worlds`` parallel worlds on MJX-warp. Build with :func:`make`."""
+def scene_signature(m: mujoco.MjModel, info) -> dict[str, str]:
+    """{part: digest} of everything a :class:`LiberoEnv` takes from a ported scene besides the task's
+    goal, init states and instruction: every array of the MjModel (geometry, masses, textures,
+    names, ...), its options, and the scene facts the env reads (robot, objects and fixtures, fixture
+    samplers, LIBERO state layout, state sites, distractor slots). Tasks whose signatures are equal
+    can share one env (``make(suite, task=[...])``)."""
+    import hashlib
 
-    def __init__(self, suite: str, task: int = 0, num_worlds: int = 1, image_size: int | Sequence[int] = 224,
+    def digest(*parts) -> str:
+        h = hashlib.sha256()
+        for x in parts:
+            if isinstance(x, np.ndarray):
+                h.update(str((x.dtype.str, x.shape)).encode())
+                h.update(np.ascontiguousarray(x).tobytes())
+            else:
+                h.update(repr(x).encode())
+        return h.hexdigest()[:16]
+
+    out = {}
+    for name in sorted(dir(m)):
+        if name.startswith("_"):
+            continue
+        try:
+            v = getattr(m, name)
+        except Exception:  # properties that raise for this model
+            continue
+        if isinstance(v, np.ndarray):
+            out[f"model.{name}"] = digest(v)
+    opt = m.opt
+    out["model.opt"] = digest(*[getattr(opt, k) for k in sorted(dir(opt)) if not k.startswith("_")
+                                and isinstance(getattr(opt, k), (int, float, np.ndarray))])
+    fix = fixture_placement_arrays(m, info)
+    for k in ("robot", "objects", "fixtures", "joint_names", "state_sites", "distractors", "distractor_park",
+              "cameras", "policy_cameras"):
+        out[f"info.{k}"] = digest(getattr(info, k))
+    out["info.state_layout"] = digest(np.asarray(info.qpos_from_libero), np.asarray(info.qvel_from_libero))
+    out["info.fixture_placements"] = digest(*[np.asarray(fix[k]) for k in sorted(fix)])
+    return out
+
+
+class LiberoEnv:
+    """One LIBERO task, or several tasks of one scene, with ``num_worlds`` parallel worlds on
+    MJX-warp. Build with :func:`make`.
+
+    ``task`` may be a sequence of task ids whose ported scenes are identical (:func:`scene_signature`:
+    all ten tasks of libero_spatial, and of libero_goal, share theirs; they differ only in the goal,
+    the init states and the instruction). The worlds then share one MJX model, one compilation and
+    one render context, and each world runs its own task: its init states, its goal predicates, its
+    instruction (:meth:`instructions`). ``reset(..., tasks=)`` assigns tasks to worlds (default:
+    contiguous blocks, :attr:`world_tasks`). ``scene`` / ``init_states`` are then sequences with one
+    entry per task.
+    """
+
+    def __init__(self, suite: str, task: int | Sequence[int] = 0, num_worlds: int = 1,
+                 image_size: int | Sequence[int] = 224,
                  render: bool = True, *, naconmax_per_world: int = NACONMAX_PER_WORLD,
                  njmax: int = NJMAX_PER_WORLD, randomize_fixtures: bool = True, horizon: int | None = None,
                  freeze_done: bool = True, cameras: Sequence[str] = POLICY_CAMERAS,
                  settings: PortSettings | None = None, osc_config: OSCConfig = OSCConfig(),
-                 scene: tuple | None = None, init_states: np.ndarray | None = None,
+                 scene: tuple | Sequence[tuple] | None = None,
+                 init_states: np.ndarray | Sequence[np.ndarray] | None = None,
                  bundle: str | None = None, robot_init_joints: bool = False):
-        self.task = get_task(suite, task)  # ValueError for unknown suite / task id
+        multi = not isinstance(task, (int, np.integer))
+        task_ids = tuple(task) if multi else (task,)
+        if not task_ids:
+            raise ValueError("task must be a task id or a non-empty sequence of task ids")
+        for t in task_ids:
+            if not isinstance(t, (int, np.integer)) or isinstance(t, bool):
+                raise ValueError(f"task ids must be ints, got {t!r}")
+        task_ids = tuple(int(t) for t in task_ids)
+        if len(set(task_ids)) != len(task_ids):
+            raise ValueError(f"task ids must be distinct, got {list(task_ids)}")
+        self.tasks = tuple(get_task(suite, t) for t in task_ids)  # ValueError for unknown suite / task id
+        self.task = self.tasks[0]
         if not isinstance(num_worlds, (int, np.integer)) or num_worlds < 1:
             raise ValueError(f"num_worlds must be a positive int, got {num_worlds!r}")
-        self.suite, self.task_id, self.num_worlds = suite, task, int(num_worlds)
+        self.suite, self.task_ids, self.num_worlds = suite, task_ids, int(num_worlds)
+        self.task_id = task_ids[0]
         if isinstance(image_size, (int, np.integer)):
             self.image_hw = (int(image_size), int(image_size))
         else:
@@ -273,29 +350,62 @@ class LiberoEnv:
         # the controller's reset pose and null-space target); True = also start the joints at +dq.
         self.robot_init_joints = bool(robot_init_joints)
         self.language = self.task.language
+        self.languages = tuple(t.language for t in self.tasks)
         self.max_steps = self.task.max_steps
         self.horizon = int(horizon) if horizon is not None else self.max_steps + NUM_WAIT_STEPS
         self.naconmax = self.num_worlds * int(naconmax_per_world)
         self.njmax = int(njmax)
+        # default world -> task assignment: contiguous blocks (index into task_ids)
+        self.world_tasks = (np.arange(self.num_worlds) * len(task_ids) // self.num_worlds).astype(np.int32)
 
         # scene / init_states: a ported scene (scene.load_scene) and its LIBERO init states; bundle: a
         # folder holding both (scene.export_bundle_task), for machines without the LIBERO sources
         # (e.g. a GPU host); by default both come from the sources.
-        if bundle is not None:
-            if scene is not None:
-                raise ValueError("give either scene= or bundle=, not both")
-            scene, bundle_rows = task_scene(suite, task, bundle)
-            init_states = bundle_rows if init_states is None else init_states
-        m, info = build_scene(suite, task, settings=settings) if scene is None else scene
+        scenes = list(scene) if multi and scene is not None else [scene] * len(task_ids)
+        inits = list(init_states) if multi and init_states is not None else [init_states] * len(task_ids)
+        if multi and (len(scenes) != len(task_ids) or len(inits) != len(task_ids)):
+            raise ValueError(f"with {len(task_ids)} tasks, scene= and init_states= need one entry per task, got "
+                             f"{len(scenes)} and {len(inits)}")
+        per_task = []
+        for t, sc, rows in zip(task_ids, scenes, inits):
+            if bundle is not None:
+                if sc is not None:
+                    raise ValueError("give either scene= or bundle=, not both")
+                sc, bundle_rows = task_scene(suite, t, bundle)
+                rows = bundle_rows if rows is None else rows
+            sc = build_scene(suite, t, settings=settings) if sc is None else sc
+            rows = np.asarray(get_task(suite, t).init_states() if rows is None else rows, np.float64)
+            if rows.ndim != 2 or rows.shape[1] != sc[1].init_state_len:
+                raise ValueError(f"init states of {suite} task {t} have shape {rows.shape}, expected "
+                                 f"[n, {sc[1].init_state_len}]")
+            per_task.append((sc, rows))
+        m, info = per_task[0][0]
+        if multi:
+            sig0 = scene_signature(m, info)
+            for t, ((mt, it), _) in zip(task_ids[1:], per_task[1:]):
+                sig = scene_signature(mt, it)
+                bad = [k for k in sig0 if sig0[k] != sig[k]]
+                if bad:
+                    raise ValueError(f"{suite} tasks {task_ids[0]} and {t} have different scenes (they differ in "
+                                     f"{', '.join(bad[:5])}); one env holds only tasks of one scene (e.g. the ten "
+                                     f"tasks of libero_spatial, or of libero_goal)")
         self.mj_model, self.info = m, info
+        self.infos = tuple(sc[1] for sc, _ in per_task)
         self.ctl = OSCController(m, osc_config)
-        self.preds: GoalPredicates = compile_goal(m, info)
+        # every task's goal, compiled on its own (identical) model; a world's goal is its task's
+        self.task_preds: tuple[GoalPredicates, ...] = tuple(compile_goal(*sc) for sc, _ in per_task)
+        self.preds: GoalPredicates = self.task_preds[0]
         self._site = self.ctl.idx.site
         self._hand = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, EEF_BODY)
         if self._hand < 0:
             raise ValueError(f"model has no body {EEF_BODY!r}")
         self._fix = {k: np.asarray(v) for k, v in fixture_placement_arrays(m, info).items()}
         self.targets = _perturb.Targets.from_model(m, info)
+        # the layout axis moves placement groups, which depend on where a task's objects start:
+        # several tasks take layout shifts only if their groups agree
+        groups = lambda tg: (tg.group_qadr, np.asarray(tg.group_body).tolist())  # noqa: E731
+        self._layout_shared = all(groups(_perturb.Targets.from_model(*sc)) == groups(self.targets)
+                                  for sc, _ in per_task[1:])
         # distractor slots (scene.PortSettings.distractors): free-joint qpos [K, 7] / dof [K, 6] addresses
         slot_j = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, o.free_joint) for o in info.distractors]
         self._slot_qadr = np.array([m.jnt_qposadr[j] + np.arange(7) for j in slot_j], np.int32).reshape(-1, 7)
@@ -303,13 +413,13 @@ class LiberoEnv:
         self._static_geoms = _static_fixture_geoms(m, self._fix["body_id"])
         self._state_geoms = _state_site_geoms(m, info)
 
-        rows = np.asarray(self.task.init_states() if init_states is None else init_states, np.float64)
-        if rows.ndim != 2 or rows.shape[1] != info.init_state_len:
-            raise ValueError(f"init states have shape {rows.shape}, expected [n, {info.init_state_len}]")
-        self.n_init = rows.shape[0]
+        rows = np.concatenate([r for _, r in per_task], axis=0)
+        self.init_counts = tuple(int(r.shape[0]) for _, r in per_task)
+        self.init_offsets = np.concatenate([[0], np.cumsum(self.init_counts)[:-1]]).astype(np.int32)
+        self.n_init = min(self.init_counts)  # init ids valid for every task
         nq_l, nv_l = len(info.qpos_from_libero), len(info.qvel_from_libero)
-        qpos = np.tile(m.qpos0, (self.n_init, 1))
-        qvel = np.zeros((self.n_init, m.nv))
+        qpos = np.tile(m.qpos0, (rows.shape[0], 1))
+        qvel = np.zeros((rows.shape[0], m.nv))
         qpos[:, info.qpos_from_libero] = rows[:, 1:1 + nq_l]
         qvel[:, info.qvel_from_libero] = rows[:, 1 + nq_l:1 + nq_l + nv_l]
 
@@ -389,15 +499,18 @@ class LiberoEnv:
 
     def reset_fn(self, params: EnvParams, rng: jax.Array, init_ids: jax.Array,
                  body_pos: jax.Array | None = None, body_quat: jax.Array | None = None,
-                 perturb: _perturb.Perturbation | None = None):
-        """Pure reset. rng: PRNG key; init_ids [N] int32 (not range-checked here).
-        body_pos/body_quat [N, nbody, 3/4]: optional fixed model poses (else sampled).
+                 perturb: _perturb.Perturbation | None = None, task_index: jax.Array | None = None):
+        """Pure reset. rng: PRNG key; init_ids [N] int32 (rows of each world's task; not range-checked
+        here). body_pos/body_quat [N, nbody, 3/4]: optional fixed model poses (else sampled).
         perturb: per-world :class:`~mjx_envs.perturb.Perturbation` (default nominal): the robot
         offsets and layout shifts act here; camera, light, background and noise in ``observe``.
-        Returns (State, obs)."""
+        task_index [N] int32: each world's task, an index into ``task_ids`` (default
+        :attr:`world_tasks`). Returns (State, obs)."""
         n = self.num_worlds
         keys = jax.random.split(rng, n)
         init_ids = jnp.asarray(init_ids, jnp.int32)
+        task_index = jnp.asarray(self.world_tasks if task_index is None else task_index, jnp.int32)
+        rows = jnp.asarray(self.init_offsets)[task_index] + init_ids  # [N] rows of params.init_*
         if perturb is None:
             perturb = self.nominal_perturbation()
         q_nom = jnp.asarray(self.ctl._q0, params.template.qpos.dtype)
@@ -408,7 +521,7 @@ class LiberoEnv:
             if bp is None:
                 bp, bq = self.sample_fixture_poses(params, kf)
             t = params.template
-            qpos = params.init_qpos[iid]
+            qpos = params.init_qpos[iid]  # iid: the world's row (task offset + init id)
             dq = pt.robot_dq.astype(qpos.dtype)
             if self.robot_init_joints:
                 qpos = qpos.at[arm].add(dq)
@@ -429,12 +542,12 @@ class LiberoEnv:
             return d, cs, bp, bq, kw
 
         if body_pos is None:
-            d, cs, bp, bq, kw = jax.vmap(lambda k, i, pt: world(k, i, None, None, pt))(keys, init_ids, perturb)
+            d, cs, bp, bq, kw = jax.vmap(lambda k, i, pt: world(k, i, None, None, pt))(keys, rows, perturb)
         else:
-            d, cs, bp, bq, kw = jax.vmap(world)(keys, init_ids, body_pos, body_quat, perturb)
+            d, cs, bp, bq, kw = jax.vmap(world)(keys, rows, body_pos, body_quat, perturb)
         z = jnp.zeros(n, bool)
         state = State(data=d, ctrl=cs, body_pos=bp, body_quat=bq, step=jnp.zeros(n, jnp.int32), goal=z,
-                      success=z, done=z, failed=z, init_id=init_ids, rng=kw, perturb=perturb)
+                      success=z, done=z, failed=z, init_id=init_ids, rng=kw, perturb=perturb, task_index=task_index)
         # LIBERO's set_init_state runs _post_process (the burner's visibility) before the first images
         return state, self.observe(params, bp, bq, d, perturb, self._noise_keys(state), self.state_sites_shown(d))
 
@@ -449,7 +562,7 @@ class LiberoEnv:
         d, cs, od = jax.vmap(world)(state.body_pos, state.body_quat, state.data, state.ctrl, actions)
         if len(self._slot_qadr):
             d = self._pin_parked(d, state.perturb)
-        goal, _ = jax.vmap(self.preds.evaluate)(d, jnp.arange(n, dtype=jnp.int32))
+        goal = self.goal_fn(d, state.task_index)
         finite = (jnp.all(jnp.isfinite(d.qpos), axis=1) & jnp.all(jnp.isfinite(d.qvel), axis=1)
                   & jnp.all(jnp.isfinite(od.qpos), axis=1))
         overflow = (jnp.reshape(d._impl.overflow, (n,)) & _OVERFLOW_MASK) != 0
@@ -473,6 +586,18 @@ class LiberoEnv:
         # show it as the previous step left it
         return new, self.observe(params, state.body_pos, state.body_quat, od, state.perturb, self._noise_keys(new),
                                  self.state_sites_shown(state.data))
+
+    def goal_fn(self, data, task_index: jax.Array) -> jax.Array:
+        """[N] bool: each world's task goal on batched ``data`` (every task's predicates are
+        evaluated on all worlds and each world keeps its own task's: cheap next to the physics)."""
+        n = self.num_worlds
+        worlds = jnp.arange(n, dtype=jnp.int32)
+        goals = jnp.stack([jax.vmap(p.evaluate)(data, worlds)[0] for p in self.task_preds])  # [T, N]
+        return goals[task_index, worlds] if len(self.task_preds) > 1 else goals[0]
+
+    def instructions(self, state: State) -> list[str]:
+        """The language instruction of each world's task: [N] strings."""
+        return [self.languages[int(k)] for k in np.asarray(state.task_index)]
 
     def state_sites_shown(self, data) -> jax.Array:
         """[N, S] bool: whether each of ``info.state_sites`` (a stove's burner) is shown, by LIBERO's
@@ -591,8 +716,20 @@ class LiberoEnv:
             raise ValueError(f"init_ids must be in [0, {self.n_init}), got {a.tolist()}")
         return a.astype(np.int32)
 
+    def check_task_index(self, tasks) -> np.ndarray:
+        """[N] task ids (each one of ``task_ids``) -> [N] int32 indices into ``task_ids``."""
+        a = np.asarray(tasks)
+        if a.shape != (self.num_worlds,):
+            raise ValueError(f"tasks must have shape ({self.num_worlds},), got {a.shape}")
+        pos = {t: k for k, t in enumerate(self.task_ids)}
+        bad = sorted({int(t) for t in a.tolist() if int(t) != t or int(t) not in pos})
+        if bad:
+            raise ValueError(f"tasks {bad} are not tasks of this env ({self.suite} tasks {list(self.task_ids)})")
+        return np.array([pos[int(t)] for t in a.tolist()], np.int32)
+
     def check_perturbation(self, perturb) -> _perturb.Perturbation:
-        """ValueError unless ``perturb`` is a Perturbation with this env's shapes."""
+        """ValueError unless ``perturb`` is a Perturbation with this env's shapes (and, in an env of
+        several tasks whose placement groups differ, without layout shifts)."""
         if not isinstance(perturb, _perturb.Perturbation):
             raise ValueError(f"perturb must be a mjx_envs.perturb.Perturbation, got {type(perturb).__name__}")
         ref = self.nominal_perturbation()
@@ -601,22 +738,29 @@ class LiberoEnv:
             if tuple(np.shape(a)) != tuple(b.shape):
                 raise ValueError(f"perturb.{f.name} has shape {tuple(np.shape(a))}, expected {tuple(b.shape)} "
                                  f"for {self.num_worlds} worlds of {self.suite} task {self.task_id}")
+        if not self._layout_shared and (np.any(np.asarray(perturb.shift) != 0)
+                                        or np.any(np.asarray(perturb.fixture_shift) != 0)):
+            raise ValueError(f"layout shifts need an env of one task: the placement groups of {self.suite} tasks "
+                             f"{list(self.task_ids)} differ")
         return perturb
 
     def reset(self, rng, init_ids, fixture_poses: dict | None = None,
-              perturb: _perturb.Perturbation | None = None):
-        """rng: PRNG key or int seed; init_ids: [N] ints in [0, 50).
+              perturb: _perturb.Perturbation | None = None, tasks=None):
+        """rng: PRNG key or int seed; init_ids: [N] ints in [0, 50) (rows of each world's task).
         fixture_poses: optional {body_name: (pos[3], quat_wxyz[4])} applied to every world instead
         of sampling (e.g. LIBERO's seed-0 placement).
-        perturb: optional per-world Perturbation (``mjx_envs.perturb``). Returns (State, obs)."""
+        perturb: optional per-world Perturbation (``mjx_envs.perturb``).
+        tasks: optional [N] task ids, each one of ``task_ids`` (default :attr:`world_tasks`).
+        Returns (State, obs)."""
         if isinstance(rng, (int, np.integer)):
             rng = jax.random.PRNGKey(int(rng))
         ids = jnp.asarray(self.check_init_ids(init_ids))
+        ti = jnp.asarray(self.world_tasks if tasks is None else self.check_task_index(tasks))
         if perturb is None:
             perturb = self.nominal_perturbation()
         perturb = self.check_perturbation(perturb)
         if fixture_poses is None:
-            return self._reset_jit(self.params, rng, ids, None, None, perturb)
+            return self._reset_jit(self.params, rng, ids, None, None, perturb, ti)
         bp = np.array(self.mj_model.body_pos, np.float64)
         bq = np.array(self.mj_model.body_quat, np.float64)
         for name, (pos, quat) in fixture_poses.items():
@@ -630,7 +774,7 @@ class LiberoEnv:
         bq = jnp.broadcast_to(jnp.asarray(bq, dt), (n,) + bq.shape)
         if not hasattr(self, "_reset_fixed_jit"):
             self._reset_fixed_jit = jax.jit(self.reset_fn)
-        return self._reset_fixed_jit(self.params, rng, ids, bp, bq, perturb)
+        return self._reset_fixed_jit(self.params, rng, ids, bp, bq, perturb, ti)
 
     def step(self, state: State, actions):
         """actions [N, 7] (ValueError for a wrong shape or NaN/inf). Returns (State, obs)."""
@@ -640,14 +784,16 @@ class LiberoEnv:
         return self._step_jit(self.params, state, jnp.asarray(a))
 
     def __repr__(self):
-        return (f"LiberoEnv({self.suite!r}, task={self.task_id}, num_worlds={self.num_worlds}, "
+        task = self.task_id if len(self.task_ids) == 1 else list(self.task_ids)
+        return (f"LiberoEnv({self.suite!r}, task={task}, num_worlds={self.num_worlds}, "
                 f"image_hw={self.image_hw}, render={self.render_images})")
 
 
-def make(suite: str, task: int = 0, num_worlds: int = 1, image_size: int | Sequence[int] = 224,
+def make(suite: str, task: int | Sequence[int] = 0, num_worlds: int = 1, image_size: int | Sequence[int] = 224,
          render: bool = True, **kwargs) -> LiberoEnv:
-    """Build a batched LIBERO env (see :class:`LiberoEnv` and the module docstring).
-    ValueError for an unknown suite or task id."""
+    """Build a batched LIBERO env (see :class:`LiberoEnv` and the module docstring); ``task`` may be
+    several task ids of one scene. ValueError for an unknown suite or task id, or tasks whose
+    scenes differ."""
     return LiberoEnv(suite, task, num_worlds, image_size, render, **kwargs)
 
 
@@ -670,14 +816,16 @@ class EpisodeProtocol:
 
 def run_episode(env: LiberoEnv, policy: Callable[[dict, int], Any], rng=0, init_ids=None,
                 protocol: EpisodeProtocol | None = None, callback: Callable | None = None,
-                fixture_poses: dict | None = None, perturb=None, policy_gets_state: bool = False) -> dict:
+                fixture_poses: dict | None = None, perturb=None, policy_gets_state: bool = False,
+                tasks=None) -> dict:
     """Run one batched episode with the evaluation protocol (``perturb``: optional per-world
     :class:`mjx_envs.perturb.Perturbation`).
 
     policy(obs, t) -> actions [N, 7] (numpy or jax), t = policy step index from 0; with
     ``policy_gets_state`` policy(obs, t, state), the State about to be stepped (privileged policies,
     and ``state.done`` tells which worlds this step still counts for).
-    init_ids: [N] (default arange(N) % 50). callback(t, state, obs), optional, after every step.
+    init_ids: [N] (default arange(N) % 50). tasks: [N] task ids of a several-task env (default
+    ``env.world_tasks``). callback(t, state, obs), optional, after every step.
     Returns {'success' [N] bool, 'failed' [N] bool, 'steps' [N] int (policy steps until done or the
     limit), 'state', 'obs'}.
     """
@@ -685,7 +833,7 @@ def run_episode(env: LiberoEnv, policy: Callable[[dict, int], Any], rng=0, init_
     n = env.num_worlds
     if init_ids is None:
         init_ids = np.arange(n) % env.n_init
-    state, obs = env.reset(rng, init_ids, fixture_poses=fixture_poses, perturb=perturb)
+    state, obs = env.reset(rng, init_ids, fixture_poses=fixture_poses, perturb=perturb, tasks=tasks)
     wait = np.tile(np.asarray(protocol.wait_action, np.float32), (n, 1))
     for t in range(protocol.num_wait):
         state, obs = env.step(state, wait)

@@ -15,6 +15,15 @@ after every batch, so a crash loses at most the batch in flight; ``--resume`` sk
 already there), ``results.json`` (summary + all episodes, written atomically at the end),
 ``success.png`` (success per axis and level) and ``videos/*.mp4``.
 
+Tasks whose ported scenes are identical (all ten of libero_spatial, and of libero_goal;
+``mjx_envs.env.scene_signature``) share one env (``merge_tasks``, on by default; ``--no-merge-tasks``
+turns it off): one env build and compilation per scene instead of per task, and a batch of
+``--num-worlds`` may hold episodes of several tasks, each world with its own init state, goal and
+instruction. This applies to policies that read only observations and instructions (``zero``,
+``random``, ``forewam``); ``scripted`` and ``replay`` plan per task, and layout episodes (whose
+placement groups and init rows are per task) keep one env per task. A merged batch draws other
+fixture poses than the same episodes run task by task (its reset key is the batch's).
+
 ``--jobs K`` runs the task ids in K worker processes at once (``python -m mjx_envs.evaluation
 CONFIG``, each an evaluation of one task id in ``out/jobs/task<k>/`` with its own log), the first
 alone so that it fills the Warp and XLA caches. One task's episodes are latency-bound at 50 worlds
@@ -46,7 +55,7 @@ import numpy as np
 
 from mjx_envs import perturb as P
 from mjx_envs.env import NUM_WAIT_STEPS, EpisodeProtocol, run_episode
-from mjx_envs.tasks import MAX_STEPS, get_suite
+from mjx_envs.tasks import MAX_STEPS, get_suite, get_task
 from mjx_envs.workers import run_first_alone, write_json_atomic
 
 __all__ = ["EvalConfig", "EpisodeSpec", "plan_episodes", "run_evaluation", "make_policy", "summarize",
@@ -86,6 +95,7 @@ class EvalConfig:
     attention: str | None = None
     layer_unroll: int | None = None
     jobs: int = 1  # worker processes, one task id each (module docstring)
+    merge_tasks: bool = True  # tasks of one scene share one env (module docstring)
 
     def policy_execution(self) -> dict:
         """The set forewam execution overrides, as CheckpointPolicy's keyword arguments."""
@@ -228,6 +238,7 @@ class PolicyContext:
 
 class ZeroPolicy:
     name = "zero"
+    multi_task = True  # reads nothing task-specific: may run worlds of several tasks in one call
     needs_images = False
 
     def __call__(self, obs, ctx):
@@ -236,6 +247,7 @@ class ZeroPolicy:
 
 class RandomPolicy:
     name = "random"
+    multi_task = True
     needs_images = False
 
     def __init__(self, seed: int = 0):
@@ -250,6 +262,7 @@ class ReplayPolicy:
     (worlds without a demo get zeros after their demo ends), or one [T, 7] array for all worlds."""
 
     needs_images = False
+    multi_task = False  # demos are keyed by init state of one task
 
     def __init__(self, path: str):
         p = Path(path)
@@ -293,6 +306,7 @@ class ScriptedPolicy:
 
     name = "scripted"
     needs_images = False
+    multi_task = False  # plans from one task's goal
 
     def __init__(self, seed: int = 0):
         self.seed = seed
@@ -348,17 +362,25 @@ def make_policy(spec: str, seed: int = 0, text_cache: str | None = None, executi
 # ----------------------------------------------------------------------------------------------
 # running
 # ----------------------------------------------------------------------------------------------
-def _make_env(cfg: EvalConfig, task_scene: tuple, suite: str, task: int, n: int, extra_rows: list[np.ndarray],
-              image_size: int, render: bool = True):
-    """The env of one task; ``task_scene`` = ``mjx_envs.scene.task_scene(...)`` (loaded once per task)."""
+def _make_env(cfg: EvalConfig, task_scenes: list[tuple], suite: str, tasks: list[int], n: int,
+              extra_rows: list[np.ndarray], image_size: int, render: bool = True):
+    """The env of ``tasks`` (one, or several of one scene); ``task_scenes[k]`` =
+    ``mjx_envs.scene.task_scene(...)`` of ``tasks[k]`` (loaded once per task). ``extra_rows``: init
+    rows appended to a one-task env's (LIBERO-Plus layout tasks)."""
     import mjx_envs
 
-    scene, rows = task_scene
+    horizon = (cfg.max_steps or MAX_STEPS[suite]) + cfg.num_wait
+    kw = dict(num_worlds=n, image_size=image_size, render=render, horizon=horizon,
+              robot_init_joints=cfg.robot_init == "joints")
+    if len(tasks) > 1:
+        if extra_rows:
+            raise ValueError("init rows of LIBERO-Plus layout tasks need an env of one task")
+        return mjx_envs.make(suite, list(tasks), scene=[sc for sc, _ in task_scenes],
+                             init_states=[rows for _, rows in task_scenes], **kw)
+    scene, rows = task_scenes[0]
     if extra_rows:
         rows = np.concatenate([rows, np.stack(extra_rows)], axis=0)
-    horizon = (cfg.max_steps or MAX_STEPS[suite]) + cfg.num_wait
-    return mjx_envs.make(suite, task, num_worlds=n, image_size=image_size, render=render, horizon=horizon,
-                         robot_init_joints=cfg.robot_init == "joints", scene=scene, init_states=rows)
+    return mjx_envs.make(suite, tasks[0], scene=scene, init_states=rows, **kw)
 
 
 def _read_done(path: Path, quiet: bool = False) -> dict[str, dict]:
@@ -417,6 +439,7 @@ def _run_batch(env, specs: list[EpisodeSpec], policy, cfg: EvalConfig, videos: d
     pert = P.stack([s.params for s in pad], env.targets, env.params.mx.body_pos.dtype)
     init_ids = np.array([s.init_id for s in pad], np.int64)
     instructions = [s.instruction for s in pad]
+    tasks = np.array([s.task for s in pad]) if len(env.task_ids) > 1 else None
     protocol = EpisodeProtocol(num_wait=cfg.num_wait, max_steps={env.suite: cfg.max_steps or MAX_STEPS[env.suite]})
     box = {"chunk": None, "j": 0, "key": jax.random.PRNGKey(batch_seed + 1), "active": None}
 
@@ -445,12 +468,12 @@ def _run_batch(env, specs: list[EpisodeSpec], policy, cfg: EvalConfig, videos: d
                 v.add(a[i], w[i])
 
     r = run_episode(env, act, rng=jax.random.PRNGKey(batch_seed), init_ids=init_ids, protocol=protocol,
-                    callback=record, perturb=pert, policy_gets_state=True)
+                    callback=record, perturb=pert, policy_gets_state=True, tasks=tasks)
     success, steps = r["success"], r["steps"]
     failed = r["failed"]
     recs = []
     for i, s in enumerate(specs):
-        recs.append({"key": s.key, "suite": s.suite, "task": s.task, "task_name": env.task.name,
+        recs.append({"key": s.key, "suite": s.suite, "task": s.task, "task_name": get_task(s.suite, s.task).name,
                      "episode": s.episode, "init_id": int(s.init_id), "axis": s.axis, "level": s.level,
                      "params": s.params.get("values", {}) if s.params else {}, "instruction": s.instruction,
                      "success": bool(success[i]), "steps": int(steps[i]), "failed": bool(failed[i]),
@@ -690,17 +713,37 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
             fout.flush()
             os.fsync(fout.fileno())
 
-        groups: dict[tuple[str, int, bool], list[EpisodeSpec]] = {}
-        for s in todo:
-            groups.setdefault((s.suite, s.task, s.distractors), []).append(s)
+        merge = cfg.merge_tasks and bool(getattr(policy, "multi_task", False))
+        signatures: dict[tuple[str, int], str] = {}
+
+        def group_key(s: EpisodeSpec) -> tuple:
+            """Episodes with equal keys run in one env: a task's own, or (merge) its scene's."""
+            if not merge or s.init_row is not None or s.axis == "layout" or s.distractors:
+                return (s.suite, s.task, s.distractors)
+            if (s.suite, s.task) not in signatures:
+                import hashlib
+
+                from mjx_envs.env import scene_signature
+
+                sig = scene_signature(*scene_for(s.suite, s.task)[0])
+                signatures[(s.suite, s.task)] = hashlib.sha256(repr(sorted(sig.items())).encode()).hexdigest()
+            return (s.suite, "scene " + signatures[(s.suite, s.task)], False)
+
+        groups: dict[tuple, list[EpisodeSpec]] = {}
         units = sorted({s.task for s in todo})
         if cfg.jobs > 1 and len(units) > 1:
             timings = _run_workers(cfg, out, units, todo, done, write, bar, videos_left)
-            groups = {}
-        for (suite, task, dist), group in groups.items():
-            ok, why = policy.supports(suite, task) if hasattr(policy, "supports") else (True, "")
-            if not ok:
-                for s in group:
+        else:
+            for s in todo:
+                groups.setdefault(group_key(s), []).append(s)
+        supported: dict[tuple[str, int], tuple[bool, str]] = {}
+        for (suite, _, dist), group in groups.items():
+            for s in group:
+                if (s.suite, s.task) not in supported:
+                    supported[(s.suite, s.task)] = (policy.supports(s.suite, s.task) if hasattr(policy, "supports")
+                                                    else (True, ""))
+                ok, why = supported[(s.suite, s.task)]
+                if not ok:
                     s.skip_reason = s.skip_reason or why
             skipped = [s for s in group if s.skip_reason]
             if skipped:
@@ -713,11 +756,13 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
             if not group:
                 continue
             extra = [s.init_row for s in group if s.init_row is not None]
+            tasks = list(dict.fromkeys(s.task for s in group))
             n = min(cfg.num_worlds, len(group))
             tb = time.time()
-            env = _make_env(cfg, scene_for(suite, task, dist), suite, task, n, extra, image_size, render)
-            timing = {"suite": suite, "task": task, "distractor_slots": len(env.info.distractors), "worlds": n,
-                      "episodes": len(group),
+            env = _make_env(cfg, [scene_for(suite, t, dist) for t in tasks], suite, tasks, n, extra, image_size,
+                            render)
+            timing = {"suite": suite, "task": tasks[0], "tasks": tasks, "distractor_slots": len(env.info.distractors),
+                      "worlds": n, "episodes": len(group),
                       "env_build_s": round(time.time() - tb, 2), "batch_s": [], "env_steps": 0}
             timings.append(timing)
             k = 0
@@ -735,7 +780,7 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
                         videos_left -= 1
                 tb = time.time()
                 recs = _run_batch(env, batch, policy, cfg, videos,
-                                  batch_seed=_batch_seed(cfg.seed, suite, task, b))
+                                  batch_seed=_batch_seed(cfg.seed, suite, batch[0].task, b))
                 timing["batch_s"].append(round(time.time() - tb, 2))
                 timing["env_steps"] += int(sum(r["steps"] for r in recs)) + cfg.num_wait * len(recs)
                 for v in videos.values():
@@ -748,7 +793,8 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
                 bar.set_postfix(success=f"{100 * n_succ / max(n_run, 1):.1f}%",
                                 eps_per_s=f"{(n_run - n_run0) / max(el, 1e-9):.2f}")
             del env
-            scenes.pop((suite, task, dist), None)
+            for t in tasks:
+                scenes.pop((suite, t, dist), None)
     bar.close()
     records = list(_read_done(jsonl).values())
     keys = {s.key for s in specs}

@@ -548,6 +548,8 @@ class ScriptedExpert:
     """Privileged-state scripted expert (module docstring). Build once per env; ``act`` is pure."""
 
     def __init__(self, env, noise: float = 1.0, *, max_retries: int = 3):
+        if len(getattr(env, "task_ids", (0,))) > 1:
+            raise ValueError(f"ScriptedExpert plans for one task; env {env!r} holds several (make one env per task)")
         m, info = env.mj_model, env.info
         self.env, self.noise, self.max_retries = env, float(noise), int(max_retries)
         objs = {o.name: o for o in info.objects}

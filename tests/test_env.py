@@ -365,6 +365,80 @@ def test_run_episode_protocol(env):
     np.testing.assert_array_equal(res["state"].step, [4, 4])
 
 
+# ----------------------------------------------------------------------------------------------
+# several tasks of one scene in one env (libero_goal 0: open the middle drawer; 7: turn on the stove)
+# ----------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def goal_pair(env):
+    return mjx_envs.make("libero_goal", task=[0, 7], num_worlds=N, render=False)
+
+
+@needs_sources
+def test_tasks_of_one_scene_share_an_env(env, goal_pair):
+    """Each world runs its own task: its init states, its goal, its instruction; a world of the
+    shared env evolves as the same world of its task's own env."""
+    from mjx_envs.tasks import get_task
+
+    pe = goal_pair
+    assert pe.task_ids == (0, 7) and pe.world_tasks.tolist() == [0, 1]
+    assert pe.languages == (get_task("libero_goal", 0).language, get_task("libero_goal", 7).language)
+    pose = {p.body: (np.array([p.ranges[0][0], p.ranges[0][1], p.z]), np.array([1.0, 0, 0, 0]))
+            for p in env.info.fixture_placements}
+    s, _ = pe.reset(0, [3, 5], fixture_poses=pose, tasks=[0, 7])
+    one, _ = env.reset(0, [3, 5], fixture_poses=pose)
+    assert np.asarray(s.task_index).tolist() == [0, 1]
+    assert pe.instructions(s) == list(pe.languages)
+    # world 1 starts in task 7's init state 5, which is not task 0's
+    qmap, nq = pe.info.qpos_from_libero, len(pe.info.qpos_from_libero)
+    rows0, rows7 = get_task("libero_goal", 0).init_states(), get_task("libero_goal", 7).init_states()
+    assert np.abs(rows0[5, 1:1 + nq] - rows7[5, 1:1 + nq]).max() > 1e-3
+    np.testing.assert_allclose(np.asarray(s.data.qpos[1])[qmap], rows7[5, 1:1 + nq], atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(s.data.qpos[0]), np.asarray(one.data.qpos[0]))
+    act = np.array([[0.3, 0.0, -0.2, 0.0, 0.0, 0.1, 1.0], list(WAIT_ACTION)], np.float32)
+    for _ in range(2):
+        s, _ = pe.step(s, act)
+        one, _ = env.step(one, act)
+    np.testing.assert_allclose(np.asarray(s.data.qpos[0]), np.asarray(one.data.qpos[0]), atol=1e-6)
+    # the goal is the world's task's: the stove knob on in both worlds succeeds only in task 7's
+    stove = pe.info.object("flat_stove_1")
+    knob = pe.mj_model.jnt_qposadr[mujoco.mj_name2id(pe.mj_model, mujoco.mjtObj.mjOBJ_JOINT, stove.joints[0])]
+    on = s.replace(data=s.data.replace(qpos=s.data.qpos.at[:, knob].set(1.0)))
+    s2, _ = pe.step(on, WAIT)
+    assert np.asarray(s2.goal).tolist() == [False, True]
+    # tasks swapped between the worlds: the goal follows the task
+    s, _ = pe.reset(0, [3, 5], tasks=[7, 0])
+    on = s.replace(data=s.data.replace(qpos=s.data.qpos.at[:, knob].set(1.0)))
+    s2, _ = pe.step(on, WAIT)
+    assert np.asarray(s2.goal).tolist() == [True, False]
+    assert pe.instructions(s2) == [pe.languages[1], pe.languages[0]]
+
+
+@needs_sources
+def test_tasks_of_different_scenes_or_bad_task_ids_are_refused(env, goal_pair):
+    import copy
+
+    with pytest.raises(ValueError, match="distinct"):
+        mjx_envs.make("libero_goal", task=[0, 0], num_worlds=1, render=False)
+    with pytest.raises(ValueError, match="non-empty"):
+        mjx_envs.make("libero_goal", task=[], num_worlds=1, render=False)
+    heavier = copy.deepcopy(env.mj_model)
+    heavier.body_mass[1] += 1.0
+    rows = np.zeros((2, env.info.init_state_len))
+    with pytest.raises(ValueError, match="different scenes.*model.body_mass"):
+        mjx_envs.make("libero_goal", task=[0, 1], num_worlds=1, render=False,
+                      scene=[(env.mj_model, env.info), (heavier, env.info)], init_states=[rows, rows])
+    with pytest.raises(ValueError, match="one entry per task"):
+        mjx_envs.make("libero_goal", task=[0, 1], num_worlds=1, render=False, scene=[(env.mj_model, env.info)])
+    with pytest.raises(ValueError, match=r"tasks \[3\] are not tasks of this env"):
+        goal_pair.reset(0, [0, 0], tasks=[0, 3])
+    with pytest.raises(ValueError, match="shape"):
+        goal_pair.reset(0, [0, 0], tasks=[0])
+    from mjx_envs import expert
+
+    with pytest.raises(ValueError, match="one task"):
+        expert.ScriptedExpert(goal_pair)
+
+
 @needs_sources
 def test_overflow_flag_fails_world(env, rollout):
     """A contact/constraint overflow bit set by MJX-warp (here injected into world 1's sticky

@@ -178,6 +178,29 @@ def test_evaluate_forewam_checkpoint(tmp_path, capsys):
 
 
 @needs_sources
+@needs_sources
+def test_tasks_of_one_scene_run_in_one_env(tmp_path):
+    """libero_goal's tasks share one scene: one env for both tasks (a batch mixes them, each world
+    with its own task, instruction and init state); --no-merge-tasks builds one env per task."""
+    from mjx_envs.tasks import get_task
+
+    args = ["--suite", "libero_goal", "--tasks", "0", "7", "--episodes-per-task", "2", "--num-worlds", "3",
+            "--max-steps", "2", "--wait-steps", "1", "--no-progress", "--policy", "zero"]
+    assert main(args + ["--out", str(tmp_path / "m")]) == 0
+    res = json.loads((tmp_path / "m" / "results.json").read_text())
+    tim = res["summary"]["timings"]
+    assert [(t["tasks"], t["worlds"], len(t["batch_s"])) for t in tim] == [([0, 7], 3, 2)]
+    eps = sorted(res["episodes"], key=lambda e: e["key"])
+    assert [(e["task"], e["init_id"]) for e in eps] == [(0, 0), (0, 1), (7, 0), (7, 1)]
+    for e in eps:
+        t = get_task("libero_goal", e["task"])
+        assert e["task_name"] == t.name and e["instruction"] == t.language
+        assert e["steps"] == 2 and not e["success"] and not e["failed"]
+    assert main(args + ["--out", str(tmp_path / "s"), "--no-merge-tasks"]) == 0
+    tim = json.loads((tmp_path / "s" / "results.json").read_text())["summary"]["timings"]
+    assert [(t["tasks"], t["worlds"]) for t in tim] == [([0], 2), ([7], 2)]
+
+
 def test_scripted_policy_skips_unsupported_tasks(tmp_path, capsys, monkeypatch):
     """A task the scripted expert has no plan for is recorded as skipped with the reason (every task
     of the four suites has one since 2026-12-18, so the expert's answer is replaced here)."""

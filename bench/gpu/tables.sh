@@ -6,6 +6,8 @@
 #   env    : bench/env_throughput.py at 4096 worlds (render rows at 1024), one process per suite
 #            (ENV_SUITES); contact and constraint buffers from LIBERO's peaks (NACON, NJMAX; mjx_envs/env.py)
 #   eval   : bench/eval_throughput.py, evaluate.py --jobs EVAL_JOBS on EVAL_TASKS of libero_object, then --jobs 1 on BASE_TASKS
+#   evalm  : bench/eval_throughput.py on all 10 tasks of EVALM_SUITES (libero_goal, libero_spatial), one env per
+#            suite (tasks of one scene merged), EVALM_WORLDS (500) worlds per batch, one process per suite
 source bench/gpu/setup.sh >/dev/null
 export PYTHONUNBUFFERED=1
 END=$1; shift
@@ -34,7 +36,15 @@ for st in "$@"; do
       # no `break` here: it would leave the loop before the copy to $OUT below
       [ $L -le 30 ] || timeout $L python3 bench/eval_throughput.py --bundle /tmp/bundle --suites libero_object \
         --tasks ${BASE_TASKS:-0 1} --worlds 50 --jobs 1 --json /tmp/res/eval_throughput_jobs1.json 2>&1 | quiet ;;
-    *) echo "[gpu] unknown stage $st (expert, env, eval)" ;;
+    evalm)  # tasks of one scene in one env (evaluate.py's default): all 10 tasks' 500 episodes in one batch
+      for s in ${EVALM_SUITES:-libero_goal libero_spatial}; do
+        L=$((END - SECONDS)); [ $L -gt 30 ] || break
+        timeout $L python3 bench/eval_throughput.py --bundle /tmp/bundle --suites $s --tasks 0 1 2 3 4 5 6 7 8 9 \
+          --worlds ${EVALM_WORLDS:-500} --render ${EVALM_RENDER:-always} --merge on \
+          --json /tmp/res/eval_throughput_merged_$s.json 2>&1 | quiet
+        kill_children
+      done ;;
+    *) echo "[gpu] unknown stage $st (expert, env, eval, evalm)" ;;
   esac
   cp /tmp/res/*.json $OUT/ 2>/dev/null; echo "[gpu] after $st: ${SECONDS}s"
 done
