@@ -15,9 +15,9 @@ after every batch, so a crash loses at most the batch in flight; ``--resume`` sk
 already there), ``results.json`` (summary + all episodes, written atomically at the end),
 ``success.png`` (success per axis and level) and ``videos/*.mp4``.
 
-Tasks whose ported scenes are identical (all ten of libero_spatial, and of libero_goal;
-``mjx_envs.env.scene_signature``) share one env (``merge_tasks``, on by default; ``--no-merge-tasks``
-turns it off): one env build and compilation per scene instead of per task, and a batch of
+Tasks whose ported scenes are identical (all ten of libero_spatial, all ten of libero_goal, and
+libero_10's tasks 0 and 1; ``mjx_envs.env.scene_signature``) share one env (``merge_tasks``, on by
+default; ``--no-merge-tasks`` turns it off): one env build and compilation per scene instead of per task, and a batch of
 ``--num-worlds`` may hold episodes of several tasks, each world with its own init state, goal and
 instruction. This applies to policies that read only observations and instructions (``zero``,
 ``random``, ``forewam``); ``scripted`` and ``replay`` plan per task, and layout episodes (whose
@@ -25,8 +25,10 @@ placement groups and init rows are per task) keep one env per task. A merged bat
 fixture poses than the same episodes run task by task (its reset key is the batch's).
 
 ``--jobs K`` runs the task ids in K worker processes at once (``python -m mjx_envs.evaluation
-CONFIG``, each an evaluation of one task id in ``out/jobs/task<k>/`` with its own log), the first
-alone so that it fills the Warp and XLA caches. One task's episodes are latency-bound at 50 worlds
+CONFIG``, each an evaluation of one task id in ``out/jobs/task<k>/`` (``<suite>_task<k>`` with
+``--suite all``) with its own log), the first alone so that it fills the Warp and XLA caches.
+Tasks that share an env (above) form one worker (``out/jobs/<suite>_tasks0-1-...``), started
+right after the first. One task's episodes are latency-bound at 50 worlds
 and pay an env build plus compilation; workers overlap that and their host-side work per control
 step. Finished workers' episodes are merged into ``episodes.jsonl``; ``--resume`` merges those of
 an interrupted run first. Each worker builds its own policy (a forewam checkpoint is loaded K times).
@@ -562,14 +564,46 @@ def _plot(summary: dict, path: Path) -> bool:
     return True
 
 
-def _run_workers(cfg: EvalConfig, out: Path, units: list[int], todo: list[EpisodeSpec], done: dict,
-                 write: Callable[[list[dict]], None], bar, videos: int) -> list[dict]:
-    """``--jobs``: one worker process per task id in ``units``, at most ``cfg.jobs`` at once, the first
-    alone. Each is ``run_evaluation`` of that task id (same plan, seeds and keys) in
-    ``out/jobs/task<k>/`` with ``resume``; a finished worker's new episodes go to ``write``. The
-    bar follows the workers' episode files. Returns the workers' env timings; a failed worker
-    raises RuntimeError naming its log after the others have finished."""
-    per_unit = {t: sum(1 for s in todo if s.task == t) for t in units}
+def _worker_units(cfg: EvalConfig, todo: list[EpisodeSpec], merged: Callable[[str, int], str | None]
+                  ) -> dict[str, tuple[str | None, tuple[int, ...]]]:
+    """``--jobs`` units of work, {folder name: (suite or None for all of ``cfg.suite``, task ids)}, in
+    start order. One per task id, except that tasks of one scene (``merged(suite, task)``: their
+    scene's key, or None) form one unit. The first unit runs alone (it fills the kernel caches), so
+    a one-task unit goes first; the merged units, the largest, start next."""
+    if cfg.suite == "libero_plus" or not any(merged(s.suite, s.task) for s in todo):
+        return {f"task{t}": (None, (t,)) for t in sorted({s.task for s in todo})}
+    groups: dict[tuple, list[int]] = {}  # (suite, scene key or task) -> task ids, in plan order
+    for s in todo:
+        key = merged(s.suite, s.task)
+        g = groups.setdefault((s.suite, s.task if key is None else key), [])
+        if s.task not in g:
+            g.append(s.task)
+    single, multi = {}, {}
+    for (suite, _), ts in groups.items():
+        if len(ts) == 1:
+            single[f"task{ts[0]}" if cfg.suite != "all" else f"{suite}_task{ts[0]}"] = (suite, tuple(ts))
+        else:
+            multi[f"{suite}_tasks{'-'.join(map(str, ts))}"] = (suite, tuple(ts))
+    names = list(single)
+    order = names[:1] + list(multi) + names[1:]
+    both = {**single, **multi}
+    return {n: both[n] for n in order}
+
+
+def _run_workers(cfg: EvalConfig, out: Path, units: dict[str, tuple[str | None, tuple[int, ...]]],
+                 todo: list[EpisodeSpec], done: dict, write: Callable[[list[dict]], None], bar,
+                 videos: int) -> list[dict]:
+    """``--jobs``: one worker process per unit (:func:`_worker_units`), at most ``cfg.jobs`` at once,
+    the first alone. Each is ``run_evaluation`` of that unit's suite and task ids (same plan, seeds
+    and keys) in ``out/jobs/<unit>/`` with ``resume``; a finished worker's new episodes go to
+    ``write``. The bar follows the workers' episode files. Returns the workers' env timings; a
+    failed worker raises RuntimeError naming its log after the others have finished."""
+
+    def mine(u, suite, task) -> bool:
+        su, ts = units[u]
+        return (su is None or su == suite) and task in ts
+
+    per_unit = {u: sum(1 for s in todo if mine(u, s.suite, s.task)) for u in units}
     env = dict(os.environ)
     if "XLA_PYTHON_CLIENT_MEM_FRACTION" not in env:
         env["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"  # K processes share the GPU
@@ -578,24 +612,26 @@ def _run_workers(cfg: EvalConfig, out: Path, units: list[int], todo: list[Episod
     budget = [videos]
 
     def start(t):
-        d = out / "jobs" / f"task{t}"
+        d = out / "jobs" / t
         d.mkdir(parents=True, exist_ok=True)
         nv = min(budget[0], per_unit[t])
         budget[0] -= nv
-        # episodes of this task already in the main file (an earlier serial run) are not redone
+        # episodes of this unit already in the main file (an earlier serial run) are not redone
         have = _read_done(d / "episodes.jsonl")
-        known = [r for k, r in done.items() if r["task"] == t and k not in have]
+        known = [r for k, r in done.items() if mine(t, r["suite"], r["task"]) and k not in have]
         if known:
             with open(d / "episodes.jsonl", "a") as f:
                 f.write("".join(json.dumps(r) + "\n" for r in known))
         seen.update(have)
-        sub = dataclasses.replace(cfg, tasks=(t,), out=str(d), resume=True, jobs=1, progress=False, video=nv)
+        suite, tasks = units[t]
+        sub = dataclasses.replace(cfg, suite=suite or cfg.suite, tasks=tasks, out=str(d), resume=True, jobs=1,
+                                  progress=False, video=nv)
         write_json_atomic(d / "config.json", dataclasses.asdict(sub))
         logs[t] = open(d / "log.txt", "a")
         return subprocess.Popen(_worker_cmd(d / "config.json"), stdout=logs[t], stderr=subprocess.STDOUT, env=env)
 
     def progress(t):
-        recs = _read_done(out / "jobs" / f"task{t}" / "episodes.jsonl", quiet=True)
+        recs = _read_done(out / "jobs" / t / "episodes.jsonl", quiet=True)
         new = [r for k, r in recs.items() if k not in done and k not in seen]
         seen.update(r["key"] for r in new)
         if new:
@@ -606,7 +642,7 @@ def _run_workers(cfg: EvalConfig, out: Path, units: list[int], todo: list[Episod
                             eps_per_s=f"{n_succ[1] / max(time.time() - t0, 1e-9):.2f}")
 
     def exited(t, rc):
-        d = out / "jobs" / f"task{t}"
+        d = out / "jobs" / t
         logs.pop(t).close()
         merged = [r for k, r in _read_done(d / "episodes.jsonl", quiet=True).items() if k not in done]
         write(merged)
@@ -617,9 +653,14 @@ def _run_workers(cfg: EvalConfig, out: Path, units: list[int], todo: list[Episod
         if rc == 0:
             timings.extend(json.loads((d / "results.json").read_text())["summary"]["timings"])
         else:
-            failures.append(f"task {t} (exit {rc}, log {d / 'log.txt'})")
+            su, ts = units[t]
+            if len(ts) == 1:
+                what = f"task {ts[0]}" if su in (None, cfg.suite) else f"{su} task {ts[0]}"
+            else:
+                what = f"{su} tasks {list(ts)}"
+            failures.append(f"{what} (exit {rc}, log {d / 'log.txt'})")
 
-    run_first_alone(units, cfg.jobs, start, exited, on_poll=progress)
+    run_first_alone(list(units), cfg.jobs, start, exited, on_poll=progress)
     if failures:
         raise RuntimeError(f"evaluation worker(s) failed: {'; '.join(failures)}; their finished episodes are kept "
                            "(rerun with --resume)")
@@ -730,7 +771,16 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
             return (s.suite, "scene " + signatures[(s.suite, s.task)], False)
 
         groups: dict[tuple, list[EpisodeSpec]] = {}
-        units = sorted({s.task for s in todo})
+        first_mergeable: dict[tuple[str, int], str | None] = {}
+        for s in todo if merge and cfg.jobs > 1 and cfg.suite != "libero_plus" else ():
+            if (s.suite, s.task) not in first_mergeable or first_mergeable[(s.suite, s.task)] is None:
+                k = group_key(s)[1]
+                first_mergeable[(s.suite, s.task)] = k if isinstance(k, str) else None
+
+        def merged(suite, task):  # the scene key of a task some of whose episodes may share an env, else None
+            return first_mergeable.get((suite, task))
+
+        units = _worker_units(cfg, todo, merged) if cfg.jobs > 1 else {}
         if cfg.jobs > 1 and len(units) > 1:
             timings = _run_workers(cfg, out, units, todo, done, write, bar, videos_left)
         else:

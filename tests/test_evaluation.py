@@ -223,12 +223,13 @@ def _fake_workers(monkeypatch, tmp_path, crash=()):
     code = """
 import json, sys
 from pathlib import Path
-c = json.loads(Path(sys.argv[1]).read_text()); t = c["tasks"][0]; d = Path(c["out"])
-open(%r, "a").write(f"{t}\\n")
+c = json.loads(Path(sys.argv[1]).read_text()); ts = c["tasks"]; t = ts[0]; d = Path(c["out"])
+open(%r, "a").write((f"{t}" if len(ts) == 1 else f"{c['suite']}:{ts}") + "\\n")
 have = {json.loads(l)["key"] for l in (d / "episodes.jsonl").read_text().splitlines()} if (d / "episodes.jsonl").exists() else set()
-recs = [dict(key=f"{c['suite']}/{t}/none/{e}", suite=c["suite"], task=t, episode=e, init_id=e, axis="none", level=None,
-             params={}, instruction="i", success=(e + t) %% 2 == 0, steps=e + 1, failed=False, reason="r")
-        for e in range(c["episodes_per_task"])]
+suites = ["libero_spatial", "libero_object", "libero_goal", "libero_10"] if c["suite"] == "all" else [c["suite"]]
+recs = [dict(key=f"{su}/{k}/none/{e}", suite=su, task=k, episode=e, init_id=e, axis="none", level=None,
+             params={}, instruction="i", success=(e + k) %% 2 == 0, steps=e + 1, failed=False, reason="r")
+        for su in suites for k in ts for e in range(c["episodes_per_task"])]
 recs = [r for r in recs if r["key"] not in have]
 crash = t in %r
 with open(d / "episodes.jsonl", "a") as f:
@@ -260,6 +261,41 @@ def test_jobs_merge_every_worker_once(tmp_path, monkeypatch, capsys):
     assert res["summary"]["overall"]["episodes"] == 9 and res["summary"]["overall"]["successes"] == 5
     assert sorted(t["task"] for t in res["summary"]["timings"]) == [0, 1, 2]
     assert [v.name for v in (out / "videos").glob("*.mp4")] == ["ep_0.mp4"]  # --video 1: one, moved up
+
+
+def test_worker_units_keep_tasks_of_one_scene_together():
+    """--jobs units: one per task, one for the tasks of a shared scene; a one-task unit first (it
+    runs alone and fills the caches), then the shared-scene units, then the other tasks."""
+    todo = [E.EpisodeSpec(key=f"{su}/{t}/none/0", suite=su, task=t, episode=0, init_id=0, axis="none", level=None,
+                          params={}, instruction="i")
+            for su in ("libero_spatial", "libero_object", "libero_goal") for t in (0, 1, 2)]
+    scene = {"libero_spatial": "S", "libero_goal": "G"}
+    units = E._worker_units(E.EvalConfig(suite="all", jobs=4), todo, lambda su, t: scene.get(su))
+    assert list(units.items()) == [
+        ("libero_object_task0", ("libero_object", (0,))), ("libero_spatial_tasks0-1-2", ("libero_spatial", (0, 1, 2))),
+        ("libero_goal_tasks0-1-2", ("libero_goal", (0, 1, 2))), ("libero_object_task1", ("libero_object", (1,))),
+        ("libero_object_task2", ("libero_object", (2,)))]
+    # nothing shared (or libero_plus): one unit per task id, named as before
+    for cfg in (E.EvalConfig(suite="libero_object", jobs=2), E.EvalConfig(suite="libero_plus", jobs=2)):
+        units = E._worker_units(cfg, todo[3:6], lambda su, t: None)
+        assert list(units.items()) == [(f"task{t}", (None, (t,))) for t in (0, 1, 2)]
+
+
+@needs_sources
+def test_jobs_run_tasks_of_one_scene_in_one_worker(tmp_path, monkeypatch, capsys):
+    started = _fake_workers(monkeypatch, tmp_path)
+    out = tmp_path / "run"
+    args = ["--suite", "all", "--tasks", "0", "1", "--episodes-per-task", "2", "--no-progress", "--jobs", "3"]
+    assert main(args + ["--out", str(out)]) == 0
+    # libero_10's tasks 0 and 1 share LIVING_ROOM_SCENE2; libero_object's tasks all differ
+    lines = started.read_text().splitlines()
+    assert lines[0] == "0"  # libero_object task 0, alone
+    assert sorted(lines[1:]) == sorted(["libero_spatial:[0, 1]", "libero_goal:[0, 1]", "libero_10:[0, 1]", "1"])
+    assert sorted(p.name for p in (out / "jobs").iterdir()) == [
+        "libero_10_tasks0-1", "libero_goal_tasks0-1", "libero_object_task0", "libero_object_task1",
+        "libero_spatial_tasks0-1"]
+    keys = [json.loads(line)["key"] for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert len(keys) == len(set(keys)) == 4 * 2 * 2
 
 
 @needs_sources
