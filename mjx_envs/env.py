@@ -66,7 +66,8 @@ Episode bookkeeping in :class:`State` (all [N])
 
 Several tasks in one env
     ``make(suite, task=[...])`` puts tasks whose ported scenes are identical (``scene_signature``;
-    the ten tasks of libero_spatial share one scene, as do those of libero_goal) into one env: one
+    the ten tasks of libero_spatial share one scene, as do those of libero_goal, and libero_10's
+    tasks 0 and 1) into one env: one
     MJX model, one compilation, one render context, and each world runs its own task
     (``State.task_index``: its init-state rows, its goal predicates, ``env.instructions(state)``).
     A world of such an env evolves as the same world of its task's own env. Layout shifts need equal
@@ -122,8 +123,8 @@ from mjx_envs.predicates import GoalPredicates, compile_goal
 from mjx_envs.scene import POLICY_CAMERAS, PortSettings, build_scene, fixture_placement_arrays, task_scene
 from mjx_envs.tasks import MAX_STEPS, get_task
 
-__all__ = ["LiberoEnv", "State", "EnvParams", "make", "scene_signature", "EpisodeProtocol", "run_episode", "quat2axisangle",
-           "NACONMAX_PER_WORLD", "NJMAX_PER_WORLD", "NUM_WAIT_STEPS", "WAIT_ACTION", "srgb_textures_to_linear"]
+__all__ = ["LiberoEnv", "State", "EnvParams", "make", "scene_signature", "EpisodeProtocol", "run_episode",
+           "quat2axisangle", "NACONMAX_PER_WORLD", "NJMAX_PER_WORLD", "NUM_WAIT_STEPS", "WAIT_ACTION", "srgb_textures_to_linear"]
 
 NACONMAX_PER_WORLD = 512
 NJMAX_PER_WORLD = 2048
@@ -303,7 +304,8 @@ class LiberoEnv:
     MJX-warp. Build with :func:`make`.
 
     ``task`` may be a sequence of task ids whose ported scenes are identical (:func:`scene_signature`:
-    all ten tasks of libero_spatial, and of libero_goal, share theirs; they differ only in the goal,
+    all ten tasks of libero_spatial, all ten of libero_goal, and libero_10's tasks 0 and 1 share
+    theirs; they differ only in the goal,
     the init states and the instruction). The worlds then share one MJX model, one compilation and
     one render context, and each world runs its own task: its init states, its goal predicates, its
     instruction (:meth:`instructions`). ``reset(..., tasks=)`` assigns tasks to worlds (default:
