@@ -392,7 +392,6 @@ class LiberoEnv:
                                      f"{', '.join(bad[:5])}); one env holds only tasks of one scene (e.g. the ten "
                                      f"tasks of libero_spatial, or of libero_goal)")
         self.mj_model, self.info = m, info
-        self.infos = tuple(sc[1] for sc, _ in per_task)
         self.ctl = OSCController(m, osc_config)
         # every task's goal, compiled on its own (identical) model; a world's goal is its task's
         self.task_preds: tuple[GoalPredicates, ...] = tuple(compile_goal(*sc) for sc, _ in per_task)

@@ -17,9 +17,9 @@ already there), ``results.json`` (summary + all episodes, written atomically at 
 
 Tasks whose ported scenes are identical (all ten of libero_spatial, all ten of libero_goal, and
 libero_10's tasks 0 and 1; ``mjx_envs.env.scene_signature``) share one env (``merge_tasks``, on by
-default; ``--no-merge-tasks`` turns it off): one env build and compilation per scene instead of per task, and a batch of
-``--num-worlds`` may hold episodes of several tasks, each world with its own init state, goal and
-instruction. This applies to policies that read only observations and instructions (``zero``,
+default; ``--no-merge-tasks`` turns it off): one env build and compilation per scene instead of
+per task, and a batch of ``--num-worlds`` may hold episodes of several tasks, each world with its
+own init state, goal and instruction. This applies to policies that read only observations and instructions (``zero``,
 ``random``, ``forewam``); ``scripted`` and ``replay`` plan per task, and layout episodes (whose
 placement groups and init rows are per task) keep one env per task. A merged batch draws other
 fixture poses than the same episodes run task by task (its reset key is the batch's).
@@ -755,30 +755,36 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
             os.fsync(fout.fileno())
 
         merge = cfg.merge_tasks and bool(getattr(policy, "multi_task", False))
-        signatures: dict[tuple[str, int], str] = {}
+        scene_keys: dict[tuple[str, int], str] = {}
 
-        def group_key(s: EpisodeSpec) -> tuple:
-            """Episodes with equal keys run in one env: a task's own, or (merge) its scene's."""
+        def scene_key(s: EpisodeSpec) -> str | None:
+            """The key of the scene whose env this episode may share with other tasks' (merge), else None."""
             if not merge or s.init_row is not None or s.axis == "layout" or s.distractors:
-                return (s.suite, s.task, s.distractors)
-            if (s.suite, s.task) not in signatures:
+                return None
+            if (s.suite, s.task) not in scene_keys:
                 import hashlib
 
                 from mjx_envs.env import scene_signature
 
                 sig = scene_signature(*scene_for(s.suite, s.task)[0])
-                signatures[(s.suite, s.task)] = hashlib.sha256(repr(sorted(sig.items())).encode()).hexdigest()
-            return (s.suite, "scene " + signatures[(s.suite, s.task)], False)
+                digest = hashlib.sha256(repr(sorted(sig.items())).encode()).hexdigest()
+                scene_keys[(s.suite, s.task)] = "scene " + digest
+            return scene_keys[(s.suite, s.task)]
+
+        def group_key(s: EpisodeSpec) -> tuple:
+            """Episodes with equal keys run in one env: a task's own, or (merge) its scene's."""
+            k = scene_key(s)
+            return (s.suite, s.task, s.distractors) if k is None else (s.suite, k, False)
 
         groups: dict[tuple, list[EpisodeSpec]] = {}
-        first_mergeable: dict[tuple[str, int], str | None] = {}
-        for s in todo if merge and cfg.jobs > 1 and cfg.suite != "libero_plus" else ():
-            if (s.suite, s.task) not in first_mergeable or first_mergeable[(s.suite, s.task)] is None:
-                k = group_key(s)[1]
-                first_mergeable[(s.suite, s.task)] = k if isinstance(k, str) else None
+        task_scene_key: dict[tuple[str, int], str] = {}  # tasks some of whose episodes may share an env
+        for s in todo if cfg.jobs > 1 and cfg.suite != "libero_plus" else ():
+            k = scene_key(s)
+            if k is not None:
+                task_scene_key.setdefault((s.suite, s.task), k)
 
         def merged(suite, task):  # the scene key of a task some of whose episodes may share an env, else None
-            return first_mergeable.get((suite, task))
+            return task_scene_key.get((suite, task))
 
         units = _worker_units(cfg, todo, merged) if cfg.jobs > 1 else {}
         if cfg.jobs > 1 and len(units) > 1:
