@@ -292,11 +292,17 @@ def scene_signature(m: mujoco.MjModel, info) -> dict[str, str]:
                                 and isinstance(getattr(opt, k), (int, float, np.ndarray))])
     fix = fixture_placement_arrays(m, info)
     for k in ("robot", "objects", "fixtures", "joint_names", "state_sites", "distractors", "distractor_park",
-              "cameras", "policy_cameras"):
+              "cameras", "policy_cameras", "parked"):
         out[f"info.{k}"] = digest(getattr(info, k))
     out["info.state_layout"] = digest(np.asarray(info.qpos_from_libero), np.asarray(info.qvel_from_libero))
     out["info.fixture_placements"] = digest(*[np.asarray(fix[k]) for k in sorted(fix)])
     return out
+
+
+# Parts of a scene signature that may differ between the tasks of one env: a union scene's tasks
+# (scene.build_union_scene) hold other objects of the one model, map their init states onto it
+# their own way and park the rest.
+PER_TASK_PARTS = ("info.objects", "info.state_layout", "info.parked")
 
 
 class LiberoEnv:
@@ -306,7 +312,10 @@ class LiberoEnv:
     ``task`` may be a sequence of task ids whose ported scenes are identical (:func:`scene_signature`:
     all ten tasks of libero_spatial, all ten of libero_goal, and libero_10's tasks 0 and 1 share
     theirs; they differ only in the goal,
-    the init states and the instruction). The worlds then share one MJX model, one compilation and
+    the init states and the instruction), or tasks of one union scene
+    (``scene=[(model, info_k), ...]`` from :func:`mjx_envs.scene.union_scene`: one model holding
+    every task's objects, e.g. all of libero_object's; a world parks the objects its task lacks,
+    out of sight, for the whole episode). The worlds then share one MJX model, one compilation and
     one render context, and each world runs its own task: its init states, its goal predicates, its
     instruction (:meth:`instructions`). ``reset(..., tasks=)`` assigns tasks to worlds (default:
     contiguous blocks, :attr:`world_tasks`). ``scene`` / ``init_states`` are then sequences with one
@@ -386,7 +395,7 @@ class LiberoEnv:
             sig0 = scene_signature(m, info)
             for t, ((mt, it), _) in zip(task_ids[1:], per_task[1:]):
                 sig = scene_signature(mt, it)
-                bad = [k for k in sig0 if sig0[k] != sig[k]]
+                bad = [k for k in sig0 if sig0[k] != sig[k] and k not in PER_TASK_PARTS]
                 if bad:
                     raise ValueError(f"{suite} tasks {task_ids[0]} and {t} have different scenes (they differ in "
                                      f"{', '.join(bad[:5])}); one env holds only tasks of one scene (e.g. the ten "
@@ -414,15 +423,33 @@ class LiberoEnv:
         self._static_geoms = _static_fixture_geoms(m, self._fix["body_id"])
         self._state_geoms = _state_site_geoms(m, info)
 
+        # objects some task of a union scene lacks: parked at their pose by the worlds of that task
+        park = {}
+        for (_, it), _ in per_task:
+            for o, pose in zip(it.parked, it.parked_pose):
+                park.setdefault(o.free_joint, pose)
+        park_j = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j) for j in park]
+        self._park_qadr = np.array([m.jnt_qposadr[j] + np.arange(7) for j in park_j], np.int32).reshape(-1, 7)
+        self._park_dadr = np.array([m.jnt_dofadr[j] + np.arange(6) for j in park_j], np.int32).reshape(-1, 6)
+        self._park_pose = np.array(list(park.values()), np.float64).reshape(-1, 7)
+        self._park_mask = np.array([[j in {o.free_joint for o in it.parked} for j in park]
+                                    for (_, it), _ in per_task], bool).reshape(len(task_ids), len(park))  # [T, P]
+
         rows = np.concatenate([r for _, r in per_task], axis=0)
         self.init_counts = tuple(int(r.shape[0]) for _, r in per_task)
         self.init_offsets = np.concatenate([[0], np.cumsum(self.init_counts)[:-1]]).astype(np.int32)
         self.n_init = min(self.init_counts)  # init ids valid for every task
-        nq_l, nv_l = len(info.qpos_from_libero), len(info.qvel_from_libero)
         qpos = np.tile(m.qpos0, (rows.shape[0], 1))
         qvel = np.zeros((rows.shape[0], m.nv))
-        qpos[:, info.qpos_from_libero] = rows[:, 1:1 + nq_l]
-        qvel[:, info.qvel_from_libero] = rows[:, 1 + nq_l:1 + nq_l + nv_l]
+        for k, (((_, it), r), off) in enumerate(zip(per_task, self.init_offsets)):
+            # each task's LIBERO state layout onto the model (a union scene's tasks differ in it)
+            nq_l, nv_l = len(it.qpos_from_libero), len(it.qvel_from_libero)
+            sl = slice(int(off), int(off) + r.shape[0])
+            qpos[sl, it.qpos_from_libero] = r[:, 1:1 + nq_l]
+            qvel[sl, it.qvel_from_libero] = r[:, 1 + nq_l:1 + nq_l + nv_l]
+            for a, pose, on in zip(self._park_qadr, self._park_pose, self._park_mask[k]):
+                if on:
+                    qpos[sl, a] = pose
 
         # single-world template at init state 0 (a known-good, finite state; buffers for all worlds)
         d = mujoco.MjData(m)
@@ -563,6 +590,8 @@ class LiberoEnv:
         d, cs, od = jax.vmap(world)(state.body_pos, state.body_quat, state.data, state.ctrl, actions)
         if len(self._slot_qadr):
             d = self._pin_parked(d, state.perturb)
+        if len(self._park_qadr):
+            d = self._pin_union_parked(d, state.task_index)
         goal = self.goal_fn(d, state.task_index)
         finite = (jnp.all(jnp.isfinite(d.qpos), axis=1) & jnp.all(jnp.isfinite(d.qvel), axis=1)
                   & jnp.all(jnp.isfinite(od.qpos), axis=1))
@@ -616,6 +645,14 @@ class LiberoEnv:
         qa, da = jnp.asarray(self._slot_qadr), jnp.asarray(self._slot_dadr)
         q = jnp.where(on[..., None], d.qpos[:, qa], pt.distractor_pose.astype(d.qpos.dtype))
         v = jnp.where(on[..., None], d.qvel[:, da], 0.0)
+        return d.replace(qpos=d.qpos.at[:, qa].set(q), qvel=d.qvel.at[:, da].set(v))
+
+    def _pin_union_parked(self, d, task_index: jax.Array):
+        """The objects a world's task lacks (a union scene) back to their parked pose at rest."""
+        on = jnp.asarray(self._park_mask)[task_index]  # [N, P]
+        qa, da = jnp.asarray(self._park_qadr), jnp.asarray(self._park_dadr)
+        q = jnp.where(on[..., None], jnp.asarray(self._park_pose, d.qpos.dtype), d.qpos[:, qa])
+        v = jnp.where(on[..., None], 0.0, d.qvel[:, da])
         return d.replace(qpos=d.qpos.at[:, qa].set(q), qvel=d.qvel.at[:, da].set(v))
 
     @staticmethod

@@ -19,7 +19,10 @@ Tasks whose ported scenes are identical (all ten of libero_spatial, all ten of l
 libero_10's tasks 0 and 1; ``mjx_envs.env.scene_signature``) share one env (``merge_tasks``, on by
 default; ``--no-merge-tasks`` turns it off): one env build and compilation per scene instead of
 per task, and a batch of ``--num-worlds`` may hold episodes of several tasks, each world with its
-own init state, goal and instruction. This applies to policies that read only observations and instructions (``zero``,
+own init state, goal and instruction. Tasks of one arena and fixture set whose objects differ (all
+ten of libero_object, libero_10's tasks 0, 1, 4, 7; ``mjx_envs.scene.union_groups``) share one
+union scene the same way: one model with every task's objects, where each world parks the objects
+its task lacks out of sight. This applies to policies that read only observations and instructions (``zero``,
 ``random``, ``forewam``); ``scripted`` and ``replay`` plan per task, and layout episodes (whose
 placement groups and init rows are per task) keep one env per task. A merged batch draws other
 fixture poses than the same episodes run task by task (its reset key is the batch's).
@@ -712,9 +715,26 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
     # Render only when someone looks: a vision policy, videos, or --render always.
     render = {"always": True, "never": False}.get(cfg.render, getattr(policy, "needs_images", True) or cfg.video > 0)
 
-    from mjx_envs.scene import task_scene
+    from mjx_envs.scene import task_scene, union_groups, union_scene
 
     scenes: dict[tuple[str, int, bool], tuple] = {}  # one scene load per task (and slots), for planning and the env
+    unions: dict[tuple[str, tuple[int, ...]], tuple] = {}  # union scenes, loaded once per group
+    union_of: dict[str, dict[int, tuple[int, ...]]] = {}  # suite -> {task: its union group}
+
+    def union_group(suite, task) -> tuple[int, ...] | None:
+        if suite not in union_of:
+            union_of[suite] = {t: g for g in union_groups(suite, cfg.bundle) for t in g}
+        return union_of[suite].get(task)
+
+    def group_scenes(suite, tasks, key, dist):
+        """(scene, init rows) of each task of a group: from its union scene (key 'union ...'), else its own."""
+        if len(tasks) == 1 or not (isinstance(key, str) and key.startswith("union ")):
+            return [scene_for(suite, t, dist) for t in tasks]  # a lone task runs in its own scene
+        g = union_group(suite, tasks[0])
+        if (suite, g) not in unions:
+            unions[(suite, g)] = union_scene(suite, g, cfg.bundle)
+        (m, infos), rows = unions[(suite, g)]
+        return [((m, infos[g.index(t)]), rows[g.index(t)]) for t in tasks]
     targets_cache: dict[tuple[str, int, bool], P.Targets] = {}
 
     def scene_for(suite, task, distractors=False):
@@ -761,6 +781,9 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
             """The key of the scene whose env this episode may share with other tasks' (merge), else None."""
             if not merge or s.init_row is not None or s.axis == "layout" or s.distractors:
                 return None
+            g = union_group(s.suite, s.task)
+            if g is not None:  # a union scene's tasks: no need to load the task's own scene
+                return f"union {s.suite} {'-'.join(map(str, g))}"
             if (s.suite, s.task) not in scene_keys:
                 import hashlib
 
@@ -793,7 +816,7 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
             for s in todo:
                 groups.setdefault(group_key(s), []).append(s)
         supported: dict[tuple[str, int], tuple[bool, str]] = {}
-        for (suite, _, dist), group in groups.items():
+        for (suite, gkey, dist), group in groups.items():
             for s in group:
                 if (s.suite, s.task) not in supported:
                     supported[(s.suite, s.task)] = (policy.supports(s.suite, s.task) if hasattr(policy, "supports")
@@ -815,8 +838,7 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
             tasks = list(dict.fromkeys(s.task for s in group))
             n = min(cfg.num_worlds, len(group))
             tb = time.time()
-            env = _make_env(cfg, [scene_for(suite, t, dist) for t in tasks], suite, tasks, n, extra, image_size,
-                            render)
+            env = _make_env(cfg, group_scenes(suite, tasks, gkey, dist), suite, tasks, n, extra, image_size, render)
             timing = {"suite": suite, "task": tasks[0], "tasks": tasks, "distractor_slots": len(env.info.distractors),
                       "worlds": n, "episodes": len(group),
                       "env_build_s": round(time.time() - tb, 2), "batch_s": [], "env_steps": 0}
@@ -851,6 +873,8 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
             del env
             for t in tasks:
                 scenes.pop((suite, t, dist), None)
+            if isinstance(gkey, str) and gkey.startswith("union "):
+                unions.pop((suite, union_group(suite, tasks[0])), None)
     bar.close()
     records = list(_read_done(jsonl).values())
     keys = {s.key for s in specs}

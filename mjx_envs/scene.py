@@ -39,6 +39,8 @@ import shutil
 import sys
 import time
 import xml.etree.ElementTree as ET
+from collections.abc import Sequence
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -58,7 +60,12 @@ __all__ = [
     "FixturePlacement",
     "ObjectInfo",
     "build_scene",
+    "build_union_scene",
     "load_scene",
+    "load_union_scene",
+    "union_scene",
+    "union_groups",
+    "union_incompatibility",
     "home_qpos",
     "compose_xml",
     "load_init_state",
@@ -140,6 +147,18 @@ def distractor_park(slot: int, category: str) -> tuple[float, ...]:
     """Parked pose (pos + quat wxyz) of distractor slot ``slot``: at rest orientation."""
     x, y, z = _PARK_XYZ
     return (x + float(slot), y, z) + distractor_rest_quat(category)
+
+
+# Objects of a union scene that a task lacks (build_union_scene) park in a second row, 3 m beside
+# the distractor slots' (still behind the agentview camera and out of every view); unrotated, as
+# the env pins them there.
+_UNION_PARK_DY = 3.0
+
+
+def union_park(slot: int) -> tuple[float, ...]:
+    """Parked pose (pos + quat wxyz) of the ``slot``-th object of a union scene that some task lacks."""
+    x, y, z = _PARK_XYZ
+    return (x + float(slot), y + _UNION_PARK_DY, z, 1.0, 0.0, 0.0, 0.0)
 
 
 # robosuite MUJOCO_NAMED_ATTRIBUTES: attributes that hold names and get the prefix.
@@ -283,6 +302,10 @@ class SceneInfo:
     # maps skip them); parked at ``distractor_park`` [K, 7] (pos + quat wxyz) unless placed
     distractors: tuple[ObjectInfo, ...] = ()
     distractor_park: tuple[tuple[float, ...], ...] = ()
+    # union scenes (build_union_scene): the scene's objects this task lacks, not part of its LIBERO
+    # state layout, parked at ``parked_pose`` [P, 7] (pos + quat wxyz) for the whole episode
+    parked: tuple[ObjectInfo, ...] = ()
+    parked_pose: tuple[tuple[float, ...], ...] = ()
 
     @property
     def init_state_len(self) -> int:
@@ -541,10 +564,11 @@ def _fixture_placements(problem: Problem, arena: ArenaSpec, objs: dict[str, _Obj
     return out
 
 
-def compose_xml(problem: Problem, distractors: bool = False) -> tuple[str, dict]:
+def compose_xml(problem: Problem, distractors: bool = False, parked: Sequence[str] = ()) -> tuple[str, dict]:
     """The full MJCF of a task (absolute asset paths, LIBERO's fixture XML-default poses) and
     composition facts (objects, fixtures, placements; ``distractors``: the parked distractor
-    slots, appended last so that LIBERO's joints keep their qpos addresses)."""
+    slots, appended last so that LIBERO's joints keep their qpos addresses). ``parked``: objects
+    (of a union problem) whose bodies start at :func:`union_park` poses, in this order."""
     arena = arena_for(problem.problem_name)
     world = ET.fromstring(_BASE_XML)
     arena_xml = _arena(arena, problem)
@@ -559,6 +583,10 @@ def compose_xml(problem: Problem, distractors: bool = False) -> tuple[str, dict]
     _merge(world, arena_xml, world.find("worldbody"))
     _merge(world, robot_xml, world.find("worldbody"))
     ordered = [o for o in objs.values() if not o.is_fixture] + [o for o in objs.values() if o.is_fixture]
+    for i, name in enumerate(parked):
+        park = union_park(i)
+        objs[name].body.set("pos", _fmt(park[:3]))
+        objs[name].body.set("quat", _fmt(park[3:]))
     for o in ordered:
         _merge_assets(world, o.xml)
         world.find("worldbody").append(o.body)
@@ -833,23 +861,13 @@ def build_scene(suite: str, task_id: int, *, settings: PortSettings | None = Non
     problem = task.problem()
     key = _cache_key(suite, task_id, task.bddl_path().read_text(), settings)
     out_dir = sources.cache_dir() / "scenes" / key
-    scene_xml, stats_file, info_file = out_dir / "scene.xml", out_dir / "port_stats.json", out_dir / "scene_info.json"
+    scene_xml, info_file = out_dir / "scene.xml", out_dir / "scene_info.json"
     if settings.cache and scene_xml.exists() and info_file.exists():
         return load_scene(out_dir, pedestal_collision=settings.pedestal_collision)
     xml, facts = compose_xml(problem, settings.distractors)
     if settings.background_bank:
         xml = _add_background_bank(xml)
-    if not (settings.cache and scene_xml.exists() and stats_file.exists()):
-        tmp = out_dir.with_name(out_dir.name + f".tmp{os.getpid()}")
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir(parents=True)
-        _log(f"porting {suite} task {task_id} -> {out_dir}")
-        stats = _port(xml, tmp, settings)
-        (tmp / "port_stats.json").write_text(json.dumps(stats, indent=1))
-        shutil.rmtree(out_dir, ignore_errors=True)
-        tmp.rename(out_dir)
-        _log(f"ported: {stats}")
-    stats = json.loads(stats_file.read_text())
+    stats = _port_cached(xml, out_dir, settings, f"{suite} task {task_id}")
     prefixes = tuple(f"{o.name}_" for o in facts["objects"] + facts["distractors"])
     candidates = tuple(site for o in facts["objects"] if (site := _state_site(o)))
     model, xml_frames = _load_model(scene_xml, facts["placements"], facts["arena"].mounted, prefixes, True,
@@ -861,12 +879,29 @@ def build_scene(suite: str, task_id: int, *, settings: PortSettings | None = Non
     return load_scene(out_dir, pedestal_collision=False)
 
 
+def _port_cached(xml: str, out_dir: Path, settings: PortSettings, label: str) -> dict:
+    """Port a composed MJCF into ``out_dir`` (atomically: a temporary folder renamed) unless the
+    cache holds it. Returns the port stats."""
+    scene_xml, stats_file = out_dir / "scene.xml", out_dir / "port_stats.json"
+    if not (settings.cache and scene_xml.exists() and stats_file.exists()):
+        tmp = out_dir.with_name(out_dir.name + f".tmp{os.getpid()}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        _log(f"porting {label} -> {out_dir}")
+        stats = _port(xml, tmp, settings)
+        (tmp / "port_stats.json").write_text(json.dumps(stats, indent=1))
+        shutil.rmtree(out_dir, ignore_errors=True)
+        tmp.rename(out_dir)
+        _log(f"ported: {stats}")
+    return json.loads(stats_file.read_text())
+
+
 def _scene_folder_spec(scene_dir: str | Path, pedestal_collision: bool):
     """(spec with the load-time edits, fixture XML frames, SceneInfo) of a ported scene folder."""
     scene_dir = Path(scene_dir)
     d = json.loads((scene_dir / "scene_info.json").read_text())
     info = _info_from_dict(d, str(scene_dir / "scene.xml"))
-    prefixes = tuple(f"{o.name}_" for o in info.objects + info.fixtures + info.distractors)
+    prefixes = tuple(f"{o.name}_" for o in info.objects + info.fixtures + info.distractors + info.parked)
     spec, frames = _load_spec(scene_dir / "scene.xml", info.fixture_placements, info.robot == "MountedPanda",
                               prefixes, pedestal_collision, xml_frames=d["xml_frames"],
                               state_sites=tuple(site for _, _, site in info.state_sites))
@@ -931,6 +966,212 @@ def task_scene(suite: str, task: int, bundle: str | Path | None = None, *, distr
                          "re-export the bundle with `python bench/env_throughput.py export-bundle`)")
     register_bundle_bddl(bundle, suite, task)
     return load_scene(sub), np.load(d / "init_states.npy")
+
+
+# ==============================================================================================
+# Union scenes: tasks of one arena and one set of fixtures whose objects differ share one model
+# ==============================================================================================
+STOVE_OBJECTS_NOTE = "stoves (state sites) must be fixtures of every task"
+
+
+def _fixture_regions(problem: Problem) -> dict[str, tuple]:
+    """{fixture: (region ranges, yaw)} of the fixtures that LIBERO re-places at every reset."""
+    regions = {r.name: r for r in problem.regions}
+    fixtures = {n for n, _ in problem.fixtures}
+    return {p[1]: (regions[p[2]].ranges, regions[p[2]].yaw_rotation) for p in problem.init
+            if p[0] == "on" and len(p) == 3 and p[1] in fixtures and p[2] in regions}
+
+
+def union_incompatibility(problems: Sequence[Problem]) -> str | None:
+    """Why these tasks' objects cannot share one union scene (:func:`build_union_scene`), or None.
+    They need one arena, the same fixtures re-placed from the same regions, one category per
+    object name, free (parkable) objects wherever the object sets differ, no stove among them, and
+    the same geometry for every same-named zone that a goal reads."""
+    p0 = problems[0]
+    for p in problems[1:]:
+        if p.problem_name != p0.problem_name:
+            return f"arenas differ ({p0.problem_name} vs {p.problem_name})"
+        if sorted(p.fixtures) != sorted(p0.fixtures):
+            return f"fixtures differ ({sorted(p0.fixtures)} vs {sorted(p.fixtures)})"
+        if _fixture_regions(p) != _fixture_regions(p0):
+            return "fixtures are placed from different regions"
+    cats: dict[str, str] = {}
+    for p in problems:
+        for n, c in p.objects:
+            if cats.setdefault(n, c) != c:
+                return f"object {n} is a {cats[n]} in one task and a {c} in another"
+    common = set.intersection(*[{n for n, _ in p.objects} for p in problems])
+    for n, c in cats.items():
+        if n not in common and (c in NO_FREE_JOINT or c in STOVE_CATEGORIES):
+            return f"object {n} ({c}) is missing from some tasks and cannot be parked ({STOVE_OBJECTS_NOTE})"
+    zones: dict[str, object] = {}
+    for p in problems:
+        for r in p.regions:
+            zones.setdefault(r.name, r)
+    for p in problems:
+        used = {a for atom in p.goal for a in atom[1:]}
+        for r in p.regions:
+            if r.name in used and zones[r.name] != r:
+                return f"goal region {r.name} has other ranges in another task"
+    return None
+
+
+def union_problem(problems: Sequence[Problem]) -> tuple[Problem, tuple[str, ...]]:
+    """(the union of compatible problems, the names of the objects some task lacks). Objects: the
+    first task's, then the others' new ones in order of appearance; regions: every name once (the
+    first task's geometry wins); fixtures, init and goal: the first task's."""
+    objects = list(problems[0].objects)
+    regions = {r.name: r for r in problems[0].regions}
+    for p in problems[1:]:
+        objects += [o for o in p.objects if o not in objects]
+        for r in p.regions:
+            regions.setdefault(r.name, r)
+    common = set.intersection(*[set(p.objects) for p in problems])
+    parked = tuple(n for n, c in objects if (n, c) not in common)
+    up = dataclasses.replace(problems[0], objects=tuple(objects), regions=tuple(regions.values()))
+    return up, parked
+
+
+def union_groups(suite: str, bundle: str | Path | None = None) -> tuple[tuple[int, ...], ...]:
+    """The task groups of ``suite`` (two or more tasks each) that share a union scene: tasks of one
+    arena and one set of fixtures whose objects differ (all of libero_object; libero_10's living-room
+    tasks but task 6, whose goal zone another task's zone of the same name would displace). Suites whose tasks all have one scene
+    (libero_spatial, libero_goal) have none: their tasks share the scene itself. ``bundle``: read
+    the tasks' BDDL from it."""
+    from mjx_envs.tasks import get_suite
+
+    ids = [t.task_id for t in get_suite(suite)]
+    if bundle is not None:
+        for t in ids:
+            register_bundle_bddl(bundle, suite, t)
+    problems = {t: get_task(suite, t).problem() for t in ids}
+    groups: dict[tuple, list[int]] = {}
+    for t in ids:
+        p = problems[t]
+        key = (p.problem_name, tuple(sorted(p.fixtures)), repr(sorted(_fixture_regions(p).items())))
+        groups.setdefault(key, []).append(t)
+    out = []
+    for g in groups.values():
+        subs: list[list[int]] = []  # greedy: each task joins the first subgroup it is compatible with
+        for t in g:
+            for sub in subs:
+                if union_incompatibility([problems[u] for u in sub + [t]]) is None:
+                    sub.append(t)
+                    break
+            else:
+                subs.append([t])
+        for sub in subs:
+            if len(sub) > 1 and len({tuple(sorted(problems[t].objects)) for t in sub}) > 1:
+                out.append(tuple(sub))
+    return tuple(out)
+
+
+def _union_key(suite: str, task_ids: Sequence[int], settings: PortSettings) -> str:
+    blob = json.dumps({
+        "port": PORT_VERSION, "union": True, "suite": suite, "tasks": list(task_ids),
+        "bddl": [hashlib.sha256(get_task(suite, t).bddl_path().read_text().encode()).hexdigest() for t in task_ids],
+        "sources": sources.source_fingerprint(), "settings": settings.cache_fields(), "mujoco": mujoco.__version__,
+    }, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:20]
+
+
+def build_union_scene(suite: str, task_ids: Sequence[int], *, settings: PortSettings | None = None
+                      ) -> tuple[mujoco.MjModel, tuple[SceneInfo, ...]]:
+    """One model holding the objects of all ``task_ids`` (compatible tasks: :func:`union_incompatibility`)
+    and one :class:`SceneInfo` per task, whose ``parked`` objects (those the task lacks) start at
+    :func:`union_park` poses, out of every view; the env pins them there. A task's info maps its
+    LIBERO init states onto the model by joint name, so that each world of a
+    ``make(suite, task=task_ids, scene=...)`` env starts and runs as in the task's own scene.
+    Ported and cached like :func:`build_scene` (needs the LIBERO sources)."""
+    settings = settings or PortSettings()
+    if settings.distractors:
+        raise ValueError("union scenes have no distractor slots (the layout perturbation runs one task per env)")
+    task_ids = tuple(int(t) for t in task_ids)
+    if len(task_ids) < 2 or len(set(task_ids)) != len(task_ids):
+        raise ValueError(f"a union scene needs two or more distinct task ids, got {list(task_ids)}")
+    tasks = [get_task(suite, t) for t in task_ids]
+    problems = [t.problem() for t in tasks]
+    why = union_incompatibility(problems)
+    if why:
+        raise ValueError(f"{suite} tasks {list(task_ids)} cannot share a union scene: {why}")
+    key = _union_key(suite, task_ids, settings)
+    out_dir = sources.cache_dir() / "scenes" / key
+    if settings.cache and (out_dir / "union_info.json").exists():
+        return load_union_scene(out_dir, pedestal_collision=settings.pedestal_collision)
+    up, parked = union_problem(problems)
+    xml, facts = compose_xml(up, parked=parked)
+    if settings.background_bank:
+        xml = _add_background_bank(xml)
+    stats = _port_cached(xml, out_dir, settings, f"{suite} tasks {list(task_ids)} (union)")
+    scene_xml = out_dir / "scene.xml"
+    objs = {o.name: o for o in facts["objects"]}
+    prefixes = tuple(f"{n}_" for n in objs)
+    candidates = tuple(site for o in facts["objects"] if (site := _state_site(o)))
+    model, xml_frames = _load_model(scene_xml, facts["placements"], facts["arena"].mounted, prefixes, True,
+                                    state_sites=tuple(name for _, _, name in candidates))
+    infos = []
+    for task, prob in zip(tasks, problems):
+        own = [objs[n] for n, _ in prob.objects] + [objs[n] for n, _ in prob.fixtures if n in objs]
+        off = [objs[n] for n in parked if n not in {m for m, _ in prob.objects}]
+        tf = {"arena": facts["arena"], "objects": own, "placements": facts["placements"], "distractors": []}
+        infos.append(_scene_info(task, prob, model, tf, str(scene_xml), key, stats, parked=off,
+                                 model_regions={r.name: r for r in up.regions}))
+    (out_dir / "scene_info.json").write_text(json.dumps(_info_to_dict(infos[0], xml_frames), indent=1))
+    tmp = out_dir / f"union_info.json.tmp{os.getpid()}"
+    tmp.write_text(json.dumps({"suite": suite, "tasks": list(task_ids),
+                               "infos": [_info_to_dict(i, xml_frames) for i in infos]}, indent=1))
+    os.replace(tmp, out_dir / "union_info.json")
+    if settings.pedestal_collision:
+        return model, tuple(infos)
+    return load_union_scene(out_dir, pedestal_collision=False)
+
+
+def load_union_scene(scene_dir: str | Path, *, pedestal_collision: bool = True
+                     ) -> tuple[mujoco.MjModel, tuple[SceneInfo, ...]]:
+    """Load a ported union scene folder (:func:`build_union_scene`): (model, one SceneInfo per task)."""
+    scene_dir = Path(scene_dir)
+    f = scene_dir / "union_info.json"
+    if not f.exists():
+        raise ValueError(f"{scene_dir}: no union_info.json (not a union scene; build it with build_union_scene)")
+    model, _ = load_scene(scene_dir, pedestal_collision=pedestal_collision)
+    d = json.loads(f.read_text())
+    return model, tuple(_info_from_dict(i, str(scene_dir / "scene.xml")) for i in d["infos"])
+
+
+def union_dir(bundle: str | Path, suite: str, task_ids: Sequence[int]) -> Path:
+    """A union scene's folder in a scene bundle."""
+    return Path(bundle) / f"{suite}_union{'-'.join(str(int(t)) for t in task_ids)}"
+
+
+def export_bundle_union(bundle: str | Path, suite: str, task_ids: Sequence[int]) -> Path:
+    """Copy a union scene into the bundle (``<suite>_union<t0-t1-..>/scene``); the tasks' init
+    states and BDDL come from their own folders (:func:`export_bundle_task`)."""
+    _, infos = build_union_scene(suite, task_ids)
+    dst = union_dir(bundle, suite, task_ids)
+    shutil.rmtree(dst, ignore_errors=True)
+    shutil.copytree(Path(infos[0].scene_xml).parent, dst / "scene")
+    return dst
+
+
+def union_scene(suite: str, task_ids: Sequence[int], bundle: str | Path | None = None
+                ) -> tuple[tuple[mujoco.MjModel, tuple[SceneInfo, ...]], list[np.ndarray]]:
+    """((model, infos), [init states of each task]) of a union group (:func:`union_groups`): ported
+    from the LIBERO sources (cached), or read from a bundle (:func:`export_bundle_union`)."""
+    task_ids = tuple(int(t) for t in task_ids)
+    if bundle is None:
+        return build_union_scene(suite, task_ids), [np.asarray(get_task(suite, t).init_states()) for t in task_ids]
+    d = union_dir(bundle, suite, task_ids)
+    if not (d / "scene").exists():
+        raise ValueError(f"bundle {bundle}: no {d.name}/scene/ (the union scene of {suite} tasks {list(task_ids)}; "
+                         "re-export the bundle with `python bench/env_throughput.py export-bundle --all-tasks`)")
+    rows = []
+    for t in task_ids:
+        td = bundle_dir(bundle, suite, t)
+        if not (td / "init_states.npy").exists():
+            raise ValueError(f"bundle {bundle}: no {td.name}/init_states.npy")
+        register_bundle_bddl(bundle, suite, t)
+        rows.append(np.load(td / "init_states.npy"))
+    return load_union_scene(d / "scene"), rows
 
 
 def register_bundle_bddl(bundle: str | Path, suite: str, task: int) -> None:
@@ -1034,7 +1275,7 @@ def _tuplify(x):
 
 def _info_to_dict(info: SceneInfo, xml_frames: dict) -> dict:
     d = {f: getattr(info, f) for f in info.__dataclass_fields__}
-    for f in ("objects", "fixtures", "regions", "fixture_placements", "distractors"):
+    for f in ("objects", "fixtures", "regions", "fixture_placements", "distractors", "parked"):
         d[f] = [{k: getattr(o, k) for k in o.__dataclass_fields__} for o in d[f]]
     d["qpos_from_libero"] = info.qpos_from_libero.tolist()
     d["qvel_from_libero"] = info.qvel_from_libero.tolist()
@@ -1045,11 +1286,11 @@ def _info_to_dict(info: SceneInfo, xml_frames: dict) -> dict:
 
 def _info_from_dict(d: dict, scene_xml: str) -> SceneInfo:
     kinds = {"objects": ObjectInfo, "fixtures": ObjectInfo, "regions": RegionInfo, "fixture_placements": FixturePlacement,
-             "distractors": ObjectInfo}
+             "distractors": ObjectInfo, "parked": ObjectInfo}
     kw = {}
     for f in SceneInfo.__dataclass_fields__:
-        if f not in d and f in ("distractors", "distractor_park"):
-            continue  # scenes ported before distractor slots existed have none
+        if f not in d and f in ("distractors", "distractor_park", "parked", "parked_pose"):
+            continue  # scenes ported before distractor slots (or union scenes) existed have none
         v = d[f]
         if f in kinds:
             v = tuple(kinds[f](**{k: _tuplify(x) for k, x in o.items()}) for o in v)
@@ -1097,7 +1338,12 @@ def _subtree_bodies(model: mujoco.MjModel, root: int) -> list[int]:
     return out
 
 
-def _scene_info(task, problem: Problem, model, facts, scene_xml: str, key: str, stats: dict) -> SceneInfo:
+def _scene_info(task, problem: Problem, model, facts, scene_xml: str, key: str, stats: dict,
+                parked: Sequence[_Obj] = (), model_regions: dict | None = None) -> SceneInfo:
+    """The SceneInfo of ``task`` in ``model``. ``facts["objects"]``: the task's objects then fixtures,
+    in LIBERO's order. Union scenes (:func:`build_union_scene`): ``parked`` = the model's objects
+    the task lacks; ``model_regions`` = {name: Region} of the zones the model holds (a task's zone
+    that another task's same-named zone displaced is 'absent' for it)."""
     def name(obj, i):
         return mujoco.mj_id2name(model, obj, i) or ""
 
@@ -1117,7 +1363,8 @@ def _scene_info(task, problem: Problem, model, facts, scene_xml: str, key: str, 
     site_names = {name(mujoco.mjtObj.mjOBJ_SITE, s) for s in range(model.nsite)}
     for r in problem.regions:
         kind = "zone" if arena.workspace in r.name else "site"
-        if r.name not in site_names:  # BDDL leftovers (target not in the scene): LIBERO ignores them
+        displaced = model_regions is not None and kind == "zone" and model_regions.get(r.name) != r
+        if r.name not in site_names or displaced:  # BDDL leftovers (target not in the scene): LIBERO ignores them
             if any(r.name in atom[1:] for atom in problem.goal):
                 raise ValueError(f"goal region {r.name} has no site in the composed model")
             kind = "absent"
@@ -1125,8 +1372,13 @@ def _scene_info(task, problem: Problem, model, facts, scene_xml: str, key: str, 
                                   r.yaw_rotation))
     joint_names = tuple(name(mujoco.mjtObj.mjOBJ_JOINT, j) for j in range(model.njnt))
     extra = [info_for(o) for o in facts.get("distractors", ())]
-    slot_joints = {j for o in extra for j in o.joints}
-    qmap, vmap = qpos_maps_from_layout(model, [e for e in _own_layout(model) if e[0] not in slot_joints])
+    off = [info_for(o) for o in parked]
+    slot_joints = {j for o in extra + off for j in o.joints}
+    if off:  # a union scene: LIBERO's layout of this task is its own objects' order, not the model's
+        layout = _task_layout(model, objs, slot_joints)
+    else:
+        layout = [e for e in _own_layout(model) if e[0] not in slot_joints]
+    qmap, vmap = qpos_maps_from_layout(model, layout)
     return SceneInfo(
         suite=task.suite, task_id=task.task_id, task_name=task.name, language=task.language,
         bddl_language=problem.language, problem_name=problem.problem_name, robot=arena.robot_class,
@@ -1140,7 +1392,31 @@ def _scene_info(task, problem: Problem, model, facts, scene_xml: str, key: str, 
         state_sites=tuple(site for o in objs if (site := _state_site(o)) and site[2] in o.sites),
         port_stats=stats, distractors=tuple(extra),
         distractor_park=tuple(distractor_park(i, o.category) for i, o in enumerate(extra)),
+        parked=tuple(off), parked_pose=tuple(_parked_pose(model, o) for o in off),
     )
+
+
+def _parked_pose(model, o: ObjectInfo) -> tuple[float, ...]:
+    """The pose (pos + quat wxyz) a parked object's free joint holds in ``model`` (qpos0)."""
+    j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, o.free_joint)
+    a = model.jnt_qposadr[j]
+    return tuple(float(x) for x in model.qpos0[a:a + 7])
+
+
+def _task_layout(model, objs: Sequence[ObjectInfo], skip: set[str]) -> list[tuple[str, int, int]]:
+    """LIBERO's joint layout [(joint name, qposadr, dofadr)] of a task composed of ``objs`` (its
+    objects then fixtures, LIBERO's order) from ``model``, whose bodies may come in another order
+    or include other objects (joints in ``skip``): the joints of no object first (the robot), in
+    model order, then each object's joints; LIBERO's addresses by accumulating the joint sizes."""
+    owned = {j for o in objs for j in o.joints} | set(skip)
+    names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in range(model.njnt)]
+    order = [n for n in names if n not in owned] + [j for o in objs for j in o.joints]
+    out, qa, da = [], 0, 0
+    for n in order:
+        t = mujoco.mjtJoint(model.jnt_type[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)])
+        out.append((n, qa, da))
+        qa, da = qa + _JNT_NQ[t], da + _JNT_NV[t]
+    return out
 
 
 _JNT_NQ = {mujoco.mjtJoint.mjJNT_FREE: 7, mujoco.mjtJoint.mjJNT_BALL: 4,

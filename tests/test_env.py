@@ -439,6 +439,86 @@ def test_tasks_of_different_scenes_or_bad_task_ids_are_refused(env, goal_pair):
         expert.ScriptedExpert(goal_pair)
 
 
+# ----------------------------------------------------------------------------------------------
+# a union scene: tasks whose objects differ in one model (libero_object 0: the alphabet soup into
+# the basket; 5: the tomato sauce), each world parking the objects its task lacks
+# ----------------------------------------------------------------------------------------------
+@needs_sources
+def test_union_scene_worlds_run_as_in_their_tasks_own_scenes():
+    from mjx_envs.objects import libero_free_qpos_index
+    from mjx_envs.scene import union_groups, union_scene
+
+    assert union_groups("libero_object") == (tuple(range(10)),)
+    assert union_groups("libero_goal") == () and union_groups("libero_spatial") == ()
+    (m, infos), rows = union_scene("libero_object", range(10))
+    assert [i.task_id for i in infos] == list(range(10))
+    # every object of the suite once; each task parks the ones it lacks
+    names = {o.name for i in infos for o in i.objects}
+    for i in infos:
+        assert {o.name for o in i.objects} | {o.name for o in i.parked} == names
+        assert not {o.name for o in i.objects} & {o.name for o in i.parked}
+    ue = mjx_envs.make("libero_object", task=[0, 5], num_worlds=2, image_size=32, randomize_fixtures=False,
+                       scene=[(m, infos[0]), (m, infos[5])], init_states=[rows[0], rows[5]])
+    own = mjx_envs.make("libero_object", task=5, num_worlds=1, image_size=32, randomize_fixtures=False)
+    s, o = ue.reset(0, [3, 3])
+    s1, o1 = own.reset(0, [3])
+
+    def poses(e, st, w, objs):
+        ids = [mujoco.mj_name2id(e.mj_model, mujoco.mjtObj.mjOBJ_BODY, x.body) for x in objs]
+        return np.asarray(st.data.xpos[w])[ids], np.asarray(st.data.xquat[w])[ids]
+
+    def parked_z(st, w, info):
+        return [float(st.data.qpos[w][ue.mj_model.jnt_qposadr[mujoco.mj_name2id(
+            ue.mj_model, mujoco.mjtObj.mjOBJ_JOINT, x.free_joint)] + 2]) for x in info.parked]
+
+    # world 0: task 0's objects where its LIBERO init row puts them (the k-th free object's 7 qpos)
+    for k, x in enumerate(infos[0].objects):
+        a = ue.mj_model.jnt_qposadr[mujoco.mj_name2id(ue.mj_model, mujoco.mjtObj.mjOBJ_JOINT, x.free_joint)]
+        i = libero_free_qpos_index(k)
+        np.testing.assert_allclose(np.asarray(s.data.qpos[0])[a:a + 7], rows[0][3, i:i + 7], atol=1e-6)
+    act = np.random.default_rng(0).uniform(-1, 1, (6, 1, 7)).astype(np.float32)
+    for a in act:
+        for cam in ("agentview_image", "robot0_eye_in_hand_image"):
+            # the parked objects are out of every view: the images are the task's own scene's
+            assert np.abs(o[cam][1].astype(int) - o1[cam][0].astype(int)).max() <= 2, cam
+        # world 1 runs as task 5 in its own scene (same bodies, the others far away)
+        for got, want in zip(poses(ue, s, 1, own.info.objects), poses(own, s1, 0, own.info.objects)):
+            np.testing.assert_allclose(got, want, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(s.data.qpos[1])[ue.ctl.idx.arm_qpos],
+                                   np.asarray(s1.data.qpos[0])[own.ctl.idx.arm_qpos], atol=1e-6)
+        s, o = ue.step(s, np.concatenate([a, a]))
+        s1, o1 = own.step(s1, a)
+    for w, i in ((0, infos[0]), (1, infos[5])):  # pinned at the park, no drift
+        assert len(i.parked) == 4 and all(abs(z - 4.0) < 1e-9 for z in parked_z(s, w, i))
+    assert ue.instructions(s) == [infos[0].language, infos[5].language]
+    # the goal is the world's task's: the alphabet soup in the basket is task 0's goal only
+    soup = ue.mj_model.jnt_qposadr[mujoco.mj_name2id(ue.mj_model, mujoco.mjtObj.mjOBJ_JOINT, "alphabet_soup_1_joint0")]
+    site = mujoco.mj_name2id(ue.mj_model, mujoco.mjtObj.mjOBJ_SITE, "basket_1_contain_region")
+    for tasks, want in (([0, 5], [True, False]), ([5, 0], [False, True])):
+        s, _ = ue.reset(0, [3, 3], tasks=tasks)
+        q = s.data.qpos.at[:, soup:soup + 3].set(s.data.site_xpos[:, site] + jnp.asarray([0.0, 0.0, 0.03]))
+        s2, _ = ue.step(s.replace(data=s.data.replace(qpos=q, qvel=jnp.zeros_like(s.data.qvel))), WAIT)
+        assert np.asarray(s2.goal).tolist() == want
+    # layout shifts move placement groups of one task: refused for a union env
+    pt = ue.nominal_perturbation()
+    with pytest.raises(ValueError, match="layout shifts need an env of one task"):
+        ue.reset(0, [0, 0], perturb=pt.replace(shift=pt.shift + 0.01))
+
+
+@needs_sources
+def test_union_scene_refuses_incompatible_tasks():
+    from mjx_envs.scene import build_union_scene, union_groups
+
+    with pytest.raises(ValueError, match="arenas differ"):
+        build_union_scene("libero_10", [2, 5])
+    with pytest.raises(ValueError, match="goal region living_room_table_plate_right_region"):
+        build_union_scene("libero_10", [4, 6])
+    with pytest.raises(ValueError, match="two or more distinct"):
+        build_union_scene("libero_object", [3, 3])
+    # libero_10's living-room tasks but 6 (its goal zone differs from task 4's), and no others
+    assert union_groups("libero_10") == ((0, 1, 4, 7),)
+
+
 @needs_sources
 def test_overflow_flag_fails_world(env, rollout):
     """A contact/constraint overflow bit set by MJX-warp (here injected into world 1's sticky

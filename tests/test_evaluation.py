@@ -201,6 +201,25 @@ def test_tasks_of_one_scene_run_in_one_env(tmp_path):
     assert [(t["tasks"], t["worlds"]) for t in tim] == [([0], 2), ([7], 2)]
 
 
+@needs_sources
+def test_tasks_of_one_union_scene_run_in_one_env(tmp_path):
+    """libero_object's tasks differ in their objects: they share one union-scene env (each world
+    parks the objects its task lacks); --no-merge-tasks gives the same records, one env per task."""
+    args = ["--suite", "libero_object", "--tasks", "2", "6", "--episodes-per-task", "1", "--num-worlds", "2",
+            "--max-steps", "3", "--wait-steps", "1", "--no-progress", "--policy", "zero", "--render", "never"]
+    assert main(args + ["--out", str(tmp_path / "m")]) == 0
+    res = json.loads((tmp_path / "m" / "results.json").read_text())
+    assert [(t["tasks"], t["worlds"]) for t in res["summary"]["timings"]] == [([2, 6], 2)]
+    assert main(args + ["--out", str(tmp_path / "s"), "--no-merge-tasks"]) == 0
+    sep = json.loads((tmp_path / "s" / "results.json").read_text())
+    assert [(t["tasks"], t["worlds"]) for t in sep["summary"]["timings"]] == [([2], 1), ([6], 1)]
+
+    def recs(r):
+        return sorted((e["key"], e["task_name"], e["instruction"], e["steps"], e["success"], e["failed"])
+                      for e in r["episodes"])
+    assert recs(res) == recs(sep) and len(recs(res)) == 2
+
+
 def test_scripted_policy_skips_unsupported_tasks(tmp_path, capsys, monkeypatch):
     """A task the scripted expert has no plan for is recorded as skipped with the reason (every task
     of the four suites has one since 2026-12-18, so the expert's answer is replaced here)."""
@@ -245,8 +264,9 @@ if c["video"]:
     return started
 
 
+# one worker per task (--no-merge-tasks: libero_object's tasks would share one union-scene worker)
 JOBS = ["--suite", "libero_object", "--tasks", "0", "1", "2", "--episodes-per-task", "3", "--no-progress",
-        "--jobs", "2"]
+        "--jobs", "2", "--no-merge-tasks"]
 
 
 @needs_sources
@@ -285,17 +305,19 @@ def test_worker_units_keep_tasks_of_one_scene_together():
 def test_jobs_run_tasks_of_one_scene_in_one_worker(tmp_path, monkeypatch, capsys):
     started = _fake_workers(monkeypatch, tmp_path)
     out = tmp_path / "run"
-    args = ["--suite", "all", "--tasks", "0", "1", "--episodes-per-task", "2", "--no-progress", "--jobs", "3"]
+    args = ["--suite", "all", "--tasks", "0", "1", "3", "--episodes-per-task", "2", "--no-progress", "--jobs", "3"]
     assert main(args + ["--out", str(out)]) == 0
-    # libero_10's tasks 0 and 1 share LIVING_ROOM_SCENE2; libero_object's tasks all differ
+    # libero_spatial's and libero_goal's tasks share their scene; libero_object's, and libero_10's
+    # 0 and 1, a union scene; libero_10's task 3 (KITCHEN_SCENE4) has its own
     lines = started.read_text().splitlines()
-    assert lines[0] == "0"  # libero_object task 0, alone
-    assert sorted(lines[1:]) == sorted(["libero_spatial:[0, 1]", "libero_goal:[0, 1]", "libero_10:[0, 1]", "1"])
+    assert lines[0] == "3"  # libero_10 task 3, alone
+    assert sorted(lines[1:]) == sorted(["libero_spatial:[0, 1, 3]", "libero_goal:[0, 1, 3]",
+                                        "libero_object:[0, 1, 3]", "libero_10:[0, 1]"])
     assert sorted(p.name for p in (out / "jobs").iterdir()) == [
-        "libero_10_tasks0-1", "libero_goal_tasks0-1", "libero_object_task0", "libero_object_task1",
-        "libero_spatial_tasks0-1"]
+        "libero_10_task3", "libero_10_tasks0-1", "libero_goal_tasks0-1-3", "libero_object_tasks0-1-3",
+        "libero_spatial_tasks0-1-3"]
     keys = [json.loads(line)["key"] for line in (out / "episodes.jsonl").read_text().splitlines()]
-    assert len(keys) == len(set(keys)) == 4 * 2 * 2
+    assert len(keys) == len(set(keys)) == 4 * 3 * 2
 
 
 @needs_sources
@@ -322,7 +344,7 @@ def test_jobs_failed_worker_keeps_the_rest_and_resumes(tmp_path, monkeypatch, ca
 def test_jobs_runs_real_workers_like_one_process(tmp_path, capsys):
     """Two real workers (zero policy, 1 world, 2 steps) give the records of the one-process run."""
     args = ["--suite", "libero_object", "--tasks", "0", "1", "--episodes-per-task", "1", "--num-worlds", "1",
-            "--max-steps", "2", "--wait-steps", "1", "--no-progress", "--policy", "zero"]
+            "--max-steps", "2", "--wait-steps", "1", "--no-progress", "--policy", "zero", "--no-merge-tasks"]
     assert main(args + ["--out", str(tmp_path / "par"), "--jobs", "2"]) == 0
     assert main(args + ["--out", str(tmp_path / "ser")]) == 0
 
