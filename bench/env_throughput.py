@@ -41,11 +41,19 @@ SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 
 
 def export_bundle(out: Path, suites=SUITES, tasks=(0,)) -> None:
-    """Copy each task's ported scene folder and its init states into `out/<suite>_task<k>/`.
+    """Copy each task's ported scene folder and its init states into `out/<suite>_task<k>/`, and
+    the union scenes whose tasks are all exported into `out/<suite>_union<t0-t1-..>/`.
     (A whole suite is about 64 MB; `tar -cJf` with XZ_OPT=-9 shrinks it a lot, the tasks share meshes.)"""
+    from mjx_envs.scene import export_bundle_union, union_groups
+
     for suite in suites:
         for task in tasks:
             _export_task(out, suite, task)
+        for g in union_groups(suite):
+            if set(g) <= set(tasks):
+                dst = export_bundle_union(out, suite, g)
+                print(f"bundled {suite} union scene of tasks {list(g)}: "
+                      f"{sum(f.stat().st_size for f in dst.rglob('*') if f.is_file()) / 1e6:.1f} MB")
 
 
 def _export_task(out: Path, suite: str, task: int) -> None:

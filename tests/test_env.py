@@ -462,6 +462,10 @@ def test_union_scene_worlds_run_as_in_their_tasks_own_scenes():
     own = mjx_envs.make("libero_object", task=5, num_worlds=1, image_size=32, randomize_fixtures=False)
     s, o = ue.reset(0, [3, 3])
     s1, o1 = own.reset(0, [3])
+    # the camera, light and robot perturbations planned in the task's own scene mean the same here
+    for f in ("camera", "cam_pos", "cam_quat", "light_pos", "light_dir", "light_diffuse", "light_castshadow"):
+        np.testing.assert_array_equal(getattr(ue.targets, f), getattr(own.targets, f), err_msg=f)
+    assert ue.ctl.idx.arm_qpos.tolist() == own.ctl.idx.arm_qpos.tolist()
 
     def poses(e, st, w, objs):
         ids = [mujoco.mj_name2id(e.mj_model, mujoco.mjtObj.mjOBJ_BODY, x.body) for x in objs]

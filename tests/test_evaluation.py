@@ -218,6 +218,10 @@ def test_tasks_of_one_union_scene_run_in_one_env(tmp_path):
         return sorted((e["key"], e["task_name"], e["instruction"], e["steps"], e["success"], e["failed"])
                       for e in r["episodes"])
     assert recs(res) == recs(sep) and len(recs(res)) == 2
+    # background episodes keep their own scenes (texture ids planned in the task's own model)
+    assert main(args + ["--out", str(tmp_path / "b"), "--perturb", "background"]) == 0
+    bg = json.loads((tmp_path / "b" / "results.json").read_text())
+    assert [(t["tasks"], t["worlds"]) for t in bg["summary"]["timings"]] == [([2], 1), ([6], 1)]
 
 
 def test_scripted_policy_skips_unsupported_tasks(tmp_path, capsys, monkeypatch):

@@ -6,8 +6,9 @@
 #   env    : bench/env_throughput.py at 4096 worlds (render rows at 1024), one process per suite
 #            (ENV_SUITES); contact and constraint buffers from LIBERO's peaks (NACON, NJMAX; mjx_envs/env.py)
 #   eval   : bench/eval_throughput.py, evaluate.py --jobs EVAL_JOBS on EVAL_TASKS of libero_object, then --jobs 1 on BASE_TASKS
-#   evalm  : bench/eval_throughput.py on all 10 tasks of EVALM_SUITES (libero_goal, libero_spatial), one env per
-#            suite (tasks of one scene merged), EVALM_WORLDS (500) worlds per batch, one process per suite
+#   evalm  : bench/eval_throughput.py on all 10 tasks of EVALM_SUITES (libero_object, libero_goal, libero_spatial,
+#            libero_10), tasks of one scene or one union scene merged (one env for each of the first three
+#            suites, seven for libero_10), EVALM_WORLDS (500) worlds per batch, one process per suite
 source bench/gpu/setup.sh >/dev/null
 export PYTHONUNBUFFERED=1
 END=$1; shift
@@ -37,7 +38,7 @@ for st in "$@"; do
       [ $L -le 30 ] || timeout $L python3 bench/eval_throughput.py --bundle /tmp/bundle --suites libero_object \
         --tasks ${BASE_TASKS:-0 1} --worlds 50 --jobs 1 --json /tmp/res/eval_throughput_jobs1.json 2>&1 | quiet ;;
     evalm)  # tasks of one scene in one env (evaluate.py's default): all 10 tasks' 500 episodes in one batch
-      for s in ${EVALM_SUITES:-libero_goal libero_spatial}; do
+      for s in ${EVALM_SUITES:-libero_object libero_goal libero_spatial libero_10}; do
         L=$((END - SECONDS)); [ $L -gt 30 ] || break
         timeout $L python3 bench/eval_throughput.py --bundle /tmp/bundle --suites $s --tasks 0 1 2 3 4 5 6 7 8 9 \
           --worlds ${EVALM_WORLDS:-500} --render ${EVALM_RENDER:-always} --merge on \
