@@ -56,8 +56,9 @@ def parser() -> argparse.ArgumentParser:
                     help="worker processes at once, one task id each (overlaps env builds, compilation and host "
                          "work; each loads its own policy)")
     ap.add_argument("--no-merge-tasks", action="store_true",
-                    help="one env per task, also where tasks share a scene (libero_spatial, libero_goal; by default "
-                         "they share one env and a batch may mix them)")
+                    help="one env per task, also where tasks share a scene (libero_spatial, libero_goal) or a "
+                         "union scene (libero_object; libero_10 0, 1, 4, 7); by default they share one env and a "
+                         "batch may mix them")
     ap.add_argument("--no-progress", action="store_true")
     return ap
 
