@@ -1035,15 +1035,17 @@ def union_problem(problems: Sequence[Problem]) -> tuple[Problem, tuple[str, ...]
 def union_groups(suite: str, bundle: str | Path | None = None) -> tuple[tuple[int, ...], ...]:
     """The task groups of ``suite`` (two or more tasks each) that share a union scene: tasks of one
     arena and one set of fixtures whose objects differ (all of libero_object; libero_10's living-room
-    tasks but task 6, whose goal zone another task's zone of the same name would displace). Suites whose tasks all have one scene
-    (libero_spatial, libero_goal) have none: their tasks share the scene itself. ``bundle``: read
-    the tasks' BDDL from it."""
+    tasks but task 6, whose goal zone another task's zone of the same name would displace). Suites
+    whose tasks all have one scene (libero_spatial, libero_goal) have none: their tasks share the
+    scene itself. ``bundle``: the union scenes the bundle holds (:func:`export_bundle_union`), for
+    a machine without the LIBERO sources."""
     from mjx_envs.tasks import get_suite
 
-    ids = [t.task_id for t in get_suite(suite)]
     if bundle is not None:
-        for t in ids:
-            register_bundle_bddl(bundle, suite, t)
+        pre = f"{suite}_union"
+        return tuple(tuple(int(x) for x in d.name[len(pre):].split("-"))
+                     for d in sorted(Path(bundle).glob(pre + "*")) if (d / "scene").is_dir())
+    ids = [t.task_id for t in get_suite(suite)]
     problems = {t: get_task(suite, t).problem() for t in ids}
     groups: dict[tuple, list[int]] = {}
     for t in ids:

@@ -524,6 +524,36 @@ def test_union_scene_refuses_incompatible_tasks():
 
 
 @needs_sources
+def test_union_scene_from_a_bundle(tmp_path):
+    """A bundle holds union scenes beside its tasks' folders; without them a merged run finds none."""
+    import shutil
+
+    from mjx_envs.scene import bundle_dir, export_bundle_union, union_groups, union_scene
+    from mjx_envs.tasks import get_task
+
+    assert union_groups("libero_object", bundle=tmp_path) == ()
+    export_bundle_union(tmp_path, "libero_object", range(10))
+    with pytest.raises(ValueError, match="init_states.npy"):  # the tasks' own folders are missing
+        union_scene("libero_object", range(10), bundle=tmp_path)
+    for t in range(10):  # what export_bundle_task writes besides the task's own scene (not needed here)
+        d = bundle_dir(tmp_path, "libero_object", t)
+        d.mkdir()
+        np.save(d / "init_states.npy", get_task("libero_object", t).init_states())
+        shutil.copyfile(get_task("libero_object", t).bddl_path(), d / "problem.bddl")
+    assert union_groups("libero_object", bundle=tmp_path) == (tuple(range(10)),)
+    assert union_groups("libero_10", bundle=tmp_path) == ()
+    (m, infos), rows = union_scene("libero_object", range(10), bundle=tmp_path)
+    (m0, infos0), rows0 = union_scene("libero_object", range(10))
+    assert m.nq == m0.nq and [i.task_name for i in infos] == [i.task_name for i in infos0]
+    for i, j, r, r0 in zip(infos, infos0, rows, rows0):
+        np.testing.assert_array_equal(i.qpos_from_libero, j.qpos_from_libero)
+        assert [o.name for o in i.parked] == [o.name for o in j.parked]
+        np.testing.assert_array_equal(r, r0)
+    with pytest.raises(ValueError, match="no libero_object_union0-1/scene"):
+        union_scene("libero_object", [0, 1], bundle=tmp_path)
+
+
+@needs_sources
 def test_overflow_flag_fails_world(env, rollout):
     """A contact/constraint overflow bit set by MJX-warp (here injected into world 1's sticky
     ``_impl.overflow``) marks the world failed; the other world goes on."""
