@@ -432,24 +432,22 @@ class LiberoEnv:
         self._park_qadr = np.array([m.jnt_qposadr[j] + np.arange(7) for j in park_j], np.int32).reshape(-1, 7)
         self._park_dadr = np.array([m.jnt_dofadr[j] + np.arange(6) for j in park_j], np.int32).reshape(-1, 6)
         self._park_pose = np.array(list(park.values()), np.float64).reshape(-1, 7)
-        self._park_mask = np.array([[j in {o.free_joint for o in it.parked} for j in park]
-                                    for (_, it), _ in per_task], bool).reshape(len(task_ids), len(park))  # [T, P]
+        lacks = [{o.free_joint for o in it.parked} for (_, it), _ in per_task]
+        self._park_mask = np.array([[j in lk for j in park] for lk in lacks], bool).reshape(len(task_ids), len(park))
 
         rows = np.concatenate([r for _, r in per_task], axis=0)
         self.init_counts = tuple(int(r.shape[0]) for _, r in per_task)
         self.init_offsets = np.concatenate([[0], np.cumsum(self.init_counts)[:-1]]).astype(np.int32)
         self.n_init = min(self.init_counts)  # init ids valid for every task
+        # rows start at qpos0, where a union scene's parked objects rest (their parked_pose)
         qpos = np.tile(m.qpos0, (rows.shape[0], 1))
         qvel = np.zeros((rows.shape[0], m.nv))
-        for k, (((_, it), r), off) in enumerate(zip(per_task, self.init_offsets)):
+        for ((_, it), r), off in zip(per_task, self.init_offsets):
             # each task's LIBERO state layout onto the model (a union scene's tasks differ in it)
             nq_l, nv_l = len(it.qpos_from_libero), len(it.qvel_from_libero)
             sl = slice(int(off), int(off) + r.shape[0])
             qpos[sl, it.qpos_from_libero] = r[:, 1:1 + nq_l]
             qvel[sl, it.qvel_from_libero] = r[:, 1 + nq_l:1 + nq_l + nv_l]
-            for a, pose, on in zip(self._park_qadr, self._park_pose, self._park_mask[k]):
-                if on:
-                    qpos[sl, a] = pose
 
         # single-world template at init state 0 (a known-good, finite state; buffers for all worlds)
         d = mujoco.MjData(m)

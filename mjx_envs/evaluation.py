@@ -726,15 +726,6 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
             union_of[suite] = {t: g for g in union_groups(suite, cfg.bundle) for t in g}
         return union_of[suite].get(task)
 
-    def group_scenes(suite, tasks, key, dist):
-        """(scene, init rows) of each task of a group: from its union scene (key 'union ...'), else its own."""
-        if len(tasks) == 1 or not (isinstance(key, str) and key.startswith("union ")):
-            return [scene_for(suite, t, dist) for t in tasks]  # a lone task runs in its own scene
-        g = union_group(suite, tasks[0])
-        if (suite, g) not in unions:
-            unions[(suite, g)] = union_scene(suite, g, cfg.bundle)
-        (m, infos), rows = unions[(suite, g)]
-        return [((m, infos[g.index(t)]), rows[g.index(t)]) for t in tasks]
     targets_cache: dict[tuple[str, int, bool], P.Targets] = {}
 
     def scene_for(suite, task, distractors=False):
@@ -742,6 +733,20 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
         if k not in scenes:
             scenes[k] = task_scene(suite, task, cfg.bundle, distractors=bool(distractors))
         return scenes[k]
+
+    def group_union(suite, tasks, key) -> tuple[int, ...] | None:
+        """The union group whose scene an env group (``group_key``'s scene key) runs in, else None."""
+        return union_group(suite, tasks[0]) if isinstance(key, str) and key.startswith("union ") else None
+
+    def group_scenes(suite, tasks, key, dist):
+        """(scene, init rows) of each task of an env group: from its union scene, else its own."""
+        g = group_union(suite, tasks, key)
+        if g is None or len(tasks) == 1:
+            return [scene_for(suite, t, dist) for t in tasks]  # a lone task runs in its own scene
+        if (suite, g) not in unions:
+            unions[(suite, g)] = union_scene(suite, g, cfg.bundle)
+        (m, infos), rows = unions[(suite, g)]
+        return [((m, infos[g.index(t)]), rows[g.index(t)]) for t in tasks]
 
     def targets_for(suite, task, distractors=False):
         k = (suite, task, bool(distractors))
@@ -875,8 +880,7 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
             del env
             for t in tasks:
                 scenes.pop((suite, t, dist), None)
-            if isinstance(gkey, str) and gkey.startswith("union "):
-                unions.pop((suite, union_group(suite, tasks[0])), None)
+            unions.pop((suite, group_union(suite, tasks, gkey)), None)
     bar.close()
     records = list(_read_done(jsonl).values())
     keys = {s.key for s in specs}

@@ -971,9 +971,6 @@ def task_scene(suite: str, task: int, bundle: str | Path | None = None, *, distr
 # ==============================================================================================
 # Union scenes: tasks of one arena and one set of fixtures whose objects differ share one model
 # ==============================================================================================
-STOVE_OBJECTS_NOTE = "stoves (state sites) must be fixtures of every task"
-
-
 def _fixture_regions(problem: Problem) -> dict[str, tuple]:
     """{fixture: (region ranges, yaw)} of the fixtures that LIBERO re-places at every reset."""
     regions = {r.name: r for r in problem.regions}
@@ -1003,7 +1000,7 @@ def union_incompatibility(problems: Sequence[Problem]) -> str | None:
     common = set.intersection(*[{n for n, _ in p.objects} for p in problems])
     for n, c in cats.items():
         if n not in common and (c in NO_FREE_JOINT or c in STOVE_CATEGORIES):
-            return f"object {n} ({c}) is missing from some tasks and cannot be parked ({STOVE_OBJECTS_NOTE})"
+            return f"object {n} ({c}) is missing from some tasks and cannot be parked (stoves, with their state sites, must be fixtures of every task)"
     zones: dict[str, object] = {}
     for p in problems:
         for r in p.regions:
