@@ -22,7 +22,8 @@ per task, and a batch of ``--num-worlds`` may hold episodes of several tasks, ea
 own init state, goal and instruction. Tasks of one arena and fixture set whose objects differ (all
 ten of libero_object, libero_10's tasks 0, 1, 4, 7; ``mjx_envs.scene.union_groups``) share one
 union scene the same way: one model with every task's objects, where each world parks the objects
-its task lacks out of sight (not for background episodes: their texture ids are their own scene's). This applies to policies that read only observations and instructions (``zero``,
+its task lacks out of sight (background textures are planned by name, so they mean the same in
+either model). This applies to policies that read only observations and instructions (``zero``,
 ``random``, ``forewam``); ``scripted`` and ``replay`` plan per task, and layout episodes (whose
 placement groups and init rows are per task) keep one env per task. A merged batch draws other
 fixture poses than the same episodes run task by task (its reset key is the batch's).
@@ -786,9 +787,9 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
             """The key of the scene whose env this episode may share with other tasks' (merge), else None."""
             if not merge or s.init_row is not None or s.axis == "layout" or s.distractors:
                 return None
-            # a union scene's tasks (no need to load the task's own scene); not background episodes,
-            # whose texture ids were planned in the task's own model
-            g = union_group(s.suite, s.task) if s.axis != "background" else None
+            # a union scene's tasks (no need to load the task's own scene); background textures are
+            # planned by name and resolved against the env's model (perturb.stack)
+            g = union_group(s.suite, s.task)
             if g is not None:
                 return f"union {s.suite} {'-'.join(map(str, g))}"
             if (s.suite, s.task) not in scene_keys:

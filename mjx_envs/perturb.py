@@ -335,6 +335,8 @@ def stack(items: Sequence[dict], t: Targets, dtype=jnp.float32) -> Perturbation:
             if k not in cols:
                 raise KeyError(f"unknown perturbation field {k!r}")
             cols[k][i] = v
+        if "textures" in it.get("values", {}) and "tints" in it["values"]:
+            _resolve_background(cols, i, it["values"], t)
     out = {}
     for k, v in cols.items():
         if k in _INT_FIELDS:
@@ -438,7 +440,7 @@ def background_params(t: Targets, values: dict, level: int, rng: np.random.Gener
     order = [r for r in ("table", "floor", "wall") if r in t.mat_roles]
     roles = [r for r in values.get("roles", order[:level]) if r in t.mat_roles]
     r = np.random.default_rng(int(values["background_seed"])) if "background_seed" in values else rng
-    chosen = {}
+    chosen, tints = {}, {}
     for role in roles:
         stem = values.get(role) or str(r.choice(pools[role]))
         if stem not in t.bank:
@@ -449,8 +451,27 @@ def background_params(t: Targets, values: dict, level: int, rng: np.random.Gener
         rgba[i, :3] = np.clip(1.0 + r.uniform(-0.05, 0.05, size=3) * level, 0.0, 1.0)
         rgba[i, 3] = 1.0
         chosen[role] = stem
+        tints[role] = [float(c) for c in rgba[i, :3]]
     values.setdefault("textures", chosen)
+    values.setdefault("tints", tints)
     return {"mat_texid": texid, "mat_rgba": rgba}
+
+
+def _resolve_background(cols: dict, i: int, values: dict, t: Targets) -> None:
+    """Set world i's background materials from the texture names and tints in ``values`` (written by
+    :func:`background_params`), against ``t``'s model: texture ids differ between models (a union
+    scene holds more textures than a task's own), names and roles do not."""
+    cols["mat_texid"][i] = t.mat_texid
+    cols["mat_rgba"][i] = t.mat_rgba
+    for role, stem in values["textures"].items():
+        if role not in t.mat_roles:
+            raise ValueError(f"background role {role!r} is not in this scene (it has {list(t.mat_roles)})")
+        if stem not in t.bank:
+            raise ValueError(f"scene has no background-bank texture {stem!r}; rebuild the scene with "
+                             "PortSettings(background_bank=True)")
+        k = t.mat_roles.index(role)
+        cols["mat_texid"][i][k] = t.bank[stem]
+        cols["mat_rgba"][i][k] = [*values["tints"][role], 1.0]
 
 
 # ----------------------------------------------------------------------------------------------

@@ -462,6 +462,7 @@ def test_union_scene_worlds_run_as_in_their_tasks_own_scenes():
     own = mjx_envs.make("libero_object", task=5, num_worlds=1, image_size=32, randomize_fixtures=False)
     s, o = ue.reset(0, [3, 3])
     s1, o1 = own.reset(0, [3])
+    nominal_own = o1
     # the camera, light and robot perturbations planned in the task's own scene mean the same here
     for f in ("camera", "cam_pos", "cam_quat", "light_pos", "light_dir", "light_diffuse", "light_castshadow"):
         np.testing.assert_array_equal(getattr(ue.targets, f), getattr(own.targets, f), err_msg=f)
@@ -507,6 +508,17 @@ def test_union_scene_worlds_run_as_in_their_tasks_own_scenes():
     pt = ue.nominal_perturbation()
     with pytest.raises(ValueError, match="layout shifts need an env of one task"):
         ue.reset(0, [0, 0], perturb=pt.replace(shift=pt.shift + 0.01))
+    # background textures planned in the task's own scene: the union model numbers its textures
+    # otherwise (more of them), so they are resolved by name and show the same
+    from mjx_envs import perturb as P
+
+    assert ue.targets.bank.keys() == own.targets.bank.keys() and ue.targets.bank != own.targets.bank
+    bp = P.params_for(own.targets, "background", {"background_seed": 2}, 5, np.random.default_rng(0))
+    _, ob = ue.reset(0, [3, 3], perturb=P.stack([{}, bp], ue.targets))
+    _, ob1 = own.reset(0, [3], perturb=P.stack([bp], own.targets))
+    for cam in ("agentview_image", "robot0_eye_in_hand_image"):
+        assert np.abs(ob[cam][1].astype(int) - ob1[cam][0].astype(int)).max() <= 2, cam
+        assert np.abs(ob1[cam][0].astype(int) - nominal_own[cam][0].astype(int)).mean() > 1.0, cam
 
 
 @needs_sources

@@ -218,10 +218,18 @@ def test_tasks_of_one_union_scene_run_in_one_env(tmp_path):
         return sorted((e["key"], e["task_name"], e["instruction"], e["steps"], e["success"], e["failed"])
                       for e in r["episodes"])
     assert recs(res) == recs(sep) and len(recs(res)) == 2
-    # background episodes keep their own scenes (texture ids planned in the task's own model)
-    assert main(args + ["--out", str(tmp_path / "b"), "--perturb", "background"]) == 0
+    # background episodes share the union env too (textures planned by name), with the same parameters
+    bg_args = args + ["--perturb", "background", "--level", "3"]
+    assert main(bg_args + ["--out", str(tmp_path / "b")]) == 0
     bg = json.loads((tmp_path / "b" / "results.json").read_text())
-    assert [(t["tasks"], t["worlds"]) for t in bg["summary"]["timings"]] == [([2], 1), ([6], 1)]
+    assert [(t["tasks"], t["worlds"]) for t in bg["summary"]["timings"]] == [([2, 6], 2)]
+    assert main(bg_args + ["--out", str(tmp_path / "bs"), "--no-merge-tasks"]) == 0
+    bgs = json.loads((tmp_path / "bs" / "results.json").read_text())
+    assert recs(bg) == recs(bgs)
+    params = sorted((e["key"], json.dumps(e["params"], sort_keys=True)) for e in bg["episodes"])
+    assert params == sorted((e["key"], json.dumps(e["params"], sort_keys=True)) for e in bgs["episodes"])
+    assert all(set(e["params"]["textures"]) == set(e["params"]["tints"]) == {"floor", "wall"}
+               for e in bg["episodes"])
 
 
 def test_scripted_policy_skips_unsupported_tasks(tmp_path, capsys, monkeypatch):
