@@ -414,8 +414,12 @@ class LiberoEnv:
         # the layout axis moves placement groups, which depend on where a task's objects start:
         # several tasks take layout shifts only if their groups agree
         groups = lambda tg: (tg.group_qadr, np.asarray(tg.group_body).tolist())  # noqa: E731
-        self._layout_shared = all(groups(_perturb.Targets.from_model(*sc)) == groups(self.targets)
-                                  for sc, _ in per_task[1:])
+        task_targets = [_perturb.Targets.from_model(*sc) for sc, _ in per_task[1:]]
+        self._layout_shared = all(groups(tg) == groups(self.targets) for tg in task_targets)
+        # fixture shifts alone (LIBERO-Plus's layout tasks, whose objects come from their own init
+        # rows) need only the same fixtures: tasks of one scene or of one union scene have them
+        fixtures = lambda tg: sorted((n, int(b)) for n, b in zip(tg.group_names, tg.group_body) if b >= 0)  # noqa: E731
+        self._fixtures_shared = all(fixtures(tg) == fixtures(self.targets) for tg in task_targets)
         # distractor slots (scene.PortSettings.distractors): free-joint qpos [K, 7] / dof [K, 6] addresses
         slot_j = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, o.free_joint) for o in info.distractors]
         self._slot_qadr = np.array([m.jnt_qposadr[j] + np.arange(7) for j in slot_j], np.int32).reshape(-1, 7)
@@ -438,7 +442,7 @@ class LiberoEnv:
         rows = np.concatenate([r for _, r in per_task], axis=0)
         self.init_counts = tuple(int(r.shape[0]) for _, r in per_task)
         self.init_offsets = np.concatenate([[0], np.cumsum(self.init_counts)[:-1]]).astype(np.int32)
-        self.n_init = min(self.init_counts)  # init ids valid for every task
+        self.n_init = min(self.init_counts)  # init ids valid for every task (a task may have more rows)
         # rows start at qpos0, where a union scene's parked objects rest (their parked_pose)
         qpos = np.tile(m.qpos0, (rows.shape[0], 1))
         qvel = np.zeros((rows.shape[0], m.nv))
@@ -740,7 +744,9 @@ class LiberoEnv:
     # ------------------------------------------------------------------------------------------
     # checked Python API
     # ------------------------------------------------------------------------------------------
-    def check_init_ids(self, init_ids) -> np.ndarray:
+    def check_init_ids(self, init_ids, task_index=None) -> np.ndarray:
+        """[N] init ids -> int32; each must be a row of its world's task (``task_index`` [N] into
+        ``task_ids``; default :attr:`world_tasks`), whose rows may outnumber :attr:`n_init`."""
         a = np.asarray(init_ids)
         if a.shape != (self.num_worlds,):
             raise ValueError(f"init_ids must have shape ({self.num_worlds},), got {a.shape}")
@@ -748,8 +754,13 @@ class LiberoEnv:
             if not np.all(np.equal(np.mod(a, 1), 0)):
                 raise ValueError(f"init_ids must be integers, got {a}")
         a = a.astype(np.int64)
-        if np.any(a < 0) or np.any(a >= self.n_init):
-            raise ValueError(f"init_ids must be in [0, {self.n_init}), got {a.tolist()}")
+        ti = np.asarray(self.world_tasks if task_index is None else task_index)
+        hi = np.asarray(self.init_counts)[ti]
+        if np.any(a < 0) or np.any(a >= hi):
+            lim = (f"[0, {self.n_init})" if np.all(hi == self.n_init) else
+                   "[0, rows of the world's task) (" + ", ".join(f"task {t}: {c}" for t, c in
+                                                         zip(self.task_ids, self.init_counts)) + ")")
+            raise ValueError(f"init_ids must be in {lim}, got {a.tolist()}")
         return a.astype(np.int32)
 
     def check_task_index(self, tasks) -> np.ndarray:
@@ -774,9 +785,11 @@ class LiberoEnv:
             if tuple(np.shape(a)) != tuple(b.shape):
                 raise ValueError(f"perturb.{f.name} has shape {tuple(np.shape(a))}, expected {tuple(b.shape)} "
                                  f"for {self.num_worlds} worlds of {self.suite} task {self.task_id}")
-        if not self._layout_shared and (np.any(np.asarray(perturb.shift) != 0)
-                                        or np.any(np.asarray(perturb.fixture_shift) != 0)):
+        if not self._layout_shared and np.any(np.asarray(perturb.shift) != 0):
             raise ValueError(f"layout shifts need an env of one task: the placement groups of {self.suite} tasks "
+                             f"{list(self.task_ids)} differ")
+        if not self._fixtures_shared and np.any(np.asarray(perturb.fixture_shift) != 0):
+            raise ValueError(f"fixture shifts need an env of one task: the fixtures of {self.suite} tasks "
                              f"{list(self.task_ids)} differ")
         return perturb
 
@@ -790,8 +803,9 @@ class LiberoEnv:
         Returns (State, obs)."""
         if isinstance(rng, (int, np.integer)):
             rng = jax.random.PRNGKey(int(rng))
-        ids = jnp.asarray(self.check_init_ids(init_ids))
-        ti = jnp.asarray(self.world_tasks if tasks is None else self.check_task_index(tasks))
+        ti = np.asarray(self.world_tasks if tasks is None else self.check_task_index(tasks))
+        ids = jnp.asarray(self.check_init_ids(init_ids, ti))
+        ti = jnp.asarray(ti)
         if perturb is None:
             perturb = self.nominal_perturbation()
         perturb = self.check_perturbation(perturb)

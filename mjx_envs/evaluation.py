@@ -24,8 +24,12 @@ ten of libero_object, libero_10's tasks 0, 1, 4, 7; ``mjx_envs.scene.union_group
 union scene the same way: one model with every task's objects, where each world parks the objects
 its task lacks out of sight (background textures are planned by name, so they mean the same in
 either model). This applies to policies that read only observations and instructions (``zero``,
-``random``, ``forewam``); ``scripted`` and ``replay`` plan per task, and layout episodes (whose
-placement groups and init rows are per task) keep one env per task. A merged batch draws other
+``random``, ``forewam``); ``scripted`` and ``replay`` plan per task, and our sampled layout
+episodes (which shift a task's own placement groups) keep one env per task. LIBERO-Plus's layout
+tasks share their scene's env: each loads its own init row (appended to its task's rows) and
+shifts fixtures by name; those that add objects need distractor slots, which union scenes lack,
+so they share an env only with tasks of an identical scene (libero_spatial, libero_goal,
+libero_10's 0 and 1). A full LIBERO-Plus run then needs 31 envs instead of 90. A merged batch draws other
 fixture poses than the same episodes run task by task (its reset key is the batch's).
 
 ``--jobs K`` runs the task ids in K worker processes at once (``python -m mjx_envs.evaluation
@@ -371,22 +375,18 @@ def make_policy(spec: str, seed: int = 0, text_cache: str | None = None, executi
 def _make_env(cfg: EvalConfig, task_scenes: list[tuple], suite: str, tasks: list[int], n: int,
               extra_rows: list[np.ndarray], image_size: int, render: bool = True):
     """The env of ``tasks`` (one, or several of one scene); ``task_scenes[k]`` =
-    ``mjx_envs.scene.task_scene(...)`` of ``tasks[k]`` (loaded once per task). ``extra_rows``: init
-    rows appended to a one-task env's (LIBERO-Plus layout tasks)."""
+    ``mjx_envs.scene.task_scene(...)`` of ``tasks[k]`` (loaded once per task). ``extra_rows``:
+    {task: init rows appended to that task's} (LIBERO-Plus layout tasks' own states)."""
     import mjx_envs
 
     horizon = (cfg.max_steps or MAX_STEPS[suite]) + cfg.num_wait
     kw = dict(num_worlds=n, image_size=image_size, render=render, horizon=horizon,
               robot_init_joints=cfg.robot_init == "joints")
+    rows = [np.concatenate([r, np.stack(extra_rows[t])], axis=0) if extra_rows.get(t) else r
+            for t, (_, r) in zip(tasks, task_scenes)]
     if len(tasks) > 1:
-        if extra_rows:
-            raise ValueError("init rows of LIBERO-Plus layout tasks need an env of one task")
-        return mjx_envs.make(suite, list(tasks), scene=[sc for sc, _ in task_scenes],
-                             init_states=[rows for _, rows in task_scenes], **kw)
-    scene, rows = task_scenes[0]
-    if extra_rows:
-        rows = np.concatenate([rows, np.stack(extra_rows)], axis=0)
-    return mjx_envs.make(suite, tasks[0], scene=scene, init_states=rows, **kw)
+        return mjx_envs.make(suite, list(tasks), scene=[sc for sc, _ in task_scenes], init_states=rows, **kw)
+    return mjx_envs.make(suite, tasks[0], scene=task_scenes[0][0], init_states=rows[0], **kw)
 
 
 def _read_done(path: Path, quiet: bool = False) -> dict[str, dict]:
@@ -781,31 +781,36 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
             os.fsync(fout.fileno())
 
         merge = cfg.merge_tasks and bool(getattr(policy, "multi_task", False))
-        scene_keys: dict[tuple[str, int], str] = {}
+        scene_keys: dict[tuple[str, int, bool], str] = {}
 
         def scene_key(s: EpisodeSpec) -> str | None:
             """The key of the scene whose env this episode may share with other tasks' (merge), else None."""
-            if not merge or s.init_row is not None or s.axis == "layout" or s.distractors:
+            # our sampled layout axis shifts a task's own placement groups: one env per task.
+            # LIBERO-Plus's layout tasks shift fixtures only (by name; their objects come from their
+            # own init rows, appended to their task's rows), so they share their scene's env.
+            plus = bool(s.params) and "plus_task" in s.params.get("values", {})
+            if not merge or (s.axis == "layout" and not plus):
                 return None
             # a union scene's tasks (no need to load the task's own scene); background textures are
             # planned by name and resolved against the env's model (perturb.stack)
             g = union_group(s.suite, s.task)
-            if g is not None:
+            if g is not None and not s.distractors:  # (union scenes have no distractor slots)
                 return f"union {s.suite} {'-'.join(map(str, g))}"
-            if (s.suite, s.task) not in scene_keys:
+            k = (s.suite, s.task, bool(s.distractors))
+            if k not in scene_keys:
                 import hashlib
 
                 from mjx_envs.env import scene_signature
 
-                sig = scene_signature(*scene_for(s.suite, s.task)[0])
+                sig = scene_signature(*scene_for(*k)[0])
                 digest = hashlib.sha256(repr(sorted(sig.items())).encode()).hexdigest()
-                scene_keys[(s.suite, s.task)] = "scene " + digest
-            return scene_keys[(s.suite, s.task)]
+                scene_keys[k] = ("scene+slots " if s.distractors else "scene ") + digest
+            return scene_keys[k]
 
         def group_key(s: EpisodeSpec) -> tuple:
             """Episodes with equal keys run in one env: a task's own, or (merge) its scene's."""
             k = scene_key(s)
-            return (s.suite, s.task, s.distractors) if k is None else (s.suite, k, False)
+            return (s.suite, s.task if k is None else k, bool(s.distractors))
 
         groups: dict[tuple, list[EpisodeSpec]] = {}
         task_scene_key: dict[tuple[str, int], str] = {}  # tasks some of whose episodes may share an env
@@ -842,20 +847,21 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
             group = [s for s in group if not s.skip_reason]
             if not group:
                 continue
-            extra = [s.init_row for s in group if s.init_row is not None]
             tasks = list(dict.fromkeys(s.task for s in group))
+            extra = {t: [s.init_row for s in group if s.task == t and s.init_row is not None] for t in tasks}
             n = min(cfg.num_worlds, len(group))
             tb = time.time()
-            env = _make_env(cfg, group_scenes(suite, tasks, gkey, dist), suite, tasks, n, extra, image_size, render)
+            task_scenes = group_scenes(suite, tasks, gkey, dist)
+            env = _make_env(cfg, task_scenes, suite, tasks, n, extra, image_size, render)
             timing = {"suite": suite, "task": tasks[0], "tasks": tasks, "distractor_slots": len(env.info.distractors),
                       "worlds": n, "episodes": len(group),
                       "env_build_s": round(time.time() - tb, 2), "batch_s": [], "env_steps": 0}
             timings.append(timing)
-            k = 0
-            for s in group:  # LIBERO-Plus layout tasks load their own init state (appended rows)
+            # LIBERO-Plus layout tasks load their own init state: rows appended to their task's
+            nxt = {t: int(rows.shape[0]) for t, (_, rows) in zip(tasks, task_scenes)}
+            for s in group:
                 if s.init_row is not None:
-                    s.init_id = env.n_init - len(extra) + k
-                    k += 1
+                    s.init_id, nxt[s.task] = nxt[s.task], nxt[s.task] + 1
             for b in range(0, len(group), n):
                 batch = group[b:b + n]
                 videos = {}

@@ -337,6 +337,8 @@ def stack(items: Sequence[dict], t: Targets, dtype=jnp.float32) -> Perturbation:
             cols[k][i] = v
         if "textures" in it.get("values", {}) and "tints" in it["values"]:
             _resolve_background(cols, i, it["values"], t)
+        if "fixture_shifts" in it.get("values", {}):
+            _resolve_fixture_shifts(cols, i, it["values"]["fixture_shifts"], t)
     out = {}
     for k, v in cols.items():
         if k in _INT_FIELDS:
@@ -455,6 +457,18 @@ def background_params(t: Targets, values: dict, level: int, rng: np.random.Gener
     values.setdefault("textures", chosen)
     values.setdefault("tints", tints)
     return {"mat_texid": texid, "mat_rgba": rgba}
+
+
+def _resolve_fixture_shifts(cols: dict, i: int, shifts: dict, t: Targets) -> None:
+    """Set world i's fixture shifts from {fixture name: [dx, dy]} against ``t``'s placement groups
+    (tasks of one scene may order or split their groups otherwise; the fixtures are the same)."""
+    cols["fixture_shift"][i] = 0.0
+    for name, dxy in shifts.items():
+        g = [k for k, n in enumerate(t.group_names) if n == name and t.group_body[k] >= 0]
+        if not g:
+            raise ValueError(f"fixture {name!r} of a layout shift is not a placement group of this scene "
+                             f"(fixtures: {[n for n, b in zip(t.group_names, t.group_body) if b >= 0]})")
+        cols["fixture_shift"][i][g[0]] = dxy
 
 
 def _resolve_background(cols: dict, i: int, values: dict, t: Targets) -> None:
@@ -756,7 +770,10 @@ def from_plus_task(t: Targets, p, rng: np.random.Generator, added: np.ndarray | 
         for i, region in enumerate(t.group_region):
             if t.group_body[i] >= 0 and region in shifts:
                 fix[i] = shifts[region]
-        values = {"fixture_shift": fix.tolist(), "own_init": bool(p.own_init)}
+        values = {"fixture_shift": fix.tolist(), "own_init": bool(p.own_init),
+                  # by fixture name too: an env of several tasks resolves them against its own groups
+                  "fixture_shifts": {t.group_names[i]: fix[i].tolist() for i in range(g)
+                                     if t.group_body[i] >= 0 and np.any(fix[i] != 0)}}
         arrays: dict[str, Any] = {"fixture_shift": fix}
         if p.added_objects:
             if added is None:

@@ -137,3 +137,51 @@ def test_plus_add_task_places_stand_ins_at_its_objects(env, plus_task):
         P.from_plus_task(t, plus_task, np.random.default_rng(0))
     with pytest.raises(ValueError, match="init state of length"):
         libero_plus.split_added_objects(plus_task, row[:-1], t.init_state_len)
+
+
+def test_plus_layout_tasks_of_one_scene_share_an_env(scenes, plus_task):
+    """LIBERO-Plus layout episodes of two tasks of one scene in one env: each world loads its own
+    task's appended init row; the fixture shifts (planned by fixture name in the task's own scene)
+    and the added objects act per world as in the task's own env."""
+    import mjx_envs
+    from mjx_envs.tasks import get_task
+
+    lvl = next(p for p in libero_plus.load_tasks(SUITE, "layout") if p.base_task == 1 and p.region_shift
+               and not p.added_objects)
+    d1 = build_scene(SUITE, 1, settings=PortSettings(distractors=True))
+    base = [np.asarray(get_task(SUITE, k).init_states()) for k in (TASK, 1)]
+    row0, added = libero_plus.split_added_objects(plus_task, libero_plus.plus_init_states(plus_task)[0],
+                                                  base[0].shape[1])
+    row1 = libero_plus.plus_init_states(lvl)[0]
+    kw = dict(image_size=32, randomize_fixtures=False)
+    both = mjx_envs.make(SUITE, [TASK, 1], num_worlds=2, scene=[scenes[1], d1],
+                         init_states=[np.concatenate([base[0], row0[None]]), base[1]], **kw)
+    own = mjx_envs.make(SUITE, 1, num_worlds=1, scene=d1, init_states=np.concatenate([base[1], row1[None]]), **kw)
+    assert both.init_counts == (51, 50) and both.n_init == 50
+    # task 1's appended row is not there in `both`: its init ids end at 50, task 0's at 51
+    with pytest.raises(ValueError, match="task 0: 51, task 1: 50"):
+        both.reset(0, [50, 50])
+    both = mjx_envs.make(SUITE, [TASK, 1], num_worlds=2, scene=[scenes[1], d1],
+                         init_states=[np.concatenate([base[0], row0[None]]), np.concatenate([base[1], row1[None]])],
+                         **kw)
+    spec0 = P.from_plus_task(P.Targets.from_model(*scenes[1]), plus_task, np.random.default_rng(0), added)
+    spec1 = P.from_plus_task(own.targets, lvl, np.random.default_rng(0))
+    assert spec1["values"]["fixture_shifts"] and not spec0["values"].get("fixture_shifts")
+    s, o = both.reset(0, [50, 50], perturb=P.stack([spec0, spec1], both.targets))
+    s1, o1 = own.reset(0, [50], perturb=P.stack([spec1], own.targets))
+    q, q1 = np.asarray(s.data.qpos), np.asarray(s1.data.qpos)
+    np.testing.assert_allclose(q[1], q1[0], atol=1e-6)  # task 1's own row, slots parked
+    fix = [both.targets.group_body[i] for i, n in enumerate(both.targets.group_names)
+           if n in spec1["values"]["fixture_shifts"]]
+    np.testing.assert_allclose(np.asarray(s.data.xpos)[1][fix], np.asarray(s1.data.xpos)[0][fix], atol=1e-6)
+    nominal, _ = own.reset(0, [50])
+    assert np.abs(np.asarray(s1.data.xpos)[0][fix] - np.asarray(nominal.data.xpos)[0][fix]).max() > 1e-3
+    # world 0: task 0's own row with the stand-ins where the upstream task adds its objects
+    np.testing.assert_allclose(q[0, both._slot_qadr[:len(added), :2]], added[:, :2], atol=1e-6)
+    for cam in ("agentview_image", "robot0_eye_in_hand_image"):
+        assert np.abs(o[cam][1].astype(int) - o1[cam][0].astype(int)).max() <= 2, cam
+    a = np.tile([0.3, -0.2, 0.1, 0, 0, 0, -1.0], (1, 1))
+    for _ in range(3):
+        s, _ = both.step(s, np.concatenate([a, a]))
+        s1, _ = own.step(s1, a)
+    np.testing.assert_allclose(np.asarray(s.data.qpos)[1], np.asarray(s1.data.qpos)[0], atol=1e-5)

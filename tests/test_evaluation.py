@@ -232,6 +232,45 @@ def test_tasks_of_one_union_scene_run_in_one_env(tmp_path):
                for e in bg["episodes"])
 
 
+@needs_sources
+def test_libero_plus_layout_tasks_share_their_scenes_env(tmp_path, monkeypatch):
+    """LIBERO-Plus layout episodes (own init rows, fixture shifts, added objects) of tasks of one
+    scene run in one env, and those of a union scene in its env (added objects in their task's own
+    scene with slots): same records as one env per task."""
+    from mjx_envs import libero_plus
+
+    real = libero_plus.load_tasks
+
+    def few(suite=None, category=None):  # per base task 0/1: one _add_ and one moved/level task
+        out = []
+        for p in real(suite, category):
+            if p.base_task in (0, 1) and p.category == "layout" and (
+                    suite == "libero_spatial" or not p.added_objects):
+                if not any(q.base_task == p.base_task and bool(q.added_objects) == bool(p.added_objects)
+                           for q in out):
+                    out.append(p)
+        return out if suite in ("libero_spatial", "libero_object") else []
+
+    monkeypatch.setattr(libero_plus, "load_tasks", few)
+    args = ["--suite", "libero_plus", "--plus-categories", "layout", "--tasks", "0", "1", "--num-worlds", "4",
+            "--max-steps", "2", "--wait-steps", "1", "--no-progress", "--policy", "zero", "--render", "never"]
+    assert main(args + ["--out", str(tmp_path / "m")]) == 0
+    res = json.loads((tmp_path / "m" / "results.json").read_text())
+    envs = sorted((t["suite"], t["tasks"], t["distractor_slots"] > 0, t["worlds"]) for t in res["summary"]["timings"])
+    assert envs == [("libero_object", [0, 1], False, 2), ("libero_spatial", [0, 1], False, 2),
+                    ("libero_spatial", [0, 1], True, 2)]
+    assert main(args + ["--out", str(tmp_path / "s"), "--no-merge-tasks"]) == 0
+    sep = json.loads((tmp_path / "s" / "results.json").read_text())
+    assert len(sep["summary"]["timings"]) == 6
+
+    def recs(r):
+        return sorted((e["key"], e["task"], e["steps"], e["success"], e["failed"],
+                       json.dumps(e["params"], sort_keys=True)) for e in r["episodes"])
+    assert recs(res) == recs(sep) and len(recs(res)) == 6
+    # each episode loaded its own LIBERO-Plus state: the row after its task's 50
+    assert all(e["init_id"] == 50 for e in res["episodes"])
+
+
 def test_scripted_policy_skips_unsupported_tasks(tmp_path, capsys, monkeypatch):
     """A task the scripted expert has no plan for is recorded as skipped with the reason (every task
     of the four suites has one since 2026-12-18, so the expert's answer is replaced here)."""
