@@ -57,7 +57,7 @@ def parser() -> argparse.ArgumentParser:
                          "work; each loads its own policy)")
     ap.add_argument("--no-merge-tasks", action="store_true",
                     help="one env per task, also where tasks share a scene (libero_spatial, libero_goal) or a "
-                         "union scene (libero_object; libero_10 0, 1, 4, 7); by default they share one env and a "
+                         "union scene (libero_object; libero_10 0, 1, 4, 6, 7); by default they share one env and a "
                          "batch may mix them")
     ap.add_argument("--no-progress", action="store_true")
     return ap

@@ -439,13 +439,14 @@ class LiberoEnv:
         lacks = [{o.free_joint for o in it.parked} for (_, it), _ in per_task]
         self._park_mask = np.array([[j in lk for j in park] for lk in lacks], bool).reshape(len(task_ids), len(park))
 
-        rows = np.concatenate([r for _, r in per_task], axis=0)
+        # a union scene's tasks have rows of other lengths (their own objects): only time is shared
+        times = np.concatenate([r[:, 0] for _, r in per_task], axis=0)
         self.init_counts = tuple(int(r.shape[0]) for _, r in per_task)
         self.init_offsets = np.concatenate([[0], np.cumsum(self.init_counts)[:-1]]).astype(np.int32)
         self.n_init = min(self.init_counts)  # init ids valid for every task (a task may have more rows)
         # rows start at qpos0, where a union scene's parked objects rest (their parked_pose)
-        qpos = np.tile(m.qpos0, (rows.shape[0], 1))
-        qvel = np.zeros((rows.shape[0], m.nv))
+        qpos = np.tile(m.qpos0, (len(times), 1))
+        qvel = np.zeros((len(times), m.nv))
         for ((_, it), r), off in zip(per_task, self.init_offsets):
             # each task's LIBERO state layout onto the model (a union scene's tasks differ in it)
             nq_l, nv_l = len(it.qpos_from_libero), len(it.qvel_from_libero)
@@ -455,13 +456,13 @@ class LiberoEnv:
 
         # single-world template at init state 0 (a known-good, finite state; buffers for all worlds)
         d = mujoco.MjData(m)
-        d.qpos[:], d.qvel[:], d.time = qpos[0], qvel[0], rows[0, 0]
+        d.qpos[:], d.qvel[:], d.time = qpos[0], qvel[0], times[0]
         mujoco.mj_forward(m, d)
         template = mjx.put_data(m, d, impl="warp", naconmax=max(self.naconmax, d.ncon), njmax=self.njmax)
         mx = mjx.put_model(m, impl="warp")
         dt = template.qpos.dtype
         self.params = EnvParams(mx=mx, template=template, init_qpos=jnp.asarray(qpos, dt),
-                                init_qvel=jnp.asarray(qvel, dt), init_time=jnp.asarray(rows[:, 0], dt))
+                                init_qvel=jnp.asarray(qvel, dt), init_time=jnp.asarray(times, dt))
 
         self._rc = None
         self._ctx = None

@@ -20,7 +20,7 @@ libero_10's tasks 0 and 1; ``mjx_envs.env.scene_signature``) share one env (``me
 default; ``--no-merge-tasks`` turns it off): one env build and compilation per scene instead of
 per task, and a batch of ``--num-worlds`` may hold episodes of several tasks, each world with its
 own init state, goal and instruction. Tasks of one arena and fixture set whose objects differ (all
-ten of libero_object, libero_10's tasks 0, 1, 4, 7; ``mjx_envs.scene.union_groups``) share one
+ten of libero_object, libero_10's tasks 0, 1, 4, 6, 7; ``mjx_envs.scene.union_groups``) share one
 union scene the same way: one model with every task's objects, where each world parks the objects
 its task lacks out of sight (background textures are planned by name, so they mean the same in
 either model). This applies to policies that read only observations and instructions (``zero``,
@@ -29,7 +29,7 @@ episodes (which shift a task's own placement groups) keep one env per task. LIBE
 tasks share their scene's env: each loads its own init row (appended to its task's rows) and
 shifts fixtures by name; those that add objects need distractor slots, which union scenes lack,
 so they share an env only with tasks of an identical scene (libero_spatial, libero_goal,
-libero_10's 0 and 1). A full LIBERO-Plus run then needs 31 envs instead of 90. A merged batch draws other
+libero_10's 0 and 1). A full LIBERO-Plus run then needs 30 envs instead of 90. A merged batch draws other
 fixture poses than the same episodes run task by task (its reset key is the batch's).
 
 ``--jobs K`` runs the task ids in K worker processes at once (``python -m mjx_envs.evaluation

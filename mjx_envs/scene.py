@@ -982,8 +982,9 @@ def _fixture_regions(problem: Problem) -> dict[str, tuple]:
 def union_incompatibility(problems: Sequence[Problem]) -> str | None:
     """Why these tasks' objects cannot share one union scene (:func:`build_union_scene`), or None.
     They need one arena, the same fixtures re-placed from the same regions, one category per
-    object name, free (parkable) objects wherever the object sets differ, no stove among them, and
-    the same geometry for every same-named zone that a goal reads."""
+    object name, and free (parkable) objects wherever the object sets differ, no stove among them.
+    (A goal zone whose name another task's zone of other geometry holds is renamed for its task:
+    :func:`union_problem`.)"""
     p0 = problems[0]
     for p in problems[1:]:
         if p.problem_name != p0.problem_name:
@@ -1001,38 +1002,48 @@ def union_incompatibility(problems: Sequence[Problem]) -> str | None:
     for n, c in cats.items():
         if n not in common and (c in NO_FREE_JOINT or c in STOVE_CATEGORIES):
             return f"object {n} ({c}) is missing from some tasks and cannot be parked (stoves, with their state sites, must be fixtures of every task)"
-    zones: dict[str, object] = {}
-    for p in problems:
-        for r in p.regions:
-            zones.setdefault(r.name, r)
-    for p in problems:
-        used = {a for atom in p.goal for a in atom[1:]}
-        for r in p.regions:
-            if r.name in used and zones[r.name] != r:
-                return f"goal region {r.name} has other ranges in another task"
     return None
 
 
-def union_problem(problems: Sequence[Problem]) -> tuple[Problem, tuple[str, ...]]:
-    """(the union of compatible problems, the names of the objects some task lacks). Objects: the
-    first task's, then the others' new ones in order of appearance; regions: every name once (the
-    first task's geometry wins); fixtures, init and goal: the first task's."""
+def _rename_region(p: Problem, old: str, new: str) -> Problem:
+    """``p`` with region ``old`` called ``new`` (in its regions, init and goal)."""
+    def atom(a):
+        return tuple(new if x == old else x for x in a)
+    return dataclasses.replace(
+        p, regions=tuple(dataclasses.replace(r, name=new) if r.name == old else r for r in p.regions),
+        init=tuple(atom(a) for a in p.init), goal=tuple(atom(a) for a in p.goal))
+
+
+def union_problem(problems: Sequence[Problem]) -> tuple[Problem, tuple[str, ...], tuple[Problem, ...]]:
+    """(the union of compatible problems, the names of the objects some task lacks, each problem
+    as the union scene holds it). Objects: the first task's, then the others' new ones in order of
+    appearance; regions: every name once (the earliest task's geometry wins); fixtures, init and
+    goal: the first task's. A task's goal zone whose name an earlier task's zone of other geometry
+    holds (libero_10's plate-right zones of tasks 4 and 6) becomes ``<name>_u<k>`` for that task
+    (k: its index in ``problems``), a zone of its own in the model."""
     objects = list(problems[0].objects)
     regions = {r.name: r for r in problems[0].regions}
-    for p in problems[1:]:
+    held = [problems[0]]
+    for k, p in enumerate(problems[1:], start=1):
         objects += [o for o in p.objects if o not in objects]
+        goal_args = {a for atom in p.goal for a in atom[1:]}
         for r in p.regions:
+            if r.name in regions and regions[r.name] != r and r.name in goal_args:
+                new = f"{r.name}_u{k}"
+                p = _rename_region(p, r.name, new)
+                r = dataclasses.replace(r, name=new)
             regions.setdefault(r.name, r)
+        held.append(p)
     common = set.intersection(*[set(p.objects) for p in problems])
     parked = tuple(n for n, c in objects if (n, c) not in common)
     up = dataclasses.replace(problems[0], objects=tuple(objects), regions=tuple(regions.values()))
-    return up, parked
+    return up, parked, tuple(held)
 
 
 def union_groups(suite: str, bundle: str | Path | None = None) -> tuple[tuple[int, ...], ...]:
     """The task groups of ``suite`` (two or more tasks each) that share a union scene: tasks of one
     arena and one set of fixtures whose objects differ (all of libero_object; libero_10's living-room
-    tasks but task 6, whose goal zone another task's zone of the same name would displace). Suites
+    tasks 0, 1, 4, 6, 7). Suites
     whose tasks all have one scene (libero_spatial, libero_goal) have none: their tasks share the
     scene itself. ``bundle``: the union scenes the bundle holds (:func:`export_bundle_union`), for
     a machine without the LIBERO sources."""
@@ -1097,7 +1108,7 @@ def build_union_scene(suite: str, task_ids: Sequence[int], *, settings: PortSett
     out_dir = sources.cache_dir() / "scenes" / key
     if settings.cache and (out_dir / "union_info.json").exists():
         return load_union_scene(out_dir, pedestal_collision=settings.pedestal_collision)
-    up, parked = union_problem(problems)
+    up, parked, problems = union_problem(problems)
     xml, facts = compose_xml(up, parked=parked)
     if settings.background_bank:
         xml = _add_background_bank(xml)

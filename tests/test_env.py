@@ -527,12 +527,86 @@ def test_union_scene_refuses_incompatible_tasks():
 
     with pytest.raises(ValueError, match="arenas differ"):
         build_union_scene("libero_10", [2, 5])
-    with pytest.raises(ValueError, match="goal region living_room_table_plate_right_region"):
-        build_union_scene("libero_10", [4, 6])
     with pytest.raises(ValueError, match="two or more distinct"):
         build_union_scene("libero_object", [3, 3])
-    # libero_10's living-room tasks but 6 (its goal zone differs from task 4's), and no others
-    assert union_groups("libero_10") == ((0, 1, 4, 7),)
+    # libero_10's living-room tasks, and no others
+    assert union_groups("libero_10") == ((0, 1, 4, 6, 7),)
+
+
+@needs_sources
+def test_union_scene_renames_a_clashing_goal_zone():
+    """libero_10 tasks 4 and 6 both name a zone living_room_table_plate_right_region, with other
+    ranges; task 6's goal reads it. In their union scene task 6's zone is its own site, where its
+    own scene has it, and its goal reads that site."""
+    from mjx_envs.predicates import compile_goal
+    from mjx_envs.scene import build_scene, build_union_scene
+
+    zone = "living_room_table_plate_right_region"
+    m, (i4, i6) = build_union_scene("libero_10", [4, 6])
+    assert ("on", "chocolate_pudding_1", zone + "_u1") in i6.goal
+    assert ("on", "plate_2", zone) in i4.init_predicates
+    for info, task, name in ((i4, 4, zone), (i6, 6, zone + "_u1")):
+        own_m, own_i = build_scene("libero_10", task)
+        assert {r.name for r in info.regions if r.kind != "absent"} >= {name}
+        for f in ("site_pos", "site_size", "site_quat"):
+            np.testing.assert_allclose(getattr(m, f)[m.site(name).id], getattr(own_m, f)[own_m.site(zone).id], err_msg=f)
+        assert m.site_bodyid[m.site(name).id] == m.body(own_m.body(own_m.site_bodyid[own_m.site(zone).id]).name).id
+        compile_goal(m, info)  # every goal atom names a site of the model
+    assert np.abs(m.site_pos[m.site(zone).id] - m.site_pos[m.site(zone + "_u1").id]).max() > 0.1
+
+
+@needs_sources
+def test_union_scene_task_with_a_renamed_zone_runs_as_in_its_own_scene():
+    """libero_10's union: its tasks' LIBERO rows differ in length (their own objects); task 6
+    (renamed plate-right zone) runs and succeeds as in its own scene, and its goal reads its zone,
+    not task 4's of the same BDDL name."""
+    from mjx_envs.scene import union_groups, union_scene
+
+    (g,) = union_groups("libero_10")
+    (m, infos), rows = union_scene("libero_10", g)
+    k4, k6 = g.index(4), g.index(6)
+    assert rows[k4].shape[1] != rows[k6].shape[1]
+    kw = dict(num_worlds=2, render=False, randomize_fixtures=False)
+    ue = mjx_envs.make("libero_10", task=[4, 6], scene=[(m, infos[k4]), (m, infos[k6])],
+                       init_states=[rows[k4], rows[k6]], **kw)
+    own = mjx_envs.make("libero_10", task=6, **{**kw, "num_worlds": 1})
+    s, _ = ue.reset(0, [2, 2])
+    s1, _ = own.reset(0, [2])
+    ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, x.body) for x in own.info.objects]
+    ids1 = [mujoco.mj_name2id(own.mj_model, mujoco.mjtObj.mjOBJ_BODY, x.body) for x in own.info.objects]
+    for a in np.random.default_rng(0).uniform(-1, 1, (3, 1, 7)).astype(np.float32):
+        s, _ = ue.step(s, np.concatenate([a, a]))
+        s1, _ = own.step(s1, a)
+        np.testing.assert_allclose(np.asarray(s.data.xpos[1])[ids], np.asarray(s1.data.xpos[0])[ids1], atol=1e-5)
+
+    def place(e, st, w, site, dz=0.01):
+        """World w with plate_1 moved clear of the zones, the mug dropped onto it and the pudding onto
+        ``site``; a few steps to settle."""
+        q = st.data.qpos
+        adr = lambda j: int(e.mj_model.jnt_qposadr[mujoco.mj_name2id(e.mj_model, mujoco.mjtObj.mjOBJ_JOINT, j)])  # noqa: E731
+        sid = mujoco.mj_name2id(e.mj_model, mujoco.mjtObj.mjOBJ_SITE, site)
+        pud, plate, mug = adr("chocolate_pudding_1_joint0"), adr("plate_1_joint0"), adr("porcelain_mug_1_joint0")
+        # xy of the zone (its site lies below the table top), dropped from just above its rest height
+        q = q.at[w, pud:pud + 2].set(st.data.site_xpos[w, sid, :2]).at[w, pud + 2].add(dz)
+        q = q.at[w, plate:plate + 2].set(jnp.asarray([0.05, -0.12]))
+        q = q.at[w, mug:mug + 3].set(q[w, plate:plate + 3] + jnp.asarray([0.0, 0.0, 0.04]))
+        st = st.replace(data=st.data.replace(qpos=q, qvel=jnp.zeros_like(st.data.qvel)))
+        for _ in range(6):
+            st, _ = e.step(st, WAIT[:e.num_worlds])
+        return st
+
+    zone = "living_room_table_plate_right_region"
+    s0, _ = ue.reset(0, [2, 2])
+    got = place(ue, s0, 1, zone + f"_u{k6}")
+    want = place(own, own.reset(0, [2])[0], 0, zone)
+    def atoms(e, k, st, w):  # task k's goal atoms in world w
+        return np.asarray(jax.vmap(e.task_preds[k].evaluate)(st.data, jnp.arange(e.num_worlds))[1][w]).tolist()
+
+    assert atoms(ue, 1, got, 1) == atoms(own, 0, want, 0) == [True, True]
+    assert np.asarray(got.success).tolist() == [False, True] and np.asarray(want.success).tolist() == [True]
+    # on task 4's zone of that name the pudding does not reach task 6's goal
+    wrong = place(ue, s0, 1, zone)
+    assert atoms(ue, 1, wrong, 1) == [True, False]
 
 
 @needs_sources

@@ -8,7 +8,7 @@
 #   eval   : bench/eval_throughput.py, evaluate.py --jobs EVAL_JOBS on EVAL_TASKS of libero_object, then --jobs 1 on BASE_TASKS
 #   evalm  : bench/eval_throughput.py on all 10 tasks of EVALM_SUITES (libero_object, libero_goal, libero_spatial,
 #            libero_10), tasks of one scene or one union scene merged (one env for each of the first three
-#            suites, seven for libero_10), EVALM_WORLDS (500) worlds per batch, one process per suite
+#            suites, six for libero_10), EVALM_WORLDS (500) worlds per batch, one process per suite
 source bench/gpu/setup.sh >/dev/null
 export PYTHONUNBUFFERED=1
 END=$1; shift
