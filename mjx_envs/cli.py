@@ -34,6 +34,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--tasks", type=int, nargs="+", default=None, help="task ids 0..9 (default all)")
     ap.add_argument("--plus-categories", nargs="+", default=None, choices=AXES,
                     help="--suite libero_plus: only these LIBERO-Plus categories")
+    ap.add_argument("--plus-suites", nargs="+", default=None, choices=E.SUITES,
+                    help="--suite libero_plus: only the LIBERO-Plus tasks of these base suites (default all four)")
     ap.add_argument("--bundle", default=None, help="ported-scene folder (bench/env_throughput.py export-bundle)")
     ap.add_argument("--text-cache", default=None,
                     help="forewam policies: instruction embeddings from `python -m forewam_jax.text embed`")
@@ -53,8 +55,8 @@ def parser() -> argparse.ArgumentParser:
                     help="forewam policies: DiT layers per scan iteration (30 unrolls the 1.3B model: faster at "
                          "batch 1, compiles longer; default: the checkpoint's, 1)")
     ap.add_argument("--jobs", type=int, default=1,
-                    help="worker processes at once, one task id each (overlaps env builds, compilation and host "
-                         "work; each loads its own policy)")
+                    help="worker processes at once, one task id each, or one per shared scene (overlaps env builds, "
+                         "compilation and host work; each loads its own policy)")
     ap.add_argument("--no-merge-tasks", action="store_true",
                     help="one env per task, also where tasks share a scene (libero_spatial, libero_goal) or a "
                          "union scene (libero_object; libero_10 0, 1, 4, 6, 7); by default they share one env and a "
@@ -70,7 +72,8 @@ def main(argv=None) -> int:
         num_worlds=args.num_worlds, policy=args.policy, replan_steps=args.replan_steps, max_steps=args.max_steps,
         num_wait=args.wait_steps, seed=args.seed, out=args.out, video=args.video, resume=args.resume,
         image_size=args.image_size, tasks=tuple(args.tasks) if args.tasks else None,
-        plus_categories=tuple(args.plus_categories) if args.plus_categories else None, bundle=args.bundle,
+        plus_categories=tuple(args.plus_categories) if args.plus_categories else None,
+        plus_suites=tuple(args.plus_suites) if args.plus_suites else None, bundle=args.bundle,
         text_cache=args.text_cache, render=args.render, robot_init=args.robot_init, layout=args.layout,
         progress=not args.no_progress, policy_dtype=args.policy_dtype, attention=args.attention,
         layer_unroll=args.layer_unroll, jobs=args.jobs, merge_tasks=not args.no_merge_tasks)

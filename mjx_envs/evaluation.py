@@ -36,7 +36,8 @@ fixture poses than the same episodes run task by task (its reset key is the batc
 CONFIG``, each an evaluation of one task id in ``out/jobs/task<k>/`` (``<suite>_task<k>`` with
 ``--suite all``) with its own log), the first alone so that it fills the Warp and XLA caches.
 Tasks that share an env (above) form one worker (``out/jobs/<suite>_tasks0-1-...``), started
-right after the first. One task's episodes are latency-bound at 50 worlds
+right after the first; with ``--suite libero_plus`` too (a worker then runs one base suite's
+tasks, ``plus_suites``), so that ``--jobs`` keeps the 30 envs of the merged LIBERO-Plus run. One task's episodes are latency-bound at 50 worlds
 and pay an env build plus compilation; workers overlap that and their host-side work per control
 step. Finished workers' episodes are merged into ``episodes.jsonl``; ``--resume`` merges those of
 an interrupted run first. Each worker builds its own policy (a forewam checkpoint is loaded K times).
@@ -94,6 +95,7 @@ class EvalConfig:
     image_size: int = 224
     tasks: tuple[int, ...] | None = None  # subset of task ids (default all 10)
     plus_categories: tuple[str, ...] | None = None  # libero_plus: subset of categories
+    plus_suites: tuple[str, ...] | None = None  # libero_plus: subset of the four base suites (default all)
     bundle: str | None = None  # folder of ported scenes (bench/env_throughput.py export-bundle)
     text_cache: str | None = None  # forewam policies: instruction embeddings (python -m forewam_jax.text embed)
     robot_init: str = "libero_plus"  # libero_plus: dq acts through the controller (as upstream); joints: also start there
@@ -148,6 +150,12 @@ class EvalConfig:
             flags = ", ".join("--" + k.replace("_", "-") for k in ("policy_dtype", "attention", "layer_unroll")
                               if getattr(self, k) is not None)
             raise ValueError(f"{flags} apply to forewam:CKPT policies only, not --policy {self.policy}")
+        if self.plus_suites is not None:
+            if self.suite != "libero_plus":
+                raise ValueError(f"--plus-suites applies to --suite libero_plus only, not --suite {self.suite}")
+            bad = [s for s in self.plus_suites if s not in SUITES]
+            if bad or not self.plus_suites:
+                raise ValueError(f"--plus-suites must be some of {SUITES}, got {list(self.plus_suites)}")
         if self.suite == "libero_plus" and self.perturb not in ("none", "all"):
             raise ValueError("--suite libero_plus takes its perturbations from LIBERO-Plus's task list; "
                              "use --plus-categories to select axes, not --perturb")
@@ -191,7 +199,7 @@ def plan_episodes(cfg: EvalConfig, targets_for: Callable[..., P.Targets]) -> lis
         for c in cats:
             if c not in P.AXES:
                 raise ValueError(f"--plus-categories must be in {P.AXES}, got {c!r}")
-        for suite in SUITES:
+        for suite in (s for s in SUITES if s in (cfg.plus_suites or SUITES)):
             for t in task_ids:
                 plus = [p for p in libero_plus.load_tasks(suite) if p.base_task == t and p.category in cats]
                 if not plus:
@@ -568,30 +576,63 @@ def _plot(summary: dict, path: Path) -> bool:
     return True
 
 
-def _worker_units(cfg: EvalConfig, todo: list[EpisodeSpec], merged: Callable[[str, int], str | None]
+def _worker_units(cfg: EvalConfig, todo: list[EpisodeSpec], merged: Callable[[str, int], Any]
                   ) -> dict[str, tuple[str | None, tuple[int, ...]]]:
-    """``--jobs`` units of work, {folder name: (suite or None for all of ``cfg.suite``, task ids)}, in
-    start order. One per task id, except that tasks of one scene (``merged(suite, task)``: their
-    scene's key, or None) form one unit. The first unit runs alone (it fills the kernel caches), so
-    a one-task unit goes first; the merged units, the largest, start next."""
-    if cfg.suite == "libero_plus" or not any(merged(s.suite, s.task) for s in todo):
+    """``--jobs`` units of work, {folder name: (suite or None for all of ``cfg.suite``'s suites, task
+    ids)}, in start order. One per task id, except that tasks of one suite whose episodes may share
+    an env form one unit: ``merged(suite, task)`` gives the keys of the envs a task's episodes may
+    share (a key, a collection of keys, or None), and tasks linked by a key, directly or through
+    others, are one unit (with LIBERO-Plus a task's layout episodes with added objects run in
+    another env than its other episodes). The first unit runs alone (it fills the kernel caches),
+    so a one-task unit goes first; the merged units, the largest, start next. Units name their
+    suite (``<suite>_task<k>``, ``<suite>_tasks0-1-...``) unless the run has one suite and no merge."""
+    def keys(suite, task) -> tuple:
+        k = merged(suite, task)
+        return () if k is None else ((k,) if isinstance(k, str) else tuple(sorted(k)))
+
+    if not any(keys(s.suite, s.task) for s in todo):
         return {f"task{t}": (None, (t,)) for t in sorted({s.task for s in todo})}
-    groups: dict[tuple, list[int]] = {}  # (suite, scene key or task) -> task ids, in plan order
+    # tasks linked by a shared key: union-find over (suite, task), then components in plan order
+    parent: dict[tuple, tuple] = {}
+
+    def find(x):
+        while parent.setdefault(x, x) != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    order: list[tuple[str, int]] = []
     for s in todo:
-        key = merged(s.suite, s.task)
-        g = groups.setdefault((s.suite, s.task if key is None else key), [])
-        if s.task not in g:
-            g.append(s.task)
+        node = (s.suite, s.task)
+        if node not in parent:
+            order.append(node)
+            find(node)
+            for k in keys(*node):
+                parent[find(node)] = find((s.suite, "key", k))
+    comps: dict[tuple, list[tuple[str, int]]] = {}
+    for node in order:
+        comps.setdefault(find(node), []).append(node)
+    named = cfg.suite in ("all", "libero_plus")
     single, multi = {}, {}
-    for (suite, _), ts in groups.items():
+    for nodes in comps.values():
+        suite, ts = nodes[0][0], tuple(t for _, t in nodes)
         if len(ts) == 1:
-            single[f"task{ts[0]}" if cfg.suite != "all" else f"{suite}_task{ts[0]}"] = (suite, tuple(ts))
+            single[f"{suite}_task{ts[0]}" if named else f"task{ts[0]}"] = (suite, ts)
         else:
-            multi[f"{suite}_tasks{'-'.join(map(str, ts))}"] = (suite, tuple(ts))
+            multi[f"{suite}_tasks{'-'.join(map(str, ts))}"] = (suite, ts)
     names = list(single)
-    order = names[:1] + list(multi) + names[1:]
+    order_names = names[:1] + list(multi) + names[1:]
     both = {**single, **multi}
-    return {n: both[n] for n in order}
+    return {n: both[n] for n in order_names}
+
+
+def _unit_config(cfg: EvalConfig, suite: str | None, tasks: tuple[int, ...]) -> dict:
+    """The EvalConfig fields that restrict a ``--jobs`` worker to its unit (same plan, keys and seeds)."""
+    if suite is None:
+        return {"tasks": tasks}
+    if cfg.suite == "libero_plus":
+        return {"plus_suites": (suite,), "tasks": tasks}
+    return {"suite": suite, "tasks": tasks}
 
 
 def _run_workers(cfg: EvalConfig, out: Path, units: dict[str, tuple[str | None, tuple[int, ...]]],
@@ -628,7 +669,7 @@ def _run_workers(cfg: EvalConfig, out: Path, units: dict[str, tuple[str | None, 
                 f.write("".join(json.dumps(r) + "\n" for r in known))
         seen.update(have)
         suite, tasks = units[t]
-        sub = dataclasses.replace(cfg, suite=suite or cfg.suite, tasks=tasks, out=str(d), resume=True, jobs=1,
+        sub = dataclasses.replace(cfg, **_unit_config(cfg, suite, tasks), out=str(d), resume=True, jobs=1,
                                   progress=False, video=nv)
         write_json_atomic(d / "config.json", dataclasses.asdict(sub))
         logs[t] = open(d / "log.txt", "a")
@@ -678,7 +719,7 @@ def _worker_cmd(config_path: Path) -> list[str]:
 def _worker_main(config_path: str) -> int:
     """``python -m mjx_envs.evaluation CONFIG.json``: one ``--jobs`` worker."""
     d = json.loads(Path(config_path).read_text())
-    for k in ("tasks", "plus_categories"):
+    for k in ("tasks", "plus_categories", "plus_suites"):
         if d.get(k) is not None:
             d[k] = tuple(d[k])
     run_evaluation(EvalConfig(**d))
@@ -813,14 +854,14 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
             return (s.suite, s.task if k is None else k, bool(s.distractors))
 
         groups: dict[tuple, list[EpisodeSpec]] = {}
-        task_scene_key: dict[tuple[str, int], str] = {}  # tasks some of whose episodes may share an env
-        for s in todo if cfg.jobs > 1 and cfg.suite != "libero_plus" else ():
+        task_scene_keys: dict[tuple[str, int], set[str]] = {}  # tasks some of whose episodes may share an env
+        for s in todo if cfg.jobs > 1 else ():
             k = scene_key(s)
             if k is not None:
-                task_scene_key.setdefault((s.suite, s.task), k)
+                task_scene_keys.setdefault((s.suite, s.task), set()).add(k)
 
-        def merged(suite, task):  # the scene key of a task some of whose episodes may share an env, else None
-            return task_scene_key.get((suite, task))
+        def merged(suite, task):  # the scene keys of the envs a task's episodes may share, else None
+            return task_scene_keys.get((suite, task))
 
         units = _worker_units(cfg, todo, merged) if cfg.jobs > 1 else {}
         if cfg.jobs > 1 and len(units) > 1:

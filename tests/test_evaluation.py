@@ -73,6 +73,8 @@ def test_evaluate_layout_axis_adds_objects(tmp_path, capsys):
     (["--policy", "banana"], "--policy must be"),
     (["--policy", "replay:/nonexistent.hdf5"], "does not exist"),
     (["--suite", "libero_plus", "--perturb", "camera"], "--plus-categories"),
+    (["--plus-suites", "libero_goal"], "--plus-suites applies to --suite libero_plus only"),
+    (["--suite", "libero_plus", "--plus-suites", "libero_90"], "invalid choice"),
     (["--layout", "swap"], "invalid choice"),
     (["--layer-unroll", "30"], "--layer-unroll apply to forewam:CKPT policies only"),
     (["--policy-dtype", "float16"], "invalid choice"),
@@ -120,6 +122,14 @@ def test_libero_plus_plan_matches_task_list():
     cam = next(s for s in specs if s.axis == "camera")
     p = next(p for p in expect if f"libero_plus/{p.name}" == cam.key)
     assert cam.params["values"]["azimuth_deg"] == p.azimuth_deg
+    # --plus-suites (a --jobs worker's restriction): that suite's episodes of the full plan, same parameters
+    import dataclasses
+
+    goal = E.plan_episodes(dataclasses.replace(cfg, plus_suites=("libero_goal",)), targets_for)
+    assert goal and [s.key for s in goal] == [s.key for s in specs if s.suite == "libero_goal"]
+    full = {s.key: s for s in specs}
+    assert all(json.dumps(s.params["values"], sort_keys=True, default=str)
+               == json.dumps(full[s.key].params["values"], sort_keys=True, default=str) for s in goal)
 
 
 def test_replay_policy_reads_libero_hdf5(tmp_path):
@@ -232,33 +242,42 @@ def test_tasks_of_one_union_scene_run_in_one_env(tmp_path):
                for e in bg["episodes"])
 
 
+# LIBERO-Plus's layout tasks of base tasks 0 and 1, one with added objects and one without per task
+# (added objects in libero_spatial only); source run here and in --jobs workers (other processes)
+FEW_PLUS = """
+def few(suite=None, category=None):
+    out = []
+    for p in real(suite, category):
+        if p.base_task in (0, 1) and p.category == "layout" and (suite == "libero_spatial" or not p.added_objects):
+            if not any(q.base_task == p.base_task and bool(q.added_objects) == bool(p.added_objects) for q in out):
+                out.append(p)
+    return out if suite in ("libero_spatial", "libero_object") else []
+"""
+
+
+def _few_plus_tasks(real):
+    ns = {"real": real}
+    exec(FEW_PLUS, ns)
+    return ns["few"]
+
+
 @needs_sources
 def test_libero_plus_layout_tasks_share_their_scenes_env(tmp_path, monkeypatch):
     """LIBERO-Plus layout episodes (own init rows, fixture shifts, added objects) of tasks of one
     scene run in one env, and those of a union scene in its env (added objects in their task's own
-    scene with slots): same records as one env per task."""
+    scene with slots): same records as one env per task, and as --jobs workers, one per scene."""
     from mjx_envs import libero_plus
 
-    real = libero_plus.load_tasks
-
-    def few(suite=None, category=None):  # per base task 0/1: one _add_ and one moved/level task
-        out = []
-        for p in real(suite, category):
-            if p.base_task in (0, 1) and p.category == "layout" and (
-                    suite == "libero_spatial" or not p.added_objects):
-                if not any(q.base_task == p.base_task and bool(q.added_objects) == bool(p.added_objects)
-                           for q in out):
-                    out.append(p)
-        return out if suite in ("libero_spatial", "libero_object") else []
-
-    monkeypatch.setattr(libero_plus, "load_tasks", few)
+    monkeypatch.setattr(libero_plus, "load_tasks", _few_plus_tasks(libero_plus.load_tasks))
     args = ["--suite", "libero_plus", "--plus-categories", "layout", "--tasks", "0", "1", "--num-worlds", "4",
             "--max-steps", "2", "--wait-steps", "1", "--no-progress", "--policy", "zero", "--render", "never"]
     assert main(args + ["--out", str(tmp_path / "m")]) == 0
     res = json.loads((tmp_path / "m" / "results.json").read_text())
-    envs = sorted((t["suite"], t["tasks"], t["distractor_slots"] > 0, t["worlds"]) for t in res["summary"]["timings"])
-    assert envs == [("libero_object", [0, 1], False, 2), ("libero_spatial", [0, 1], False, 2),
-                    ("libero_spatial", [0, 1], True, 2)]
+
+    def envs(r):
+        return sorted((t["suite"], t["tasks"], t["distractor_slots"] > 0, t["worlds"]) for t in r["summary"]["timings"])
+    assert envs(res) == [("libero_object", [0, 1], False, 2), ("libero_spatial", [0, 1], False, 2),
+                         ("libero_spatial", [0, 1], True, 2)]
     assert main(args + ["--out", str(tmp_path / "s"), "--no-merge-tasks"]) == 0
     sep = json.loads((tmp_path / "s" / "results.json").read_text())
     assert len(sep["summary"]["timings"]) == 6
@@ -269,6 +288,19 @@ def test_libero_plus_layout_tasks_share_their_scenes_env(tmp_path, monkeypatch):
     assert recs(res) == recs(sep) and len(recs(res)) == 6
     # each episode loaded its own LIBERO-Plus state: the row after its task's 50
     assert all(e["init_id"] == 50 for e in res["episodes"])
+    # --jobs: one worker per base suite's shared scenes (libero_spatial's two envs are linked by
+    # their tasks), the same envs and records as the one-process run
+    code = ("import sys; from mjx_envs import libero_plus; real = libero_plus.load_tasks; exec(%r); "
+            "libero_plus.load_tasks = few; from mjx_envs.evaluation import _worker_main; "
+            "sys.exit(_worker_main(sys.argv[1]))" % FEW_PLUS)
+    monkeypatch.setattr(E, "_worker_cmd", lambda path: [sys.executable, "-c", code, str(path)])
+    assert main(args + ["--out", str(tmp_path / "j"), "--jobs", "2"]) == 0
+    par = json.loads((tmp_path / "j" / "results.json").read_text())
+    assert sorted(p.name for p in (tmp_path / "j" / "jobs").iterdir()) == ["libero_object_tasks0-1",
+                                                                           "libero_spatial_tasks0-1"]
+    assert envs(par) == envs(res) and recs(par) == recs(res)
+    cfg = json.loads((tmp_path / "j" / "jobs" / "libero_object_tasks0-1" / "config.json").read_text())
+    assert cfg["suite"] == "libero_plus" and cfg["plus_suites"] == ["libero_object"] and cfg["tasks"] == [0, 1]
 
 
 def test_scripted_policy_skips_unsupported_tasks(tmp_path, capsys, monkeypatch):
@@ -346,10 +378,23 @@ def test_worker_units_keep_tasks_of_one_scene_together():
         ("libero_object_task0", ("libero_object", (0,))), ("libero_spatial_tasks0-1-2", ("libero_spatial", (0, 1, 2))),
         ("libero_goal_tasks0-1-2", ("libero_goal", (0, 1, 2))), ("libero_object_task1", ("libero_object", (1,))),
         ("libero_object_task2", ("libero_object", (2,)))]
-    # nothing shared (or libero_plus): one unit per task id, named as before
+    # nothing shared: one unit per task id, named as before
     for cfg in (E.EvalConfig(suite="libero_object", jobs=2), E.EvalConfig(suite="libero_plus", jobs=2)):
         units = E._worker_units(cfg, todo[3:6], lambda su, t: None)
         assert list(units.items()) == [(f"task{t}", (None, (t,))) for t in (0, 1, 2)]
+    # LIBERO-Plus: a task's episodes may use two envs (added objects need the scene with slots);
+    # tasks linked through any shared env are one unit, named by suite: 0-1 share "A", 1-2 "B"
+    keys = {("libero_spatial", 0): {"A"}, ("libero_spatial", 1): {"A", "B"}, ("libero_spatial", 2): {"B"},
+            ("libero_goal", 0): {"C"}, ("libero_goal", 1): {"D"}, ("libero_goal", 2): {"D"}}
+    plus = [s for s in todo if s.suite != "libero_object"]
+    units = E._worker_units(E.EvalConfig(suite="libero_plus", jobs=3), plus, lambda su, t: keys.get((su, t)))
+    assert list(units.items()) == [("libero_goal_task0", ("libero_goal", (0,))),
+                                   ("libero_spatial_tasks0-1-2", ("libero_spatial", (0, 1, 2))),
+                                   ("libero_goal_tasks1-2", ("libero_goal", (1, 2)))]
+    # a unit's worker config: LIBERO-Plus restricted to the unit's base suite
+    cfg = E.EvalConfig(suite="libero_plus")
+    assert E._unit_config(cfg, "libero_goal", (1, 2)) == {"plus_suites": ("libero_goal",), "tasks": (1, 2)}
+    assert E._unit_config(E.EvalConfig(suite="all"), "libero_goal", (1,)) == {"suite": "libero_goal", "tasks": (1,)}
 
 
 @needs_sources
