@@ -6,6 +6,14 @@ Runs `mjx_envs.evaluation.run_evaluation` per worlds-per-batch setting (fresh ou
 reports wall time, the part spent building envs and compiling (first batch of each task), episodes
 per hour, world-steps per second, and (with 50 episodes per task) the projection to the full LIBERO
 (2,000 episodes: 4 suites x 10 tasks x 50) as 40 x the measured mean cost of one task. Prints a table and writes JSON (`--json`).
+
+    python bench/eval_throughput.py --bundle B --suites libero_plus --plus-suites libero_spatial --worlds 500
+
+``--suites libero_plus`` runs LIBERO-Plus's own task list (one episode per task; ``--plus-suites``,
+``--plus-categories`` and ``--tasks`` select a part) and projects the whole list (10,030 episodes) from
+the part: each base suite's measured wall time, scaled by its share of the list's episodes, and
+base suites not run at the mean cost per episode of those that ran (their episodes are as long as
+their suite's max steps, 220-520, so a part of libero_spatial alone projects low).
 """
 
 from __future__ import annotations
@@ -23,6 +31,30 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
 
 from bench._report import device_name, write_json  # noqa: E402
+
+
+def plus_projection(summary: dict, wall: float) -> float | None:
+    """Minutes for LIBERO-Plus's whole task list from a run of part of it (module docstring): per base
+    suite, the wall time attributed to it (its share of the run's env steps) times the list's
+    episodes of that suite over the run's; suites not run at the run's mean wall time per episode."""
+    from mjx_envs import libero_plus
+
+    eps = {su: v["episodes"] for su, v in summary["suites"].items() if v["episodes"]}
+    if not eps:
+        return None
+    steps = {su: sum(t["env_steps"] for t in summary["timings"] if t["suite"] == su) for su in eps}
+    total_steps = sum(steps.values()) or 1
+    listed = {}
+    for p in libero_plus.load_tasks():
+        listed[p.suite] = listed.get(p.suite, 0) + 1
+    per_ep = wall / sum(eps.values())
+    minutes = 0.0
+    for su, n in listed.items():
+        if su in eps:
+            minutes += wall * steps[su] / total_steps * n / eps[su]
+        else:
+            minutes += per_ep * n
+    return round(minutes / 60, 1)
 
 
 def main(argv=None) -> int:
@@ -43,6 +75,9 @@ def main(argv=None) -> int:
     ap.add_argument("--merge", nargs="+", default=["on"], choices=["on", "off"],
                     help="rows with tasks of one scene sharing one env (evaluate.py's default) and/or one env per "
                          "task (--no-merge-tasks)")
+    ap.add_argument("--plus-suites", nargs="+", default=None,
+                    help="--suites libero_plus: base suites whose LIBERO-Plus tasks run (default all four)")
+    ap.add_argument("--plus-categories", nargs="+", default=None, help="--suites libero_plus: categories (default all)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
 
@@ -52,10 +87,13 @@ def main(argv=None) -> int:
     for merge, jobs, n, render, suite in itertools.product(args.merge, args.jobs, args.worlds, args.render,
                                                            args.suites):
         out = tempfile.mkdtemp(prefix="evalbench_")
+        plus = suite == "libero_plus"
         cfg = EvalConfig(suite=suite, tasks=tuple(args.tasks), episodes_per_task=args.episodes_per_task,
                          num_worlds=n, policy=args.policy, perturb=args.perturb, image_size=args.image_size,
                          max_steps=args.max_steps, out=out, bundle=args.bundle, render=render, progress=False,
-                         jobs=jobs, merge_tasks=merge == "on")
+                         jobs=jobs, merge_tasks=merge == "on",
+                         plus_suites=tuple(args.plus_suites) if plus and args.plus_suites else None,
+                         plus_categories=tuple(args.plus_categories) if plus and args.plus_categories else None)
         t0 = time.time()
         s = run_evaluation(cfg)
         wall = time.time() - t0
@@ -72,19 +110,21 @@ def main(argv=None) -> int:
                      "episodes_per_hour": round(3600 * eps / wall), "env_steps_per_s": round(env_steps / wall, 1),
                      "success_rate": s["overall"]["success_rate"],
                      # 40 tasks x the measured cost of one task's 50 episodes (only with 50 episodes per task)
-                     "projected_full_libero_min": round(40 * per_task / 60, 1) if args.episodes_per_task == 50 else None,
+                     "projected_full_libero_min": (round(40 * per_task / 60, 1) if args.episodes_per_task == 50
+                                                   and not plus else None),
+                     "projected_full_libero_plus_min": plus_projection(s, wall) if plus else None,
                      "timings": tim})
         shutil.rmtree(out, ignore_errors=True)
         if args.json:
             write_json(args.json, args, rows)  # after every row: a run stopped by a time limit keeps its rows
     print(f"device: {device_name()}  policy {args.policy}  image {args.image_size}")
     print("| suite | tasks | envs (merge) | jobs | worlds/batch | cameras | episodes | wall (s) | env build + first batch (s) | episodes/h | "
-          "world steps/s | full LIBERO projected (min) |")
+          "world steps/s | full LIBERO (2,000) / LIBERO-Plus (10,030) projected (min) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['suite']} | {r['tasks']} | {r['envs']} ({r['merge']}) | {r['jobs']} | {r['worlds']} | {'2 x ' + str(args.image_size) + chr(178) if r['render'] == 'always' else 'none'} | {r['episodes']} | {r['wall_s']} | "
               f"{r['build_and_first_batch_s']} | {r['episodes_per_hour']:,} | {r['env_steps_per_s']:,} | "
-              f"{r['projected_full_libero_min']} |")
+              f"{r['projected_full_libero_min'] if r['projected_full_libero_plus_min'] is None else r['projected_full_libero_plus_min']} |")
     write_json(args.json, args, rows)
     return 0
 

@@ -6,5 +6,8 @@ if [ ! -f /tmp/site/.done ] && [ -f /tmp/wp/part_aa ] && [ -f /tmp/wp/part_ab ] 
   pip install -q --no-index --no-deps --target /tmp/site .whl/*.whl /tmp/wp/warp_lang-1.19.0-py3-none-manylinux_2_28_x86_64.whl && touch /tmp/site/.done
 fi
 if [ -f .gpu/bundle.tar.xz ] && [ ! -d /tmp/bundle ]; then mkdir -p /tmp/bundle && tar -C /tmp/bundle -xJf .gpu/bundle.tar.xz; fi
+# LIBERO-Plus's task list (--suite libero_plus) is read from its pinned wheel in forewam's cache
+export FOREWAM_CACHE=/tmp/fwcache
+if [ -d .gpu/lp ]; then mkdir -p $FOREWAM_CACHE/wheels && cp .gpu/lp/*.whl $FOREWAM_CACHE/wheels/; fi
 export PYTHONPATH=/tmp/site:$PWD XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
 ls /tmp/wp; ls /tmp/site | head -3; ls /tmp/bundle 2>/dev/null | wc -l

@@ -1,0 +1,47 @@
+"""bench/eval_throughput.py: the LIBERO-Plus rows and their projection to the whole task list."""
+
+import json
+
+import pytest
+
+pytest.importorskip("mujoco")
+
+from bench import eval_throughput as et  # noqa: E402
+from mjx_envs import libero_plus, sources  # noqa: E402
+
+needs_sources = pytest.mark.skipif(not (sources.sources_available() and sources.libero_plus_available()),
+                                   reason="LIBERO sources not fetched (python -m mjx_envs.sources)")
+
+
+class _Task:
+    def __init__(self, suite):
+        self.suite = suite
+
+
+def test_plus_projection_scales_each_suite_by_its_share_of_the_list(monkeypatch):
+    """The list has 4 libero_spatial and 2 libero_goal tasks; 2 spatial episodes ran in 10 s (all the
+    env steps): spatial projects to 10 * 4 / 2 = 20 s, goal (not run) to 2 x 5 s per episode."""
+    monkeypatch.setattr(libero_plus, "load_tasks", lambda *a, **k: [_Task("libero_spatial")] * 4
+                        + [_Task("libero_goal")] * 2)
+    summary = {"suites": {"libero_spatial": {"episodes": 2}},
+               "timings": [{"suite": "libero_spatial", "env_steps": 100}]}
+    assert et.plus_projection(summary, 10.0) == pytest.approx(30.0 / 60, abs=0.05)
+    # two suites run: each gets its share of the wall time by env steps (goal's episodes are longer)
+    summary = {"suites": {"libero_spatial": {"episodes": 2}, "libero_goal": {"episodes": 1}},
+               "timings": [{"suite": "libero_spatial", "env_steps": 100}, {"suite": "libero_goal", "env_steps": 300}]}
+    # spatial: 60 s * 1/4 * 4/2 = 30 s; goal: 60 s * 3/4 * 2/1 = 90 s
+    assert et.plus_projection(summary, 60.0) == pytest.approx(2.0)
+    assert et.plus_projection({"suites": {}, "timings": []}, 1.0) is None
+
+
+@needs_sources
+def test_libero_plus_row_runs_the_selected_part(tmp_path):
+    out = tmp_path / "r.json"
+    assert et.main(["--suites", "libero_plus", "--plus-suites", "libero_goal", "--plus-categories", "camera",
+                    "--tasks", "0", "--worlds", "64", "--max-steps", "2", "--render", "never",
+                    "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    expect = [p for p in libero_plus.load_tasks("libero_goal", "camera") if p.base_task == 0]
+    assert len(rows) == 1 and rows[0]["episodes"] == len(expect) > 0
+    assert rows[0]["envs"] == 1 and rows[0]["projected_full_libero_min"] is None
+    assert rows[0]["projected_full_libero_plus_min"] > 0
