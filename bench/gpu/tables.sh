@@ -9,8 +9,9 @@
 #   evalm  : bench/eval_throughput.py on all 10 tasks of EVALM_SUITES (libero_object, libero_goal, libero_spatial,
 #            libero_10), tasks of one scene or one union scene merged (one env for each of the first three
 #            suites, six for libero_10), EVALM_WORLDS (500) worlds per batch, one process per suite
-#   plus   : bench/eval_throughput.py --suites libero_plus on the LIBERO-Plus tasks of PLUS_SUITES (libero_spatial),
-#            all categories, PLUS_WORLDS (500) worlds per batch, merged, --jobs PLUS_JOBS (1); projects all 10,030
+#   plus   : bench/eval_throughput.py --suites libero_plus on the LIBERO-Plus tasks of PLUS_SUITES (libero_spatial)
+#            whose base task is in PLUS_TASKS (0 1 2: 696 of its 2,402, one call's worth), all categories,
+#            PLUS_WORLDS (500) worlds per batch, merged, --jobs PLUS_JOBS (1); projects all 10,030
 #            (needs .gpu/lp, the LIBERO-Plus wheel, carried in an earlier call)
 source bench/gpu/setup.sh >/dev/null
 export PYTHONUNBUFFERED=1
@@ -52,7 +53,7 @@ for st in "$@"; do
       for s in ${PLUS_SUITES:-libero_spatial}; do
         L=$((END - SECONDS)); [ $L -gt 30 ] || break
         timeout $L python3 bench/eval_throughput.py --bundle /tmp/bundle --suites libero_plus --plus-suites $s \
-          --tasks 0 1 2 3 4 5 6 7 8 9 --worlds ${PLUS_WORLDS:-500} --render ${PLUS_RENDER:-always} --merge on \
+          --tasks ${PLUS_TASKS:-0 1 2} --worlds ${PLUS_WORLDS:-500} --render ${PLUS_RENDER:-always} --merge on \
           --jobs ${PLUS_JOBS:-1} --json /tmp/res/eval_throughput_plus_$s.json 2>&1 | quiet
         kill_children
       done ;;
