@@ -24,8 +24,10 @@ ten of libero_object, libero_10's tasks 0, 1, 4, 6, 7; ``mjx_envs.scene.union_gr
 union scene the same way: one model with every task's objects, where each world parks the objects
 its task lacks out of sight (background textures are planned by name, so they mean the same in
 either model). This applies to policies that read only observations and instructions (``zero``,
-``random``, ``forewam``); ``scripted`` and ``replay`` plan per task, and our sampled layout
-episodes (which shift a task's own placement groups) keep one env per task. LIBERO-Plus's layout
+``random``, ``forewam``); ``scripted`` and ``replay`` plan per task. Our sampled layout episodes
+shift a task's own placement groups, so they share an env only among tasks of an identical scene
+whose groups agree (libero_goal's ten; libero_spatial's tasks fall into 7 such sets), never a
+union scene. LIBERO-Plus's layout
 tasks share their scene's env: each loads its own init row (appended to its task's rows) and
 shifts fixtures by name; those that add objects need distractor slots, which union scenes lack,
 so they share an env only with tasks of an identical scene (libero_spatial, libero_goal,
@@ -822,30 +824,36 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
             os.fsync(fout.fileno())
 
         merge = cfg.merge_tasks and bool(getattr(policy, "multi_task", False))
-        scene_keys: dict[tuple[str, int, bool], str] = {}
+        scene_keys: dict[tuple[str, int, bool, bool], str] = {}
 
         def scene_key(s: EpisodeSpec) -> str | None:
-            """The key of the scene whose env this episode may share with other tasks' (merge), else None."""
-            # our sampled layout axis shifts a task's own placement groups: one env per task.
-            # LIBERO-Plus's layout tasks shift fixtures only (by name; their objects come from their
-            # own init rows, appended to their task's rows), so they share their scene's env.
-            plus = bool(s.params) and "plus_task" in s.params.get("values", {})
-            if not merge or (s.axis == "layout" and not plus):
+            """The key of the scene whose env this episode may share with other tasks' (merge), else None.
+            LIBERO-Plus's layout tasks shift fixtures only (by name; their objects come from their own
+            init rows, appended to their task's rows), so they share their scene's env."""
+            if not merge:
                 return None
+            # our sampled layout axis shifts a task's placement groups, which depend on where its
+            # objects start: tasks of an identical scene share an env only if their groups agree
+            # (libero_goal's ten do), and never a union scene (its groups are the union model's)
+            sampled_layout = s.axis == "layout" and not (bool(s.params) and "plus_task" in s.params.get("values", {}))
             # a union scene's tasks (no need to load the task's own scene); background textures are
             # planned by name and resolved against the env's model (perturb.stack)
             g = union_group(s.suite, s.task)
-            if g is not None and not s.distractors:  # (union scenes have no distractor slots)
+            if g is not None and not s.distractors and not sampled_layout:  # (union scenes have no slots)
                 return f"union {s.suite} {'-'.join(map(str, g))}"
-            k = (s.suite, s.task, bool(s.distractors))
+            k = (s.suite, s.task, bool(s.distractors), sampled_layout)
             if k not in scene_keys:
                 import hashlib
 
                 from mjx_envs.env import scene_signature
 
-                sig = scene_signature(*scene_for(*k)[0])
-                digest = hashlib.sha256(repr(sorted(sig.items())).encode()).hexdigest()
-                scene_keys[k] = ("scene+slots " if s.distractors else "scene ") + digest
+                sig = sorted(scene_signature(*scene_for(*k[:3])[0]).items())
+                if sampled_layout:
+                    tg = targets_for(*k[:3])
+                    sig.append(("layout groups", tg.group_qadr, np.asarray(tg.group_body).tolist()))
+                digest = hashlib.sha256(repr(sig).encode()).hexdigest()
+                scene_keys[k] = ("layout " if sampled_layout else "") + ("scene+slots " if s.distractors
+                                                                         else "scene ") + digest
             return scene_keys[k]
 
         def group_key(s: EpisodeSpec) -> tuple:

@@ -188,7 +188,6 @@ def test_evaluate_forewam_checkpoint(tmp_path, capsys):
 
 
 @needs_sources
-@needs_sources
 def test_tasks_of_one_scene_run_in_one_env(tmp_path):
     """libero_goal's tasks share one scene: one env for both tasks (a batch mixes them, each world
     with its own task, instruction and init state); --no-merge-tasks builds one env per task."""
@@ -209,6 +208,30 @@ def test_tasks_of_one_scene_run_in_one_env(tmp_path):
     assert main(args + ["--out", str(tmp_path / "s"), "--no-merge-tasks"]) == 0
     tim = json.loads((tmp_path / "s" / "results.json").read_text())["summary"]["timings"]
     assert [(t["tasks"], t["worlds"]) for t in tim] == [([0], 2), ([7], 2)]
+
+
+@needs_sources
+def test_sampled_layout_episodes_share_an_env_where_placement_groups_agree(tmp_path):
+    """Our layout axis shifts placement groups (and adds objects): libero_spatial's tasks 0 and 1
+    have the same groups and share the env with distractor slots, task 3's differ and it runs alone;
+    the records and parameters are those of one env per task."""
+    args = ["--suite", "libero_spatial", "--tasks", "0", "1", "3", "--perturb", "layout", "--level", "4",
+            "--episodes-per-task", "2", "--num-worlds", "4", "--max-steps", "2", "--wait-steps", "1",
+            "--no-progress", "--policy", "zero", "--render", "never"]
+    assert main(args + ["--out", str(tmp_path / "m")]) == 0
+    res = json.loads((tmp_path / "m" / "results.json").read_text())
+    assert sorted((t["tasks"], t["worlds"], t["distractor_slots"] > 0) for t in res["summary"]["timings"]) == [
+        ([0, 1], 4, True), ([3], 2, True)]
+    # both kinds ran in the shared env (an env refuses shifts of tasks whose groups differ)
+    assert {e["params"]["kind"] for e in res["episodes"] if e["task"] in (0, 1)} == {"shift", "add"}
+    assert main(args + ["--out", str(tmp_path / "s"), "--no-merge-tasks"]) == 0
+    sep = json.loads((tmp_path / "s" / "results.json").read_text())
+    assert len(sep["summary"]["timings"]) == 3
+
+    def recs(r):
+        return sorted((e["key"], e["task"], e["init_id"], e["steps"], e["success"], e["failed"],
+                       json.dumps(e["params"], sort_keys=True)) for e in r["episodes"])
+    assert recs(res) == recs(sep) and len(recs(res)) == 6
 
 
 @needs_sources
