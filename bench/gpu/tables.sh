@@ -17,7 +17,7 @@ source bench/gpu/setup.sh >/dev/null
 export PYTHONUNBUFFERED=1
 END=$1; shift
 mkdir -p /tmp/res
-quiet() { grep -v -i "warn\|cuda_timer\|absl"; }
+quiet() { grep -v -i "warn\|cuda_timer\|absl\|^\[forewam.sources\]   [0-9]"; }
 # the children's flags through a variable: a literal pattern would match this call's own command line
 kill_children() { local p=--_chil m=mjx_envs.evaluatio; pkill -f -- "${p}d"; pkill -f -- "${m}n /"; }
 for st in "$@"; do
