@@ -11,7 +11,7 @@
 #            suites, six for libero_10), EVALM_WORLDS (500) worlds per batch, one process per suite
 #   plus   : bench/eval_throughput.py --suites libero_plus on the LIBERO-Plus tasks of PLUS_SUITES (libero_spatial)
 #            whose base task is in PLUS_TASKS (0 1 2: 696 of its 2,402, one call's worth), all categories,
-#            PLUS_WORLDS (500) worlds per batch, merged, --jobs PLUS_JOBS (1); projects all 10,030
+#            PLUS_WORLDS (500) worlds per batch, merged, --jobs PLUS_JOBS (1), PLUS_MAX_STEPS (the suite's); projects all 10,030
 #            (needs .gpu/lp, the LIBERO-Plus wheel, carried in an earlier call)
 source bench/gpu/setup.sh >/dev/null
 export PYTHONUNBUFFERED=1
@@ -54,7 +54,7 @@ for st in "$@"; do
         L=$((END - SECONDS)); [ $L -gt 30 ] || break
         timeout $L python3 bench/eval_throughput.py --bundle /tmp/bundle --suites libero_plus --plus-suites $s \
           --tasks ${PLUS_TASKS:-0 1 2} --worlds ${PLUS_WORLDS:-500} --render ${PLUS_RENDER:-always} --merge on \
-          --jobs ${PLUS_JOBS:-1} --json /tmp/res/eval_throughput_plus_$s.json 2>&1 | quiet
+          --jobs ${PLUS_JOBS:-1} ${PLUS_MAX_STEPS:+--max-steps $PLUS_MAX_STEPS} --json /tmp/res/eval_throughput_plus_$s.json 2>&1 | quiet
         kill_children
       done ;;
     *) echo "[gpu] unknown stage $st (expert, env, eval, evalm, plus)" ;;
