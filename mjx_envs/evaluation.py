@@ -27,21 +27,21 @@ either model). This applies to policies that read only observations and instruct
 ``random``, ``forewam``); ``scripted`` and ``replay`` plan per task. Our sampled layout episodes
 shift a task's own placement groups, so they share an env only among tasks of an identical scene
 whose groups agree (libero_goal's ten; libero_spatial's tasks fall into 7 such sets), never a
-union scene. LIBERO-Plus's layout
-tasks share their scene's env: each loads its own init row (appended to its task's rows) and
-shifts fixtures by name; those that add objects need distractor slots, which union scenes lack,
-so they share an env only with tasks of an identical scene (libero_spatial, libero_goal,
-libero_10's 0 and 1). A full LIBERO-Plus run then needs 30 envs instead of 90. A merged batch draws other
-fixture poses than the same episodes run task by task (its reset key is the batch's).
+union scene. LIBERO-Plus's layout tasks share their scene's env: each loads its own init row
+(appended to its task's rows) and shifts fixtures by name; those that add objects need
+distractor slots, which union scenes lack, so they share an env only with tasks of an identical
+scene (libero_spatial, libero_goal, libero_10's 0 and 1). A full LIBERO-Plus run then needs 30
+envs instead of 90. A merged batch draws other fixture poses than the same episodes run task by
+task (its reset key is the batch's).
 
 ``--jobs K`` runs the task ids in K worker processes at once (``python -m mjx_envs.evaluation
 CONFIG``, each an evaluation of one task id in ``out/jobs/task<k>/`` (``<suite>_task<k>`` with
 ``--suite all``) with its own log), the first alone so that it fills the Warp and XLA caches.
 Tasks that share an env (above) form one worker (``out/jobs/<suite>_tasks0-1-...``), started
 right after the first; with ``--suite libero_plus`` too (a worker then runs one base suite's
-tasks, ``plus_suites``), so that ``--jobs`` keeps the 30 envs of the merged LIBERO-Plus run. One task's episodes are latency-bound at 50 worlds
-and pay an env build plus compilation; workers overlap that and their host-side work per control
-step. Finished workers' episodes are merged into ``episodes.jsonl``; ``--resume`` merges those of
+tasks, ``plus_suites``), so that ``--jobs`` keeps the 30 envs of the merged LIBERO-Plus run. One
+task's episodes are latency-bound at 50 worlds and pay an env build plus compilation; workers
+overlap that and their host-side work per control step. Finished workers' episodes are merged into ``episodes.jsonl``; ``--resume`` merges those of
 an interrupted run first. Each worker builds its own policy (a forewam checkpoint is loaded K times).
 
 Policies (``--policy``): ``zero``, ``random``, ``replay:FILE`` (actions from a LIBERO-layout HDF5
