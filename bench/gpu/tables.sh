@@ -13,6 +13,9 @@
 #            whose base task is in PLUS_TASKS (0 1 2: 696 of its 2,402, one call's worth), all categories,
 #            PLUS_WORLDS (500) worlds per batch, merged, --jobs PLUS_JOBS (1), PLUS_MAX_STEPS (the suite's); projects all 10,030
 #            (needs .gpu/lp, the LIBERO-Plus wheel, carried in an earlier call)
+# Device machine only: after each stage it kills every process of the machine whose command line
+# holds `--_child` or `mjx_envs.evaluation /` (the stage's orphans), so run elsewhere it kills other
+# evaluations too (2026-12-21: a local check of `plus` killed a test's --jobs worker in a CI run beside it).
 source bench/gpu/setup.sh >/dev/null
 export PYTHONUNBUFFERED=1
 END=$1; shift
