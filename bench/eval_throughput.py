@@ -19,6 +19,7 @@ their suite's max steps, 220-520, so a part of libero_spatial alone projects low
 from __future__ import annotations
 
 import argparse
+import collections
 import itertools
 import os
 import shutil
@@ -44,9 +45,7 @@ def plus_projection(summary: dict, wall: float) -> float | None:
         return None
     steps = {su: sum(t["env_steps"] for t in summary["timings"] if t["suite"] == su) for su in eps}
     total_steps = sum(steps.values()) or 1
-    listed = {}
-    for p in libero_plus.load_tasks():
-        listed[p.suite] = listed.get(p.suite, 0) + 1
+    listed = collections.Counter(p.suite for p in libero_plus.load_tasks())
     per_ep = wall / sum(eps.values())
     minutes = 0.0
     for su, n in listed.items():

@@ -41,8 +41,9 @@ Tasks that share an env (above) form one worker (``out/jobs/<suite>_tasks0-1-...
 right after the first; with ``--suite libero_plus`` too (a worker then runs one base suite's
 tasks, ``plus_suites``), so that ``--jobs`` keeps the 30 envs of the merged LIBERO-Plus run. One
 task's episodes are latency-bound at 50 worlds and pay an env build plus compilation; workers
-overlap that and their host-side work per control step. Finished workers' episodes are merged into ``episodes.jsonl``; ``--resume`` merges those of
-an interrupted run first. Each worker builds its own policy (a forewam checkpoint is loaded K times).
+overlap that and their host-side work per control step. Finished workers' episodes are merged
+into ``episodes.jsonl``; ``--resume`` merges those of an interrupted run first. Each worker
+builds its own policy (a forewam checkpoint is loaded K times).
 
 Policies (``--policy``): ``zero``, ``random``, ``replay:FILE`` (actions from a LIBERO-layout HDF5
 ``data/demo_i/actions`` for init state i, or an .npy/.npz ``actions`` [T, 7] for all), ``scripted``
@@ -578,21 +579,17 @@ def _plot(summary: dict, path: Path) -> bool:
     return True
 
 
-def _worker_units(cfg: EvalConfig, todo: list[EpisodeSpec], merged: Callable[[str, int], Any]
+def _worker_units(cfg: EvalConfig, todo: list[EpisodeSpec], merged: Callable[[str, int], set[str]]
                   ) -> dict[str, tuple[str | None, tuple[int, ...]]]:
     """``--jobs`` units of work, {folder name: (suite or None for all of ``cfg.suite``'s suites, task
     ids)}, in start order. One per task id, except that tasks of one suite whose episodes may share
     an env form one unit: ``merged(suite, task)`` gives the keys of the envs a task's episodes may
-    share (a key, a collection of keys, or None), and tasks linked by a key, directly or through
+    share (empty if none), and tasks linked by a key, directly or through
     others, are one unit (with LIBERO-Plus a task's layout episodes with added objects run in
     another env than its other episodes). The first unit runs alone (it fills the kernel caches),
     so a one-task unit goes first; the merged units, the largest, start next. Units name their
     suite (``<suite>_task<k>``, ``<suite>_tasks0-1-...``) unless the run has one suite and no merge."""
-    def keys(suite, task) -> tuple:
-        k = merged(suite, task)
-        return () if k is None else ((k,) if isinstance(k, str) else tuple(sorted(k)))
-
-    if not any(keys(s.suite, s.task) for s in todo):
+    if not any(merged(s.suite, s.task) for s in todo):
         return {f"task{t}": (None, (t,)) for t in sorted({s.task for s in todo})}
     # tasks linked by a shared key: union-find over (suite, task), then components in plan order
     parent: dict[tuple, tuple] = {}
@@ -609,7 +606,7 @@ def _worker_units(cfg: EvalConfig, todo: list[EpisodeSpec], merged: Callable[[st
         if node not in parent:
             order.append(node)
             find(node)
-            for k in keys(*node):
+            for k in sorted(merged(*node)):
                 parent[find(node)] = find((s.suite, "key", k))
     comps: dict[tuple, list[tuple[str, int]]] = {}
     for node in order:
@@ -868,8 +865,8 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
             if k is not None:
                 task_scene_keys.setdefault((s.suite, s.task), set()).add(k)
 
-        def merged(suite, task):  # the scene keys of the envs a task's episodes may share, else None
-            return task_scene_keys.get((suite, task))
+        def merged(suite, task):  # the scene keys of the envs a task's episodes may share (empty: none)
+            return task_scene_keys.get((suite, task), set())
 
         units = _worker_units(cfg, todo, merged) if cfg.jobs > 1 else {}
         if cfg.jobs > 1 and len(units) > 1:

@@ -396,21 +396,22 @@ def test_worker_units_keep_tasks_of_one_scene_together():
                           params={}, instruction="i")
             for su in ("libero_spatial", "libero_object", "libero_goal") for t in (0, 1, 2)]
     scene = {"libero_spatial": "S", "libero_goal": "G"}
-    units = E._worker_units(E.EvalConfig(suite="all", jobs=4), todo, lambda su, t: scene.get(su))
+    units = E._worker_units(E.EvalConfig(suite="all", jobs=4), todo,
+                            lambda su, t: {scene[su]} if su in scene else set())
     assert list(units.items()) == [
         ("libero_object_task0", ("libero_object", (0,))), ("libero_spatial_tasks0-1-2", ("libero_spatial", (0, 1, 2))),
         ("libero_goal_tasks0-1-2", ("libero_goal", (0, 1, 2))), ("libero_object_task1", ("libero_object", (1,))),
         ("libero_object_task2", ("libero_object", (2,)))]
     # nothing shared: one unit per task id, named as before
     for cfg in (E.EvalConfig(suite="libero_object", jobs=2), E.EvalConfig(suite="libero_plus", jobs=2)):
-        units = E._worker_units(cfg, todo[3:6], lambda su, t: None)
+        units = E._worker_units(cfg, todo[3:6], lambda su, t: set())
         assert list(units.items()) == [(f"task{t}", (None, (t,))) for t in (0, 1, 2)]
     # LIBERO-Plus: a task's episodes may use two envs (added objects need the scene with slots);
     # tasks linked through any shared env are one unit, named by suite: 0-1 share "A", 1-2 "B"
     keys = {("libero_spatial", 0): {"A"}, ("libero_spatial", 1): {"A", "B"}, ("libero_spatial", 2): {"B"},
             ("libero_goal", 0): {"C"}, ("libero_goal", 1): {"D"}, ("libero_goal", 2): {"D"}}
     plus = [s for s in todo if s.suite != "libero_object"]
-    units = E._worker_units(E.EvalConfig(suite="libero_plus", jobs=3), plus, lambda su, t: keys.get((su, t)))
+    units = E._worker_units(E.EvalConfig(suite="libero_plus", jobs=3), plus, lambda su, t: keys.get((su, t), set()))
     assert list(units.items()) == [("libero_goal_task0", ("libero_goal", (0,))),
                                    ("libero_spatial_tasks0-1-2", ("libero_spatial", (0, 1, 2))),
                                    ("libero_goal_tasks1-2", ("libero_goal", (1, 2)))]
