@@ -302,7 +302,24 @@ def scene_signature(m: mujoco.MjModel, info) -> dict[str, str]:
 # Parts of a scene signature that may differ between the tasks of one env: a union scene's tasks
 # (scene.build_union_scene) hold other objects of the one model, map their init states onto it
 # their own way and park the rest.
-PER_TASK_PARTS = ("info.objects", "info.state_layout", "info.parked")
+PER_TASK_PARTS = ("info.objects", "info.state_layout", "info.parked", "info.distractors", "info.distractor_park")
+
+
+def env_slots(infos) -> tuple[tuple, tuple]:
+    """(slots, parked poses) of an env's distractor slots: every slot of its tasks' infos, once, in
+    order of appearance. The tasks of a union scene with slots each use DISTRACTOR_SLOTS of the
+    model's (their own stand-in categories); a world keeps the slots its episode does not place parked."""
+    slots, park = {}, {}
+    for it in infos:
+        for o, pose in zip(it.distractors, it.distractor_park):
+            if o.free_joint in park and tuple(park[o.free_joint]) != tuple(pose):
+                raise ValueError(f"distractor slot {o.name} has two parked poses in one env")
+            slots.setdefault(o.free_joint, o)
+            park.setdefault(o.free_joint, tuple(pose))
+    cats = [o.category for o in slots.values()]
+    if len(set(cats)) != len(cats):  # perturb.stack places a slot by its category
+        raise ValueError(f"an env's distractor slots need distinct categories, got {cats}")
+    return tuple(slots.values()), tuple(park.values())
 
 
 class LiberoEnv:
@@ -400,6 +417,9 @@ class LiberoEnv:
                     raise ValueError(f"{suite} tasks {task_ids[0]} and {t} have different scenes (they differ in "
                                      f"{', '.join(bad[:5])}); one env holds only tasks of one scene (e.g. the ten "
                                      f"tasks of libero_spatial, or of libero_goal)")
+        slots, slot_park = env_slots([it for (_, it), _ in per_task])
+        if slots != tuple(info.distractors):  # a union scene's tasks use different slots of the model
+            info = dataclasses.replace(info, distractors=slots, distractor_park=slot_park)
         self.mj_model, self.info = m, info
         self.ctl = OSCController(m, osc_config)
         # every task's goal, compiled on its own (identical) model; a world's goal is its task's

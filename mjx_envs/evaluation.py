@@ -29,17 +29,19 @@ shift a task's own placement groups, so they share an env only among tasks of an
 whose groups agree (libero_goal's ten; libero_spatial's tasks fall into 7 such sets), never a
 union scene. LIBERO-Plus's layout tasks share their scene's env: each loads its own init row
 (appended to its task's rows) and shifts fixtures by name; those that add objects need
-distractor slots, which union scenes lack, so they share an env only with tasks of an identical
-scene (libero_spatial, libero_goal, libero_10's 0 and 1). A full LIBERO-Plus run then needs 30
-envs instead of 90. A merged batch draws other fixture poses than the same episodes run task by
-task (its reset key is the batch's).
+distractor slots, and a scene with such episodes runs all of its episodes in its scene with slots
+(parked, out of sight, where an episode adds nothing). A union scene with slots holds every
+stand-in category of its tasks once, and each task places its own (those of its own scene with
+slots, matched by category). A full LIBERO-Plus run then needs 9 envs instead of 90 (one per
+scene: libero_spatial, libero_goal and libero_object one each, libero_10 six). A merged batch
+draws other fixture poses than the same episodes run task by task (its reset key is the batch's).
 
 ``--jobs K`` runs the task ids in K worker processes at once (``python -m mjx_envs.evaluation
 CONFIG``, each an evaluation of one task id in ``out/jobs/task<k>/`` (``<suite>_task<k>`` with
 ``--suite all``) with its own log), the first alone so that it fills the Warp and XLA caches.
 Tasks that share an env (above) form one worker (``out/jobs/<suite>_tasks0-1-...``), started
 right after the first; with ``--suite libero_plus`` too (a worker then runs one base suite's
-tasks, ``plus_suites``), so that ``--jobs`` keeps the 30 envs of the merged LIBERO-Plus run. One
+tasks, ``plus_suites``), so that ``--jobs`` keeps the 9 envs of the merged LIBERO-Plus run. One
 task's episodes are latency-bound at 50 worlds and pay an env build plus compilation; workers
 overlap that and their host-side work per control step. Finished workers' episodes are merged
 into ``episodes.jsonl``; ``--resume`` merges those of an interrupted run first. Each worker
@@ -756,7 +758,7 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
     # Render only when someone looks: a vision policy, videos, or --render always.
     render = {"always": True, "never": False}.get(cfg.render, getattr(policy, "needs_images", True) or cfg.video > 0)
 
-    from mjx_envs.scene import task_scene, union_groups, union_scene
+    from mjx_envs.scene import task_scene, union_groups, union_has_slots, union_scene
 
     scenes: dict[tuple[str, int, bool], tuple] = {}  # one scene load per task (and slots), for planning and the env
     unions: dict[tuple[str, tuple[int, ...]], tuple] = {}  # union scenes, loaded once per group
@@ -777,16 +779,16 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
 
     def group_union(suite, tasks, key) -> tuple[int, ...] | None:
         """The union group whose scene an env group (``group_key``'s scene key) runs in, else None."""
-        return union_group(suite, tasks[0]) if isinstance(key, str) and key.startswith("union ") else None
+        return union_group(suite, tasks[0]) if isinstance(key, str) and key.startswith("union") else None
 
     def group_scenes(suite, tasks, key, dist):
         """(scene, init rows) of each task of an env group: from its union scene, else its own."""
         g = group_union(suite, tasks, key)
         if g is None or len(tasks) == 1:
             return [scene_for(suite, t, dist) for t in tasks]  # a lone task runs in its own scene
-        if (suite, g) not in unions:
-            unions[(suite, g)] = union_scene(suite, g, cfg.bundle)
-        (m, infos), rows = unions[(suite, g)]
+        if (suite, g, dist) not in unions:
+            unions[(suite, g, dist)] = union_scene(suite, g, cfg.bundle, distractors=dist)
+        (m, infos), rows = unions[(suite, g, dist)]
         return [((m, infos[g.index(t)]), rows[g.index(t)]) for t in tasks]
 
     def targets_for(suite, task, distractors=False):
@@ -836,8 +838,8 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
             # a union scene's tasks (no need to load the task's own scene); background textures are
             # planned by name and resolved against the env's model (perturb.stack)
             g = union_group(s.suite, s.task)
-            if g is not None and not s.distractors and not sampled_layout:  # (union scenes have no slots)
-                return f"union {s.suite} {'-'.join(map(str, g))}"
+            if g is not None and not sampled_layout and (not s.distractors or union_has_slots(s.suite, g, cfg.bundle)):
+                return f"union{'+slots' if s.distractors else ''} {s.suite} {'-'.join(map(str, g))}"
             k = (s.suite, s.task, bool(s.distractors), sampled_layout)
             if k not in scene_keys:
                 import hashlib
@@ -852,6 +854,16 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
                 scene_keys[k] = ("layout " if sampled_layout else "") + ("scene+slots " if s.distractors
                                                                          else "scene ") + digest
             return scene_keys[k]
+
+        if merge:
+            # a scene some of whose episodes add objects runs all its episodes in its env with
+            # distractor slots (the others keep the slots parked, out of sight and pinned): one env
+            # per scene instead of two, and fuller batches
+            slot_keys = {k for s in todo if s.distractors and (k := scene_key(s)) is not None}
+            for s in todo if slot_keys else ():
+                if not s.distractors and scene_key(s) is not None \
+                        and scene_key(dataclasses.replace(s, distractors=True)) in slot_keys:
+                    s.distractors = True
 
         def group_key(s: EpisodeSpec) -> tuple:
             """Episodes with equal keys run in one env: a task's own, or (merge) its scene's."""
@@ -933,7 +945,7 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
             del env
             for t in tasks:
                 scenes.pop((suite, t, dist), None)
-            unions.pop((suite, group_union(suite, tasks, gkey)), None)
+            unions.pop((suite, group_union(suite, tasks, gkey), dist), None)
     bar.close()
     records = list(_read_done(jsonl).values())
     keys = {s.key for s in specs}

@@ -331,10 +331,15 @@ def stack(items: Sequence[dict], t: Targets, dtype=jnp.float32) -> Perturbation:
     n = len(items)
     cols = {k: np.repeat(np.asarray(v)[None], n, axis=0) for k, v in _nominal_fields(t).items()}
     for i, it in enumerate(items):
+        placed = it.get("values", {}).get("distractors")
         for k, v in it.get("arrays", {}).items():
             if k not in cols:
                 raise KeyError(f"unknown perturbation field {k!r}")
+            if placed is not None and k in ("distractor_pose", "distractor_on"):
+                continue  # by category below
             cols[k][i] = v
+        if placed is not None:
+            _resolve_distractors(cols, i, placed, it.get("arrays", {}), t)
         if "textures" in it.get("values", {}) and "tints" in it["values"]:
             _resolve_background(cols, i, it["values"], t)
         if "fixture_shifts" in it.get("values", {}):
@@ -469,6 +474,23 @@ def _resolve_fixture_shifts(cols: dict, i: int, shifts: dict, t: Targets) -> Non
             raise ValueError(f"fixture {name!r} of a layout shift is not a placement group of this scene "
                              f"(fixtures: {[n for n, b in zip(t.group_names, t.group_body) if b >= 0]})")
         cols["fixture_shift"][i][g[0]] = dxy
+
+
+def _resolve_distractors(cols: dict, i: int, placed: Sequence[dict], arrays: dict, t: Targets) -> None:
+    """Put world i's placed distractors into ``t``'s slots by category: an env of a union scene has
+    more slots than a task's own scene (each task uses its own stand-ins among them, in another
+    order); a placed pose is the same in either (the stand-in's rest orientation and height)."""
+    cols["distractor_pose"][i] = t.distractor_park
+    cols["distractor_on"][i] = False
+    cats = list(t.distractor_categories)
+    for e in placed:
+        if e["category"] not in cats:
+            raise ValueError(f"distractor {e['category']!r} has no slot in this scene (its slots: {cats})")
+        k = cats.index(e["category"])
+        pose = arrays.get("distractor_pose")
+        cols["distractor_pose"][i][k] = pose[e["slot"]] if pose is not None else \
+            distractor_arrays(t, [{**e, "slot": k}])["distractor_pose"][k]
+        cols["distractor_on"][i][k] = True
 
 
 def _resolve_background(cols: dict, i: int, values: dict, t: Targets) -> None:

@@ -564,11 +564,14 @@ def _fixture_placements(problem: Problem, arena: ArenaSpec, objs: dict[str, _Obj
     return out
 
 
-def compose_xml(problem: Problem, distractors: bool = False, parked: Sequence[str] = ()) -> tuple[str, dict]:
+def compose_xml(problem: Problem, distractors: bool = False, parked: Sequence[str] = (),
+                slot_categories: Sequence[str] | None = None) -> tuple[str, dict]:
     """The full MJCF of a task (absolute asset paths, LIBERO's fixture XML-default poses) and
     composition facts (objects, fixtures, placements; ``distractors``: the parked distractor
-    slots, appended last so that LIBERO's joints keep their qpos addresses). ``parked``: objects
-    (of a union problem) whose bodies start at :func:`union_park` poses, in this order."""
+    slots, appended last so that LIBERO's joints keep their qpos addresses; their categories are
+    :func:`distractor_categories` unless ``slot_categories`` names them, as a union scene does).
+    ``parked``: objects (of a union problem) whose bodies start at :func:`union_park` poses, in
+    this order."""
     arena = arena_for(problem.problem_name)
     world = ET.fromstring(_BASE_XML)
     arena_xml = _arena(arena, problem)
@@ -593,7 +596,8 @@ def compose_xml(problem: Problem, distractors: bool = False, parked: Sequence[st
     placements = _fixture_placements(problem, arena, objs)
     extra = []
     if distractors:
-        for i, cat in enumerate(distractor_categories(problem)):
+        cats = distractor_categories(problem) if slot_categories is None else tuple(slot_categories)
+        for i, cat in enumerate(cats):
             o = _object(f"{DISTRACTOR_PREFIX}{i}", cat, is_fixture=False)
             park = distractor_park(i, cat)
             o.body.set("pos", _fmt(park[:3]))
@@ -1076,6 +1080,14 @@ def union_groups(suite: str, bundle: str | Path | None = None) -> tuple[tuple[in
     return tuple(out)
 
 
+def union_slot_categories(problems: Sequence[Problem]) -> tuple[str, ...]:
+    """The distractor slots of a union scene: one per stand-in category of any of its tasks
+    (:func:`distractor_categories`), in pool order. Each task uses its own DISTRACTOR_SLOTS of them,
+    so a task's layout episodes with added objects see the stand-ins they see in its own scene."""
+    used = {c for p in problems for c in distractor_categories(p)}
+    return tuple(c for c in DISTRACTOR_POOL if c in used)
+
+
 def _union_key(suite: str, task_ids: Sequence[int], settings: PortSettings) -> str:
     blob = json.dumps({
         "port": PORT_VERSION, "union": True, "suite": suite, "tasks": list(task_ids),
@@ -1094,8 +1106,6 @@ def build_union_scene(suite: str, task_ids: Sequence[int], *, settings: PortSett
     ``make(suite, task=task_ids, scene=...)`` env starts and runs as in the task's own scene.
     Ported and cached like :func:`build_scene` (needs the LIBERO sources)."""
     settings = settings or PortSettings()
-    if settings.distractors:
-        raise ValueError("union scenes have no distractor slots (the layout perturbation runs one task per env)")
     task_ids = tuple(int(t) for t in task_ids)
     if len(task_ids) < 2 or len(set(task_ids)) != len(task_ids):
         raise ValueError(f"a union scene needs two or more distinct task ids, got {list(task_ids)}")
@@ -1108,22 +1118,29 @@ def build_union_scene(suite: str, task_ids: Sequence[int], *, settings: PortSett
     out_dir = sources.cache_dir() / "scenes" / key
     if settings.cache and (out_dir / "union_info.json").exists():
         return load_union_scene(out_dir, pedestal_collision=settings.pedestal_collision)
+    own_slots = [distractor_categories(p) for p in problems] if settings.distractors else []
+    slot_cats = union_slot_categories(problems) if settings.distractors else None
     up, parked, problems = union_problem(problems)
-    xml, facts = compose_xml(up, parked=parked)
+    xml, facts = compose_xml(up, distractors=settings.distractors, parked=parked, slot_categories=slot_cats)
     if settings.background_bank:
         xml = _add_background_bank(xml)
     stats = _port_cached(xml, out_dir, settings, f"{suite} tasks {list(task_ids)} (union)")
     scene_xml = out_dir / "scene.xml"
     objs = {o.name: o for o in facts["objects"]}
-    prefixes = tuple(f"{n}_" for n in objs)
+    prefixes = tuple(f"{n}_" for n in objs) + tuple(f"{o.name}_" for o in facts["distractors"])
     candidates = tuple(site for o in facts["objects"] if (site := _state_site(o)))
     model, xml_frames = _load_model(scene_xml, facts["placements"], facts["arena"].mounted, prefixes, True,
                                     state_sites=tuple(name for _, _, name in candidates))
     infos = []
-    for task, prob in zip(tasks, problems):
+    for k, (task, prob) in enumerate(zip(tasks, problems)):
         own = [objs[n] for n, _ in prob.objects] + [objs[n] for n, _ in prob.fixtures if n in objs]
         off = [objs[n] for n in parked if n not in {m for m, _ in prob.objects}]
-        tf = {"arena": facts["arena"], "objects": own, "placements": facts["placements"], "distractors": []}
+        # a task's slots are those of its own stand-in categories, in its own order (as in its own
+        # scene); the model's other slots are other tasks' (the env keeps them parked)
+        slots = [slot_cats.index(c) for c in own_slots[k]] if settings.distractors else []
+        tf = {"arena": facts["arena"], "objects": own, "placements": facts["placements"],
+              "distractors": [facts["distractors"][i] for i in slots], "distractor_slots": slots,
+              "all_distractors": facts["distractors"]}
         infos.append(_scene_info(task, prob, model, tf, str(scene_xml), key, stats, parked=off,
                                  model_regions={r.name: r for r in up.regions}))
     (out_dir / "scene_info.json").write_text(json.dumps(_info_to_dict(infos[0], xml_frames), indent=1))
@@ -1153,27 +1170,42 @@ def union_dir(bundle: str | Path, suite: str, task_ids: Sequence[int]) -> Path:
     return Path(bundle) / f"{suite}_union{'-'.join(str(int(t)) for t in task_ids)}"
 
 
-def export_bundle_union(bundle: str | Path, suite: str, task_ids: Sequence[int]) -> Path:
-    """Copy a union scene into the bundle (``<suite>_union<t0-t1-..>/scene``); the tasks' init
-    states and BDDL come from their own folders (:func:`export_bundle_task`)."""
+def export_bundle_union(bundle: str | Path, suite: str, task_ids: Sequence[int], distractors: bool = True) -> Path:
+    """Copy a union scene into the bundle (``<suite>_union<t0-t1-..>/scene``; ``distractors``: also
+    the union scene with distractor slots, ``scene_distractors/``); the tasks' init states and BDDL
+    come from their own folders (:func:`export_bundle_task`)."""
     _, infos = build_union_scene(suite, task_ids)
     dst = union_dir(bundle, suite, task_ids)
     shutil.rmtree(dst, ignore_errors=True)
     shutil.copytree(Path(infos[0].scene_xml).parent, dst / "scene")
+    if distractors:
+        _, dinfos = build_union_scene(suite, task_ids, settings=PortSettings(distractors=True))
+        shutil.copytree(Path(dinfos[0].scene_xml).parent, dst / "scene_distractors")
     return dst
 
 
-def union_scene(suite: str, task_ids: Sequence[int], bundle: str | Path | None = None
+def union_has_slots(suite: str, task_ids: Sequence[int], bundle: str | Path | None = None) -> bool:
+    """Whether the union scene of ``task_ids`` can be had with distractor slots: always from the
+    LIBERO sources; from a bundle if it holds ``scene_distractors/`` (bundles before 2026-12-21's
+    twelfth session do not: their layout episodes with added objects then run task by task)."""
+    return bundle is None or (union_dir(bundle, suite, task_ids) / "scene_distractors" / "union_info.json").exists()
+
+
+def union_scene(suite: str, task_ids: Sequence[int], bundle: str | Path | None = None, *, distractors: bool = False
                 ) -> tuple[tuple[mujoco.MjModel, tuple[SceneInfo, ...]], list[np.ndarray]]:
     """((model, infos), [init states of each task]) of a union group (:func:`union_groups`): ported
-    from the LIBERO sources (cached), or read from a bundle (:func:`export_bundle_union`)."""
+    from the LIBERO sources (cached), or read from a bundle (:func:`export_bundle_union`).
+    ``distractors``: the union scene with distractor slots (:func:`build_union_scene`)."""
     task_ids = tuple(int(t) for t in task_ids)
     if bundle is None:
-        return build_union_scene(suite, task_ids), [np.asarray(get_task(suite, t).init_states()) for t in task_ids]
+        return (build_union_scene(suite, task_ids, settings=PortSettings(distractors=distractors)),
+                [np.asarray(get_task(suite, t).init_states()) for t in task_ids])
     d = union_dir(bundle, suite, task_ids)
-    if not (d / "scene").exists():
-        raise ValueError(f"bundle {bundle}: no {d.name}/scene/ (the union scene of {suite} tasks {list(task_ids)}; "
-                         "re-export the bundle with `python bench/env_throughput.py export-bundle --all-tasks`)")
+    sub = "scene_distractors" if distractors else "scene"
+    if not (d / sub).exists():
+        raise ValueError(f"bundle {bundle}: no {d.name}/{sub}/ (the union scene of {suite} tasks {list(task_ids)}"
+                         f"{' with distractor slots' if distractors else ''}; re-export the bundle with "
+                         "`python bench/env_throughput.py export-bundle --all-tasks`)")
     rows = []
     for t in task_ids:
         td = bundle_dir(bundle, suite, t)
@@ -1181,7 +1213,7 @@ def union_scene(suite: str, task_ids: Sequence[int], bundle: str | Path | None =
             raise ValueError(f"bundle {bundle}: no {td.name}/init_states.npy")
         register_bundle_bddl(bundle, suite, t)
         rows.append(np.load(td / "init_states.npy"))
-    return load_union_scene(d / "scene"), rows
+    return load_union_scene(d / sub), rows
 
 
 def register_bundle_bddl(bundle: str | Path, suite: str, task: int) -> None:
@@ -1382,8 +1414,10 @@ def _scene_info(task, problem: Problem, model, facts, scene_xml: str, key: str, 
                                   r.yaw_rotation))
     joint_names = tuple(name(mujoco.mjtObj.mjOBJ_JOINT, j) for j in range(model.njnt))
     extra = [info_for(o) for o in facts.get("distractors", ())]
+    slot_ids = facts.get("distractor_slots", range(len(extra)))  # each slot's index in the model (its park row)
     off = [info_for(o) for o in parked]
-    slot_joints = {j for o in extra + off for j in o.joints}
+    every_slot = [info_for(o) for o in facts.get("all_distractors", ())] or extra
+    slot_joints = {j for o in every_slot + off for j in o.joints}
     if off:  # a union scene: LIBERO's layout of this task is its own objects' order, not the model's
         layout = _task_layout(model, objs, slot_joints)
     else:
@@ -1401,7 +1435,7 @@ def _scene_info(task, problem: Problem, model, facts, scene_xml: str, key: str, 
         qpos_from_libero=qmap, qvel_from_libero=vmap, scene_xml=scene_xml, cache_key=key,
         state_sites=tuple(site for o in objs if (site := _state_site(o)) and site[2] in o.sites),
         port_stats=stats, distractors=tuple(extra),
-        distractor_park=tuple(distractor_park(i, o.category) for i, o in enumerate(extra)),
+        distractor_park=tuple(distractor_park(i, o.category) for i, o in zip(slot_ids, extra)),
         parked=tuple(off), parked_pose=tuple(_parked_pose(model, o) for o in off),
     )
 

@@ -185,3 +185,60 @@ def test_plus_layout_tasks_of_one_scene_share_an_env(scenes, plus_task):
         s, _ = both.step(s, np.concatenate([a, a]))
         s1, _ = own.step(s1, a)
     np.testing.assert_allclose(np.asarray(s.data.qpos)[1], np.asarray(s1.data.qpos)[0], atol=1e-5)
+
+
+def test_union_scene_with_slots_places_each_tasks_own_stand_ins():
+    """A union scene with distractor slots (libero_object tasks 0 and 5): each task's LIBERO-Plus
+    ``_add_`` episode, planned in its own scene with slots, places that scene's stand-ins at the
+    same poses in the union env and runs as there; the slots a world does not place stay parked,
+    and an episode that adds nothing runs as in the task's own scene without slots."""
+    import jax
+
+    import mjx_envs
+    from mjx_envs.scene import DISTRACTOR_POOL, build_union_scene, distractor_categories
+    from mjx_envs.tasks import get_task
+
+    suite, tasks = "libero_object", (0, 5)
+    m, infos = build_union_scene(suite, tasks, settings=PortSettings(distractors=True))
+    cats = [distractor_categories(get_task(suite, t).problem()) for t in tasks]
+    assert [tuple(o.category for o in i.distractors) for i in infos] == cats and cats[0] != cats[1]
+    plus = [next(p for p in libero_plus.load_tasks(suite, "layout") if p.base_task == t and len(p.added_objects) >= 2)
+            for t in tasks]
+    base = [np.asarray(get_task(suite, t).init_states()) for t in tasks]
+    kw = dict(image_size=32, randomize_fixtures=False)
+    rows, specs, own = [], [], []
+    for t, p, b in zip(tasks, plus, base):
+        sc = build_scene(suite, t, settings=PortSettings(distractors=True))
+        row, added = libero_plus.split_added_objects(p, libero_plus.plus_init_states(p)[0], b.shape[1])
+        rows.append(np.concatenate([b, row[None]]))
+        specs.append(P.from_plus_task(P.Targets.from_model(*sc), p, np.random.default_rng(0), added))
+        own.append(mjx_envs.make(suite, t, num_worlds=1, scene=sc, init_states=rows[-1], **kw))
+    env = mjx_envs.make(suite, list(tasks), num_worlds=3, scene=[(m, i) for i in infos], init_states=rows, **kw)
+    # the env's slots: every stand-in category of its tasks once (task 0's, then task 5's others)
+    assert [o.category for o in env.info.distractors] == list(cats[0]) + [c for c in cats[1] if c not in cats[0]]
+    assert {o.category for o in infos[0].distractors + infos[1].distractors} < set(DISTRACTOR_POOL)
+    plain = mjx_envs.make(suite, 0, num_worlds=1, **kw)  # task 0's own scene, no slots
+    key, a = jax.random.PRNGKey(0), np.tile([0.3, -0.2, 0.1, 0, 0, 0, -1.0], (1, 1))
+    s, o = env.reset(key, [50, 50, 0], perturb=P.stack(specs + [{}], env.targets), tasks=[0, 5, 0])
+    ref = [e.reset(key, [50], perturb=P.stack([sp], e.targets)) for e, sp in zip(own, specs)]
+    ref.append(plain.reset(key, [0]))
+    env_cats = [x.category for x in env.info.distractors]
+    for _ in range(3):
+        s, o = env.step(s, np.concatenate([a, a, a]))
+        ref = [e.step(st, a) for e, (st, _) in zip(own + [plain], ref)]
+    q = np.asarray(s.data.qpos)
+    for w, ((st, ob), e) in enumerate(zip(ref, own + [plain])):
+        qr = np.asarray(st.data.qpos)[0]
+        lib = e.info.qpos_from_libero  # the task's LIBERO state (robot, its objects) in either model
+        np.testing.assert_allclose(q[w, infos[(0, 1, 0)[w]].qpos_from_libero], qr[lib], atol=1e-5)
+        for i, o_ in enumerate(e.info.distractors[:len(plus[w].added_objects)] if w < 2 else ()):
+            k = env_cats.index(o_.category)  # each placed stand-in where its own scene has it
+            np.testing.assert_allclose(q[w, env._slot_qadr[k]], qr[e._slot_qadr[i]], atol=1e-5)
+        for cam in ("agentview_image", "robot0_eye_in_hand_image"):
+            assert np.abs(np.asarray(o[cam][w], int) - np.asarray(ob[cam][0], int)).max() <= 2, (w, cam)
+    # slots a world does not place stay parked: world 2 places none, world 0 only its own
+    park = np.asarray(env.targets.distractor_park)
+    np.testing.assert_allclose(q[2, env._slot_qadr], park, atol=2e-2)
+    mine = [env_cats.index(c) for c in cats[0][:len(plus[0].added_objects)]]
+    others = [k for k in range(len(env_cats)) if k not in mine]
+    np.testing.assert_allclose(q[0, env._slot_qadr[others]], park[others], atol=2e-2)

@@ -1,5 +1,6 @@
 """evaluate.py end to end on the CPU (2 worlds, 32x32, a few steps), resume, flags, planning."""
 
+import collections
 import json
 import sys
 
@@ -231,7 +232,7 @@ def test_sampled_layout_episodes_share_an_env_where_placement_groups_agree(tmp_p
     def recs(r):
         return sorted((e["key"], e["task"], e["init_id"], e["steps"], e["success"], e["failed"],
                        json.dumps(e["params"], sort_keys=True)) for e in r["episodes"])
-    assert recs(res) == recs(sep) and len(recs(res)) == 6
+    assert recs(res) == recs(sep) and len(recs(res)) == 8
 
 
 @needs_sources
@@ -271,7 +272,7 @@ FEW_PLUS = """
 def few(suite=None, category=None):
     out = []
     for p in real(suite, category):
-        if p.base_task in (0, 1) and p.category == "layout" and (suite == "libero_spatial" or not p.added_objects):
+        if p.base_task in (0, 1) and p.category == "layout":
             if not any(q.base_task == p.base_task and bool(q.added_objects) == bool(p.added_objects) for q in out):
                 out.append(p)
     return out if suite in ("libero_spatial", "libero_object") else []
@@ -287,8 +288,9 @@ def _few_plus_tasks(real):
 @needs_sources
 def test_libero_plus_layout_tasks_share_their_scenes_env(tmp_path, monkeypatch):
     """LIBERO-Plus layout episodes (own init rows, fixture shifts, added objects) of tasks of one
-    scene run in one env, and those of a union scene in its env (added objects in their task's own
-    scene with slots): same records as one env per task, and as --jobs workers, one per scene."""
+    scene run in one env, and those of a union scene in its env: a scene with episodes that add
+    objects runs all of its episodes in its env with distractor slots (libero_object's in its union
+    scene with slots). Same records as one env per task and kind, and as --jobs workers, one per scene."""
     from mjx_envs import libero_plus
 
     monkeypatch.setattr(libero_plus, "load_tasks", _few_plus_tasks(libero_plus.load_tasks))
@@ -299,18 +301,26 @@ def test_libero_plus_layout_tasks_share_their_scenes_env(tmp_path, monkeypatch):
 
     def envs(r):
         return sorted((t["suite"], t["tasks"], t["distractor_slots"] > 0, t["worlds"]) for t in r["summary"]["timings"])
-    assert envs(res) == [("libero_object", [0, 1], False, 2), ("libero_spatial", [0, 1], False, 2),
-                         ("libero_spatial", [0, 1], True, 2)]
+    assert envs(res) == [("libero_object", [0, 1], True, 4), ("libero_spatial", [0, 1], True, 4)]
+    # the union env's slots: the stand-in categories of its tasks (task 0's five and task 1's
+    # salad dressing), each task placing its own
+    assert {t["suite"]: t["distractor_slots"] for t in res["summary"]["timings"]} == {"libero_object": 6,
+                                                                                       "libero_spatial": 5}
     assert main(args + ["--out", str(tmp_path / "s"), "--no-merge-tasks"]) == 0
     sep = json.loads((tmp_path / "s" / "results.json").read_text())
-    assert len(sep["summary"]["timings"]) == 6
+    assert len(sep["summary"]["timings"]) == 8  # per task: its scene, and its scene with slots
 
     def recs(r):
         return sorted((e["key"], e["task"], e["steps"], e["success"], e["failed"],
                        json.dumps(e["params"], sort_keys=True)) for e in r["episodes"])
-    assert recs(res) == recs(sep) and len(recs(res)) == 6
-    # each episode loaded its own LIBERO-Plus state: the row after its task's 50
-    assert all(e["init_id"] == 50 for e in res["episodes"])
+    assert recs(res) == recs(sep) and len(recs(res)) == 8
+    # each episode loaded its own LIBERO-Plus state: a row after its task's 50 (one env holds both
+    # of a task's layout episodes, so their rows are 50 and 51; one env per task and kind: 50)
+    ids = collections.defaultdict(list)
+    for e in res["episodes"]:
+        ids[(e["suite"], e["task"])].append(e["init_id"])
+    assert all(sorted(v) == [50, 51] for v in ids.values()) and len(ids) == 4
+    assert all(e["init_id"] == 50 for e in sep["episodes"])
     # --jobs: one worker per base suite's shared scenes (libero_spatial's two envs are linked by
     # their tasks), the same envs and records as the one-process run
     code = ("import sys; from mjx_envs import libero_plus; real = libero_plus.load_tasks; exec(%r); "
