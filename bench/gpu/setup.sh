@@ -1,6 +1,13 @@
 # source bench/gpu/setup.sh : on the device machine, collect the carried warp parts (one per call) and install once per warm machine
+# (the warp wheel's files as an xz tar in two parts, .gpu/xa + .gpu/xb from build_carry.sh; or the
+# wheel itself in three, .gpu/wa .gpu/wb .gpu/wc, as built before the twelfth session)
 mkdir -p /tmp/site /tmp/wp
 for d in .gpu/wa .gpu/wb .gpu/wc; do [ -d $d ] && cp $d/part_* /tmp/wp/; done
+for d in .gpu/xa .gpu/xb; do [ -d $d ] && cp $d/xpart_* /tmp/wp/; done
+if [ ! -f /tmp/site/.done ] && [ -f /tmp/wp/xpart_aa ] && [ -f /tmp/wp/xpart_ab ] && [ -d .whl ]; then
+  cat /tmp/wp/xpart_aa /tmp/wp/xpart_ab | xz -dc | tar -C /tmp/site -xf - \
+    && pip install -q --no-index --no-deps --target /tmp/site .whl/*.whl && touch /tmp/site/.done
+fi
 if [ ! -f /tmp/site/.done ] && [ -f /tmp/wp/part_aa ] && [ -f /tmp/wp/part_ab ] && [ -f /tmp/wp/part_ac ] && [ -d .whl ]; then
   cat /tmp/wp/part_aa /tmp/wp/part_ab /tmp/wp/part_ac > /tmp/wp/warp_lang-1.19.0-py3-none-manylinux_2_28_x86_64.whl
   pip install -q --no-index --no-deps --target /tmp/site .whl/*.whl /tmp/wp/warp_lang-1.19.0-py3-none-manylinux_2_28_x86_64.whl && touch /tmp/site/.done
