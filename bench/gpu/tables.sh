@@ -5,7 +5,9 @@
 #   expert : bench/expert_success.py at 50 worlds, --resume (call again to go on); EXPERT_SUITES, JOBS
 #   env    : bench/env_throughput.py at 4096 worlds (render rows at 1024), one process per suite
 #            (ENV_SUITES); contact and constraint buffers from LIBERO's peaks (NACON, NJMAX; mjx_envs/env.py)
-#   eval   : bench/eval_throughput.py, evaluate.py --jobs EVAL_JOBS on EVAL_TASKS of libero_object, then --jobs 1 on BASE_TASKS
+#   eval   : bench/eval_throughput.py on the full LIBERO (EVAL_SUITE: all, 2,000 episodes) in one run with
+#            --jobs EVAL_JOBS (4) workers, one per merged env (9), EVAL_WORLDS (500) worlds per batch: what
+#            `evaluate.py --suite all --jobs 4 --num-worlds 500` costs (its row is written when it ends: keep it to one call)
 #   evalm  : bench/eval_throughput.py on all 10 tasks of EVALM_SUITES (libero_object, libero_goal, libero_spatial,
 #            libero_10), tasks of one scene or one union scene merged (one env for each of the first three
 #            suites, six for libero_10), EVALM_WORLDS (500) worlds per batch, one process per suite
@@ -37,13 +39,11 @@ for st in "$@"; do
           --steps 10 --image-size 224 --naconmax-per-world ${NACON:-320} --njmax ${NJMAX:-1024} \
           --out /tmp/res/env_throughput_4096_$s.json 2>&1 | quiet
       done ;;
-    eval)  # the --jobs row first (the one a user runs), then the one-process baseline on fewer tasks
-      timeout $L python3 bench/eval_throughput.py --bundle /tmp/bundle --suites libero_object --tasks ${EVAL_TASKS:-0 1 2 3 4 5 6 7} \
-        --worlds 50 --jobs ${EVAL_JOBS:-8} --json /tmp/res/eval_throughput_jobs.json 2>&1 | quiet
-      kill_children; L=$((END - SECONDS))
-      # no `break` here: it would leave the loop before the copy to $OUT below
-      [ $L -le 30 ] || timeout $L python3 bench/eval_throughput.py --bundle /tmp/bundle --suites libero_object \
-        --tasks ${BASE_TASKS:-0 1} --worlds 50 --jobs 1 --json /tmp/res/eval_throughput_jobs1.json 2>&1 | quiet ;;
+    eval)  # the full LIBERO in one --jobs run (the merged envs of the four suites spread over the workers)
+      timeout $L python3 bench/eval_throughput.py --bundle /tmp/bundle --suites ${EVAL_SUITE:-all} \
+        --tasks 0 1 2 3 4 5 6 7 8 9 --worlds ${EVAL_WORLDS:-500} --jobs ${EVAL_JOBS:-4} --merge on \
+        --json /tmp/res/eval_throughput_full_jobs.json 2>&1 | quiet
+      kill_children ;;
     evalm)  # tasks of one scene in one env (evaluate.py's default): all 10 tasks' 500 episodes in one batch
       for s in ${EVALM_SUITES:-libero_object libero_goal libero_spatial libero_10}; do
         L=$((END - SECONDS)); [ $L -gt 30 ] || break
