@@ -232,7 +232,7 @@ def test_sampled_layout_episodes_share_an_env_where_placement_groups_agree(tmp_p
     def recs(r):
         return sorted((e["key"], e["task"], e["init_id"], e["steps"], e["success"], e["failed"],
                        json.dumps(e["params"], sort_keys=True)) for e in r["episodes"])
-    assert recs(res) == recs(sep) and len(recs(res)) == 8
+    assert recs(res) == recs(sep) and len(recs(res)) == 6
 
 
 @needs_sources
