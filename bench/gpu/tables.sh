@@ -1,5 +1,5 @@
 # bash bench/gpu/tables.sh END_S STAGES... : the GPU tables of the env (#3), evaluation (#5) and expert (#6)
-# benchmarks in time-limited stages, after the four bring-up calls (README.md). Each stage gets the
+# benchmarks in time-limited stages, after the three bring-up calls (README.md). Each stage gets the
 # seconds left until END_S (counted from the call's start); its JSON stays in /tmp/res (where
 # --resume finds it in the next call) and is copied to $OUT after every stage.
 #   expert : bench/expert_success.py at 50 worlds, --resume (call again to go on); EXPERT_SUITES, JOBS
