@@ -761,7 +761,7 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
     from mjx_envs.scene import task_scene, union_groups, union_has_slots, union_scene
 
     scenes: dict[tuple[str, int, bool], tuple] = {}  # one scene load per task (and slots), for planning and the env
-    unions: dict[tuple[str, tuple[int, ...]], tuple] = {}  # union scenes, loaded once per group
+    unions: dict[tuple[str, tuple[int, ...], bool], tuple] = {}  # union scenes, once per group (and slots)
     union_of: dict[str, dict[int, tuple[int, ...]]] = {}  # suite -> {task: its union group}
 
     def union_group(suite, task) -> tuple[int, ...] | None:
@@ -859,10 +859,9 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
             # a scene some of whose episodes add objects runs all its episodes in its env with
             # distractor slots (the others keep the slots parked, out of sight and pinned): one env
             # per scene instead of two, and fuller batches
-            slot_keys = {k for s in todo if s.distractors and (k := scene_key(s)) is not None}
+            slot_keys = {scene_key(s) for s in todo if s.distractors}
             for s in todo if slot_keys else ():
-                if not s.distractors and scene_key(s) is not None \
-                        and scene_key(dataclasses.replace(s, distractors=True)) in slot_keys:
+                if not s.distractors and scene_key(dataclasses.replace(s, distractors=True)) in slot_keys:
                     s.distractors = True
 
         def group_key(s: EpisodeSpec) -> tuple:

@@ -482,14 +482,12 @@ def _resolve_distractors(cols: dict, i: int, placed: Sequence[dict], arrays: dic
     order); a placed pose is the same in either (the stand-in's rest orientation and height)."""
     cols["distractor_pose"][i] = t.distractor_park
     cols["distractor_on"][i] = False
-    cats = list(t.distractor_categories)
+    cats, pose = list(t.distractor_categories), arrays["distractor_pose"]
     for e in placed:
         if e["category"] not in cats:
             raise ValueError(f"distractor {e['category']!r} has no slot in this scene (its slots: {cats})")
         k = cats.index(e["category"])
-        pose = arrays.get("distractor_pose")
-        cols["distractor_pose"][i][k] = pose[e["slot"]] if pose is not None else \
-            distractor_arrays(t, [{**e, "slot": k}])["distractor_pose"][k]
+        cols["distractor_pose"][i][k] = pose[e["slot"]]
         cols["distractor_on"][i][k] = True
 
 
