@@ -2,6 +2,8 @@
 # benchmarks in time-limited stages, after the three bring-up calls (README.md). Each stage gets the
 # seconds left until END_S (counted from the call's start); its JSON stays in /tmp/res (where
 # --resume finds it in the next call) and is copied to $OUT after every stage.
+# A row whose JSON is already in /tmp/res is skipped (REDO=1 runs it again), so the same line can be
+# repeated in the next call after a call ended mid-stage.
 #   expert : bench/expert_success.py at 50 worlds, --resume (call again to go on); EXPERT_SUITES, JOBS
 #   env    : bench/env_throughput.py at 4096 worlds (render rows at 1024), one process per suite
 #            (ENV_SUITES); contact and constraint buffers from LIBERO's peaks (NACON, NJMAX; mjx_envs/env.py)
@@ -25,6 +27,9 @@ mkdir -p /tmp/res
 quiet() { grep -v -i "warn\|cuda_timer\|absl\|^\[forewam.sources\]   [0-9]"; }
 # the children's flags through a variable: a literal pattern would match this call's own command line
 kill_children() { local p=--_chil m=mjx_envs.evaluatio; pkill -f -- "${p}d"; pkill -f -- "${m}n /"; }
+# a per-suite row already in /tmp/res (an earlier call on this warm machine) is not measured again, so a
+# call cut off mid-stage goes on where it stopped when repeated; REDO=1 measures it anew
+have() { [ -z "$REDO" ] && [ -f "$1" ] && echo "[gpu] $1 present: skipped"; }
 for st in "$@"; do
   L=$((END - SECONDS)); echo "[gpu] $st: $L s left"; [ $L -gt 30 ] || break
   case $st in
@@ -34,19 +39,20 @@ for st in "$@"; do
       kill_children ;;
     env)
       for s in ${ENV_SUITES:-libero_object libero_10 libero_spatial libero_goal}; do
-        L=$((END - SECONDS)); [ $L -gt 30 ] || break
+        L=$((END - SECONDS)); [ $L -gt 30 ] || break; have /tmp/res/env_throughput_4096_$s.json && continue
         timeout $L python3 bench/env_throughput.py --bundle /tmp/bundle --suites $s --worlds 4096 --render-worlds 1024 \
           --steps 10 --image-size 224 --naconmax-per-world ${NACON:-320} --njmax ${NJMAX:-1024} \
           --out /tmp/res/env_throughput_4096_$s.json 2>&1 | quiet
       done ;;
     eval)  # the full LIBERO in one --jobs run (the merged envs of the four suites spread over the workers)
+      have /tmp/res/eval_throughput_full_jobs.json ||
       timeout $L python3 bench/eval_throughput.py --bundle /tmp/bundle --suites ${EVAL_SUITE:-all} \
         --tasks 0 1 2 3 4 5 6 7 8 9 --worlds ${EVAL_WORLDS:-500} --jobs ${EVAL_JOBS:-4} --merge on \
         --json /tmp/res/eval_throughput_full_jobs.json 2>&1 | quiet
       kill_children ;;
     evalm)  # tasks of one scene in one env (evaluate.py's default): all 10 tasks' 500 episodes in one batch
       for s in ${EVALM_SUITES:-libero_object libero_goal libero_spatial libero_10}; do
-        L=$((END - SECONDS)); [ $L -gt 30 ] || break
+        L=$((END - SECONDS)); [ $L -gt 30 ] || break; have /tmp/res/eval_throughput_merged_$s.json && continue
         timeout $L python3 bench/eval_throughput.py --bundle /tmp/bundle --suites $s --tasks 0 1 2 3 4 5 6 7 8 9 \
           --worlds ${EVALM_WORLDS:-500} --render ${EVALM_RENDER:-always} --merge on \
           --json /tmp/res/eval_throughput_merged_$s.json 2>&1 | quiet
@@ -54,7 +60,7 @@ for st in "$@"; do
       done ;;
     plus)  # LIBERO-Plus's own task list, one base suite at a time (its envs merged as evaluate.py does)
       for s in ${PLUS_SUITES:-libero_spatial}; do
-        L=$((END - SECONDS)); [ $L -gt 30 ] || break
+        L=$((END - SECONDS)); [ $L -gt 30 ] || break; have /tmp/res/eval_throughput_plus_$s.json && continue
         timeout $L python3 bench/eval_throughput.py --bundle /tmp/bundle --suites libero_plus --plus-suites $s \
           --tasks ${PLUS_TASKS:-0 1 2} --worlds ${PLUS_WORLDS:-500} --render ${PLUS_RENDER:-always} --merge on \
           --jobs ${PLUS_JOBS:-1} ${PLUS_MAX_STEPS:+--max-steps $PLUS_MAX_STEPS} --json /tmp/res/eval_throughput_plus_$s.json 2>&1 | quiet
