@@ -3,8 +3,9 @@
     python bench/eval_throughput.py --bundle .gpu/scenes --suites libero_object --tasks 0 --worlds 10 25 50
 
 Runs `mjx_envs.evaluation.run_evaluation` per worlds-per-batch setting (fresh output folders) and
-reports wall time, the part spent building envs and compiling (first batch of each task), episodes
-per hour, world-steps per second, and (with 50 episodes per task) the projection to the full LIBERO
+reports wall time, the part spent building envs and compiling (first batch of each task), the
+first reset and step of each env (their compilation included) and the world-steps per second after
+them, episodes per hour, world-steps per second, and (with 50 episodes per task) the projection to the full LIBERO
 (2,000 episodes: 4 suites x 10 tasks x 50) as 40 x the measured mean cost of one task. Prints a table and writes JSON (`--json`).
 
     python bench/eval_throughput.py --bundle B --suites libero_plus --plus-suites libero_spatial --worlds 500
@@ -98,6 +99,9 @@ def main(argv=None) -> int:
         wall = time.time() - t0
         tim = s["timings"]
         first = sum(t["env_build_s"] + t["batch_s"][0] for t in tim)
+        # each env's first reset + step (its compilation) apart from the stepping after it
+        first_steps = [t["first_step_s"][0] for t in tim if (t.get("first_step_s") or [None])[0] is not None]
+        stepping = sum(sum(t["batch_s"]) for t in tim) - sum(first_steps)
         steady_batches = [b for t in tim for b in t["batch_s"][1:]]
         eps = s["overall"]["episodes"]
         env_steps = sum(t["env_steps"] for t in tim)
@@ -105,6 +109,9 @@ def main(argv=None) -> int:
         per_task = wall / max(n_tasks, 1)
         rows.append({"suite": suite, "tasks": n_tasks, "envs": len(tim), "merge": merge, "jobs": jobs, "worlds": n, "render": render, "episodes": eps, "wall_s": round(wall, 1),
                      "build_and_first_batch_s": round(first, 1),
+                     "first_reset_and_step_s": round(sum(first_steps), 1) if first_steps else None,
+                     "stepping_world_steps_per_s": (round(env_steps / stepping, 1) if first_steps and stepping > 0
+                                                    else None),
                      "steady_batch_s": round(sum(steady_batches) / len(steady_batches), 2) if steady_batches else None,
                      "episodes_per_hour": round(3600 * eps / wall), "env_steps_per_s": round(env_steps / wall, 1),
                      "success_rate": s["overall"]["success_rate"],
@@ -117,12 +124,14 @@ def main(argv=None) -> int:
         if args.json:
             write_json(args.json, args, rows)  # after every row: a run stopped by a time limit keeps its rows
     print(f"device: {device_name()}  policy {args.policy}  image {args.image_size}")
-    print("| suite | tasks | envs (merge) | jobs | worlds/batch | cameras | episodes | wall (s) | env build + first batch (s) | episodes/h | "
-          "world steps/s | full LIBERO (2,000) / LIBERO-Plus (10,030) projected (min) |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| suite | tasks | envs (merge) | jobs | worlds/batch | cameras | episodes | wall (s) | env build + first batch (s) | "
+          "first reset + step, compile incl. (s) | episodes/h | world steps/s | after the first step | "
+          "full LIBERO (2,000) / LIBERO-Plus (10,030) projected (min) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['suite']} | {r['tasks']} | {r['envs']} ({r['merge']}) | {r['jobs']} | {r['worlds']} | {'2 x ' + str(args.image_size) + chr(178) if r['render'] == 'always' else 'none'} | {r['episodes']} | {r['wall_s']} | "
-              f"{r['build_and_first_batch_s']} | {r['episodes_per_hour']:,} | {r['env_steps_per_s']:,} | "
+              f"{r['build_and_first_batch_s']} | {r['first_reset_and_step_s']} | {r['episodes_per_hour']:,} | {r['env_steps_per_s']:,} | "
+              f"{r['stepping_world_steps_per_s']} | "
               f"{r['projected_full_libero_min'] if r['projected_full_libero_plus_min'] is None else r['projected_full_libero_plus_min']} |")
     write_json(args.json, args, rows)
     return 0

@@ -322,6 +322,27 @@ def env_slots(infos) -> tuple[tuple, tuple]:
     return tuple(slots.values()), tuple(park.values())
 
 
+def _env_targets(task_ids: Sequence[int], per_task: Sequence[_perturb.Targets]) -> _perturb.Targets:
+    """The env's perturbation targets: the first task's, with the placement groups of all its tasks.
+    A group is (name, fixture body, object qpos addresses); tasks of one scene whose objects start
+    alike share their groups, other tasks (another start, or a union scene's other objects) add
+    their own. ``group_tasks`` names each group's tasks: a world's layout shift moves only its
+    task's groups (perturb.stack(..., tasks=))."""
+    index: dict[tuple, int] = {}
+    names, bodies, qadrs, regions, owners = [], [], [], [], []
+    for task, tg in zip(task_ids, per_task):
+        region = tg.group_region or ("",) * len(tg.group_names)
+        for n, b, q, r in zip(tg.group_names, np.asarray(tg.group_body).tolist(), tg.group_qadr, region):
+            k = (n, int(b), tuple(q))
+            if k not in index:
+                index[k] = len(names)
+                names.append(n), bodies.append(int(b)), qadrs.append(tuple(q)), regions.append(r), owners.append([])
+            owners[index[k]].append(int(task))
+    return dataclasses.replace(per_task[0], group_names=tuple(names), group_body=np.array(bodies, np.int32),
+                               group_qadr=tuple(qadrs), group_region=tuple(regions),
+                               group_tasks=tuple(tuple(o) for o in owners))
+
+
 class LiberoEnv:
     """One LIBERO task, or several tasks of one scene, with ``num_worlds`` parallel worlds on
     MJX-warp. Build with :func:`make`.
@@ -430,16 +451,9 @@ class LiberoEnv:
         if self._hand < 0:
             raise ValueError(f"model has no body {EEF_BODY!r}")
         self._fix = {k: np.asarray(v) for k, v in fixture_placement_arrays(m, info).items()}
-        self.targets = _perturb.Targets.from_model(m, info)
-        # the layout axis moves placement groups, which depend on where a task's objects start:
-        # several tasks take layout shifts only if their groups agree
-        groups = lambda tg: (tg.group_qadr, np.asarray(tg.group_body).tolist())  # noqa: E731
-        task_targets = [_perturb.Targets.from_model(*sc) for sc, _ in per_task[1:]]
-        self._layout_shared = all(groups(tg) == groups(self.targets) for tg in task_targets)
-        # fixture shifts alone (LIBERO-Plus's layout tasks, whose objects come from their own init
-        # rows) need only the same fixtures: tasks of one scene or of one union scene have them
-        fixtures = lambda tg: sorted((n, int(b)) for n, b in zip(tg.group_names, tg.group_body) if b >= 0)  # noqa: E731
-        self._fixtures_shared = all(fixtures(tg) == fixtures(self.targets) for tg in task_targets)
+        # (the first task's with the env's slots; the other tasks' for their placement groups)
+        self.targets = _env_targets(task_ids, [_perturb.Targets.from_model(m, info)]
+                                    + [_perturb.Targets.from_model(*sc) for sc, _ in per_task[1:]])
         # distractor slots (scene.PortSettings.distractors): free-joint qpos [K, 7] / dof [K, 6] addresses
         slot_j = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, o.free_joint) for o in info.distractors]
         self._slot_qadr = np.array([m.jnt_qposadr[j] + np.arange(7) for j in slot_j], np.int32).reshape(-1, 7)
@@ -795,9 +809,9 @@ class LiberoEnv:
             raise ValueError(f"tasks {bad} are not tasks of this env ({self.suite} tasks {list(self.task_ids)})")
         return np.array([pos[int(t)] for t in a.tolist()], np.int32)
 
-    def check_perturbation(self, perturb) -> _perturb.Perturbation:
-        """ValueError unless ``perturb`` is a Perturbation with this env's shapes (and, in an env of
-        several tasks whose placement groups differ, without layout shifts)."""
+    def check_perturbation(self, perturb, task_index=None) -> _perturb.Perturbation:
+        """ValueError unless ``perturb`` is a Perturbation with this env's shapes (and, given the
+        worlds' task_index [N] into ``task_ids``, moves only placement groups of each world's task)."""
         if not isinstance(perturb, _perturb.Perturbation):
             raise ValueError(f"perturb must be a mjx_envs.perturb.Perturbation, got {type(perturb).__name__}")
         ref = self.nominal_perturbation()
@@ -806,12 +820,20 @@ class LiberoEnv:
             if tuple(np.shape(a)) != tuple(b.shape):
                 raise ValueError(f"perturb.{f.name} has shape {tuple(np.shape(a))}, expected {tuple(b.shape)} "
                                  f"for {self.num_worlds} worlds of {self.suite} task {self.task_id}")
-        if not self._layout_shared and np.any(np.asarray(perturb.shift) != 0):
-            raise ValueError(f"layout shifts need an env of one task: the placement groups of {self.suite} tasks "
-                             f"{list(self.task_ids)} differ")
-        if not self._fixtures_shared and np.any(np.asarray(perturb.fixture_shift) != 0):
-            raise ValueError(f"fixture shifts need an env of one task: the fixtures of {self.suite} tasks "
-                             f"{list(self.task_ids)} differ")
+        if task_index is not None and len(self.task_ids) > 1:
+            # a world moves only its own task's placement groups (perturb.stack(..., tasks=) resolves them)
+            t = self.targets
+            owns = np.array([[task in t.group_tasks[g] for g in range(len(t.group_names))] for task in self.task_ids],
+                            bool).reshape(len(self.task_ids), -1)[np.asarray(task_index)]  # [N, G]
+            for name in ("shift", "fixture_shift"):
+                moved = np.any(np.asarray(getattr(perturb, name)) != 0, axis=-1)  # [N, G]
+                bad = np.argwhere(moved & ~owns)
+                if len(bad):
+                    w, g = (int(x) for x in bad[0])
+                    raise ValueError(f"perturb.{name} of world {w} ({self.suite} task "
+                                     f"{self.task_ids[int(np.asarray(task_index)[w])]}) moves placement group "
+                                     f"{g} ({t.group_names[g]!r}) of tasks {list(t.group_tasks[g])}; build it with "
+                                     "perturb.stack(items, env.targets, tasks=the worlds' tasks)")
         return perturb
 
     def reset(self, rng, init_ids, fixture_poses: dict | None = None,
@@ -829,7 +851,7 @@ class LiberoEnv:
         ti = jnp.asarray(ti)
         if perturb is None:
             perturb = self.nominal_perturbation()
-        perturb = self.check_perturbation(perturb)
+        perturb = self.check_perturbation(perturb, ti)
         if fixture_poses is None:
             return self._reset_jit(self.params, rng, ids, None, None, perturb, ti)
         bp = np.array(self.mj_model.body_pos, np.float64)

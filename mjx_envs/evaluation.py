@@ -25,9 +25,9 @@ union scene the same way: one model with every task's objects, where each world 
 its task lacks out of sight (background textures are planned by name, so they mean the same in
 either model). This applies to policies that read only observations and instructions (``zero``,
 ``random``, ``forewam``); ``scripted`` and ``replay`` plan per task. Our sampled layout episodes
-shift a task's own placement groups, so they share an env only among tasks of an identical scene
-whose groups agree (libero_goal's ten; libero_spatial's tasks fall into 7 such sets), never a
-union scene. LIBERO-Plus's layout tasks share their scene's env: each loads its own init row
+share their scene's env too: a shift is planned on the task's own placement groups and moves, in
+the env, the groups of the world's task (found by name; the env holds every task's groups, since
+tasks of one scene may start their objects elsewhere). LIBERO-Plus's layout tasks share their scene's env: each loads its own init row
 (appended to its task's rows) and shifts fixtures by name; those that add objects need
 distractor slots, and a scene with such episodes runs all of its episodes in its scene with slots
 (parked, out of sight, where an episode adds nothing). A union scene with slots holds every
@@ -448,14 +448,19 @@ class _Video:
         os.replace(tmp, self.path)
 
 
-def _run_batch(env, specs: list[EpisodeSpec], policy, cfg: EvalConfig, videos: dict[int, _Video], batch_seed: int):
+def _run_batch(env, specs: list[EpisodeSpec], policy, cfg: EvalConfig, videos: dict[int, _Video], batch_seed: int,
+               stats: dict | None = None):
     """Run len(specs) <= env.num_worlds episodes (padded with copies of the last) with LIBERO's
-    protocol (``mjx_envs.env.run_episode``), replanning every ``cfg.replan_steps``. Returns records."""
+    protocol (``mjx_envs.env.run_episode``), replanning every ``cfg.replan_steps``. Returns records;
+    ``stats["first_step_s"]``: seconds until the reset and the first step had run (their
+    compilation included, when the env's first batch)."""
     import jax
+
+    t_start = time.time()
 
     n = env.num_worlds
     pad = specs + [specs[-1]] * (n - len(specs))
-    pert = P.stack([s.params for s in pad], env.targets, env.params.mx.body_pos.dtype)
+    pert = P.stack([s.params for s in pad], env.targets, env.params.mx.body_pos.dtype, tasks=[s.task for s in pad])
     init_ids = np.array([s.init_id for s in pad], np.int64)
     instructions = [s.instruction for s in pad]
     tasks = np.array([s.task for s in pad]) if len(env.task_ids) > 1 else None
@@ -479,6 +484,9 @@ def _run_batch(env, specs: list[EpisodeSpec], policy, cfg: EvalConfig, videos: d
         return np.clip(chunk[:, box["j"] - 1], -1.0, 1.0)
 
     def record(t, state, obs):
+        if stats is not None and "first_step_s" not in stats:
+            jax.block_until_ready(state.data.qpos)
+            stats["first_step_s"] = round(time.time() - t_start, 2)
         if t < 0 or not videos:
             return
         a, w = np.asarray(obs["agentview_image"]), np.asarray(obs["robot0_eye_in_hand_image"])
@@ -823,7 +831,7 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
             os.fsync(fout.fileno())
 
         merge = cfg.merge_tasks and bool(getattr(policy, "multi_task", False))
-        scene_keys: dict[tuple[str, int, bool, bool], str] = {}
+        scene_keys: dict[tuple[str, int, bool], str] = {}
 
         def scene_key(s: EpisodeSpec) -> str | None:
             """The key of the scene whose env this episode may share with other tasks' (merge), else None.
@@ -831,28 +839,21 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
             init rows, appended to their task's rows), so they share their scene's env."""
             if not merge:
                 return None
-            # our sampled layout axis shifts a task's placement groups, which depend on where its
-            # objects start: tasks of an identical scene share an env only if their groups agree
-            # (libero_goal's ten do), and never a union scene (its groups are the union model's)
-            sampled_layout = s.axis == "layout" and not (bool(s.params) and "plus_task" in s.params.get("values", {}))
-            # a union scene's tasks (no need to load the task's own scene); background textures are
-            # planned by name and resolved against the env's model (perturb.stack)
+            # a union scene's tasks (no need to load the task's own scene); background textures,
+            # stand-ins and our sampled layout shifts are planned on the task's own scene and
+            # resolved by name against the env's model (perturb.stack)
             g = union_group(s.suite, s.task)
-            if g is not None and not sampled_layout and (not s.distractors or union_has_slots(s.suite, g, cfg.bundle)):
+            if g is not None and (not s.distractors or union_has_slots(s.suite, g, cfg.bundle)):
                 return f"union{'+slots' if s.distractors else ''} {s.suite} {'-'.join(map(str, g))}"
-            k = (s.suite, s.task, bool(s.distractors), sampled_layout)
+            k = (s.suite, s.task, bool(s.distractors))
             if k not in scene_keys:
                 import hashlib
 
                 from mjx_envs.env import scene_signature
 
-                sig = sorted(scene_signature(*scene_for(*k[:3])[0]).items())
-                if sampled_layout:
-                    tg = targets_for(*k[:3])
-                    sig.append(("layout groups", tg.group_qadr, np.asarray(tg.group_body).tolist()))
+                sig = sorted(scene_signature(*scene_for(*k)[0]).items())
                 digest = hashlib.sha256(repr(sig).encode()).hexdigest()
-                scene_keys[k] = ("layout " if sampled_layout else "") + ("scene+slots " if s.distractors
-                                                                         else "scene ") + digest
+                scene_keys[k] = ("scene+slots " if s.distractors else "scene ") + digest
             return scene_keys[k]
 
         if merge:
@@ -927,10 +928,11 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
                         name = batch[i].key.replace("/", "_")
                         videos[i] = _Video(out / "videos" / f"{name}.mp4")
                         videos_left -= 1
-                tb = time.time()
+                tb, st = time.time(), {}
                 recs = _run_batch(env, batch, policy, cfg, videos,
-                                  batch_seed=_batch_seed(cfg.seed, suite, batch[0].task, b))
+                                  batch_seed=_batch_seed(cfg.seed, suite, batch[0].task, b), stats=st)
                 timing["batch_s"].append(round(time.time() - tb, 2))
+                timing.setdefault("first_step_s", []).append(st.get("first_step_s"))
                 timing["env_steps"] += int(sum(r["steps"] for r in recs)) + cfg.num_wait * len(recs)
                 for v in videos.values():
                     v.close()

@@ -156,6 +156,7 @@ class Targets:
     group_body: np.ndarray  # [G] fixture body id or -1
     group_qadr: tuple[tuple[int, ...], ...]  # free-joint qpos addresses of the objects in each group
     group_region: tuple[str, ...] = ()  # the fixture's BDDL placement region ('' for objects)
+    group_tasks: tuple[tuple[int, ...], ...] = ()  # an env's tasks whose placement group each is (() : one scene's)
     # distractor slots (scene.PortSettings.distractors): categories, parked poses [K, 7], the
     # lowest point of each (upright) below its origin [K] (m, < 0) and its xy radius [K]
     distractor_categories: tuple[str, ...] = ()
@@ -326,24 +327,39 @@ def nominal(t: Targets, n: int, dtype=jnp.float32) -> Perturbation:
     return stack([{}] * n, t, dtype)
 
 
-def stack(items: Sequence[dict], t: Targets, dtype=jnp.float32) -> Perturbation:
-    """Per-world parameter dicts (from :func:`sample`; {} = nominal) -> a batched Perturbation."""
+def stack(items: Sequence[dict], t: Targets, dtype=jnp.float32, tasks: Sequence[int] | None = None) -> Perturbation:
+    """Per-world parameter dicts (from :func:`sample`; {} = nominal) -> a batched Perturbation.
+    ``t``: the env's targets (``env.targets``). tasks [N]: each world's task, for an env of several
+    tasks whose placement groups differ (a layout shift sampled on a task's own scene moves that
+    task's groups, found by name)."""
     n = len(items)
+    if tasks is not None and len(tasks) != n:
+        raise ValueError(f"tasks has {len(tasks)} entries for {n} worlds")
     cols = {k: np.repeat(np.asarray(v)[None], n, axis=0) for k, v in _nominal_fields(t).items()}
     for i, it in enumerate(items):
         placed = it.get("values", {}).get("distractors")
+        groups = it.get("values", {}).get("groups")
         for k, v in it.get("arrays", {}).items():
             if k not in cols:
                 raise KeyError(f"unknown perturbation field {k!r}")
             if placed is not None and k in ("distractor_pose", "distractor_on"):
                 continue  # by category below
-            cols[k][i] = v
+            if groups is not None and k == "shift":
+                _resolve_shift(cols, i, groups, v, t, None if tasks is None else int(tasks[i]))
+                continue
+            if k == "fixture_shift" and "fixture_shifts" in it.get("values", {}):
+                continue  # by fixture name below (the array is in the task's own scene's group order)
+            try:
+                cols[k][i] = v
+            except ValueError:
+                raise ValueError(f"perturbation field {k!r} of world {i} has shape {np.shape(v)}, expected "
+                                 f"{cols[k][i].shape} for this env") from None
         if placed is not None:
             _resolve_distractors(cols, i, placed, it.get("arrays", {}), t)
         if "textures" in it.get("values", {}) and "tints" in it["values"]:
             _resolve_background(cols, i, it["values"], t)
         if "fixture_shifts" in it.get("values", {}):
-            _resolve_fixture_shifts(cols, i, it["values"]["fixture_shifts"], t)
+            _resolve_fixture_shifts(cols, i, it["values"]["fixture_shifts"], t, None if tasks is None else int(tasks[i]))
     out = {}
     for k, v in cols.items():
         if k in _INT_FIELDS:
@@ -464,12 +480,33 @@ def background_params(t: Targets, values: dict, level: int, rng: np.random.Gener
     return {"mat_texid": texid, "mat_rgba": rgba}
 
 
-def _resolve_fixture_shifts(cols: dict, i: int, shifts: dict, t: Targets) -> None:
+def _resolve_shift(cols: dict, i: int, names: Sequence[str], shift, t: Targets, task: int | None) -> None:
+    """Set world i's layout shift from its own scene's groups (``names``, shift [G', 2]) against the
+    env's groups of its task (``t.group_tasks``; tasks of one env may start their objects otherwise)."""
+    shift = np.asarray(shift, float).reshape(len(names), 2)
+    cols["shift"][i] = 0.0
+    for name, dxy in zip(names, shift):
+        g = [k for k, nm in enumerate(t.group_names)
+             if nm == name and (task is None or not t.group_tasks or task in t.group_tasks[k])]
+        if len(g) != 1:
+            mine = [nm for k, nm in enumerate(t.group_names)
+                    if task is None or not t.group_tasks or task in t.group_tasks[k]]
+            raise ValueError(f"layout shift of world {i}: placement group {name!r} is "
+                             + ("not a group of " + ("this scene" if task is None else f"task {task}")
+                                if not g else "a group of several tasks of this env (pass stack(..., tasks=))")
+                             + f" (groups: {mine})")
+        cols["shift"][i][g[0]] = dxy
+
+
+def _resolve_fixture_shifts(cols: dict, i: int, shifts: dict, t: Targets, task: int | None = None) -> None:
     """Set world i's fixture shifts from {fixture name: [dx, dy]} against ``t``'s placement groups
-    (tasks of one scene may order or split their groups otherwise; the fixtures are the same)."""
+    (tasks of one scene may order or split their groups otherwise; the fixtures are the same), in
+    the group of the world's ``task`` where the env holds several of that fixture."""
     cols["fixture_shift"][i] = 0.0
     for name, dxy in shifts.items():
         g = [k for k, n in enumerate(t.group_names) if n == name and t.group_body[k] >= 0]
+        if task is not None and t.group_tasks:
+            g = [k for k in g if task in t.group_tasks[k]] or g
         if not g:
             raise ValueError(f"fixture {name!r} of a layout shift is not a placement group of this scene "
                              f"(fixtures: {[n for n, b in zip(t.group_names, t.group_body) if b >= 0]})")

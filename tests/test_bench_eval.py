@@ -45,3 +45,7 @@ def test_libero_plus_row_runs_the_selected_part(tmp_path):
     assert len(rows) == 1 and rows[0]["episodes"] == len(expect) > 0
     assert rows[0]["envs"] == 1 and rows[0]["projected_full_libero_min"] is None
     assert rows[0]["projected_full_libero_plus_min"] > 0
+    # the env's first reset and step (their compilation) apart from the stepping after them
+    r = rows[0]
+    assert 0 < r["first_reset_and_step_s"] < r["build_and_first_batch_s"]
+    assert r["stepping_world_steps_per_s"] > r["env_steps_per_s"] > 0

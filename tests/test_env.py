@@ -9,6 +9,7 @@ the 10 wait steps with LIBERO's reference PNGs.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -504,14 +505,45 @@ def test_union_scene_worlds_run_as_in_their_tasks_own_scenes():
         q = s.data.qpos.at[:, soup:soup + 3].set(s.data.site_xpos[:, site] + jnp.asarray([0.0, 0.0, 0.03]))
         s2, _ = ue.step(s.replace(data=s.data.replace(qpos=q, qvel=jnp.zeros_like(s.data.qvel))), WAIT)
         assert np.asarray(s2.goal).tolist() == want
-    # layout shifts move placement groups of one task: refused for a union env
-    pt = ue.nominal_perturbation()
-    with pytest.raises(ValueError, match="layout shifts need an env of one task"):
-        ue.reset(0, [0, 0], perturb=pt.replace(shift=pt.shift + 0.01))
-    # background textures planned in the task's own scene: the union model numbers its textures
-    # otherwise (more of them), so they are resolved by name and show the same
+    # our sampled layout shift, planned on task 5's own scene: in the union env it moves task 5's
+    # placement groups (found by name among the env's groups of that task) as in its own env
     from mjx_envs import perturb as P
 
+    t5 = own.targets
+    assert set(t5.group_names) <= set(ue.targets.group_names)
+    assert len(ue.targets.group_names) > len(t5.group_names)  # task 0's groups are there too
+    lp = P.sample(t5, "layout", 3, np.random.default_rng(4), suite="libero_object", task=5, layout="shift")
+    assert lp["values"]["groups"] == list(t5.group_names)
+    sl, _ = ue.reset(0, [3, 3], perturb=P.stack([{}, lp], ue.targets, tasks=[0, 5]), tasks=[0, 5])
+    sl1, _ = own.reset(0, [3], perturb=P.stack([lp], own.targets))
+    n0, _ = own.reset(0, [3])
+    assert np.abs(np.asarray(sl1.data.qpos)[0] - np.asarray(n0.data.qpos)[0]).max() > 0.02  # it moved
+    for got, want in zip(poses(ue, sl, 1, own.info.objects), poses(own, sl1, 0, own.info.objects)):
+        np.testing.assert_allclose(got, want, atol=1e-6)
+    s0, _ = ue.reset(0, [3, 3], tasks=[0, 5])
+    for got, want in zip(poses(ue, sl, 0, infos[0].objects), poses(ue, s0, 0, infos[0].objects)):
+        np.testing.assert_allclose(got, want, atol=1e-6)  # world 0 (task 0, nominal) unmoved
+    # libero_object's groups are lone objects (names unique in the env): without the worlds' tasks
+    # the same; a name that two tasks' groups share (their objects start otherwise) needs them
+    ut = ue.targets
+    np.testing.assert_array_equal(P.stack([{}, lp], ut).shift, P.stack([{}, lp], ut, tasks=[0, 5]).shift)
+    dup = t5.group_names[0]
+    ut2 = dataclasses.replace(ut, group_names=ut.group_names + (dup,), group_body=np.append(ut.group_body, -1),
+                              group_qadr=ut.group_qadr + ((0,),), group_region=ut.group_region + ("",),
+                              group_tasks=ut.group_tasks + ((0,),))
+    with pytest.raises(ValueError, match=f"placement group {dup!r} is a group of several tasks"):
+        P.stack([{}, lp], ut2)
+    assert P.stack([{}, lp], ut2, tasks=[0, 5]).shift.shape == (2, len(ut.group_names) + 1, 2)
+    with pytest.raises(ValueError, match="placement group 'nope' is not a group of task 5"):
+        P.stack([{}, {**lp, "values": {**lp["values"], "groups": ["nope"] + lp["values"]["groups"][1:]}}], ut,
+                tasks=[0, 5])
+    # a hand-made shift of another task's group is refused
+    pt = ue.nominal_perturbation()
+    g0 = next(g for g, owners in enumerate(ue.targets.group_tasks) if 5 not in owners)
+    with pytest.raises(ValueError, match=r"perturb.shift of world 1 \(libero_object task 5\) moves placement group"):
+        ue.reset(0, [0, 0], perturb=pt.replace(shift=pt.shift.at[1, g0].set(0.01)), tasks=[0, 5])
+    # background textures planned in the task's own scene: the union model numbers its textures
+    # otherwise (more of them), so they are resolved by name and show the same
     assert ue.targets.bank.keys() == own.targets.bank.keys() and ue.targets.bank != own.targets.bank
     bp = P.params_for(own.targets, "background", {"background_seed": 2}, 5, np.random.default_rng(0))
     _, ob = ue.reset(0, [3, 3], perturb=P.stack([{}, bp], ue.targets))
@@ -519,6 +551,45 @@ def test_union_scene_worlds_run_as_in_their_tasks_own_scenes():
     for cam in ("agentview_image", "robot0_eye_in_hand_image"):
         assert np.abs(ob[cam][1].astype(int) - ob1[cam][0].astype(int)).max() <= 2, cam
         assert np.abs(ob1[cam][0].astype(int) - nominal_own[cam][0].astype(int)).mean() > 1.0, cam
+
+
+@needs_sources
+def test_layout_shifts_of_tasks_whose_placement_groups_differ_share_an_env():
+    """libero_spatial tasks 0 and 3 share a scene, but task 3's bowl starts in the cabinet: the env
+    holds both tasks' groups (the cabinet twice), and a world of task 3 moves task 3's, as in its
+    own env (our sampled shift and a LIBERO-Plus fixture shift by name)."""
+    from mjx_envs import perturb as P
+    from mjx_envs.scene import task_scene
+
+    sc = [task_scene("libero_spatial", t, None) for t in (0, 3)]
+    kw = dict(image_size=16, render=False, randomize_fixtures=False)
+    both = mjx_envs.make("libero_spatial", [0, 3], num_worlds=2, scene=[s for s, _ in sc],
+                         init_states=[r for _, r in sc], **kw)
+    own = mjx_envs.make("libero_spatial", 3, num_worlds=1, scene=sc[1][0], init_states=sc[1][1], **kw)
+    t = both.targets
+    cab = [g for g, n in enumerate(t.group_names) if n == "wooden_cabinet_1"]
+    assert [t.group_tasks[g] for g in cab] == [(0,), (3,)] and t.group_qadr[cab[0]] != t.group_qadr[cab[1]]
+    lp = P.sample(own.targets, "layout", 4, np.random.default_rng(1), suite="libero_spatial", task=3, layout="shift")
+    item = {**lp, "values": {**lp["values"], "fixture_shifts": {"wooden_cabinet_1": [0.03, -0.02]}}}
+    pb = P.stack([{}, item], t, tasks=[0, 3])
+    assert np.asarray(pb.fixture_shift)[1, cab[1]].tolist() == pytest.approx([0.03, -0.02])
+    s, _ = both.reset(0, [2, 2], perturb=pb, tasks=[0, 3])
+    s1, _ = own.reset(0, [2], perturb=P.stack([item], own.targets))
+    nominal, _ = both.reset(0, [2, 2], tasks=[0, 3])
+    np.testing.assert_allclose(np.asarray(s.data.qpos)[1], np.asarray(s1.data.qpos)[0], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(s.data.xpos)[1], np.asarray(s1.data.xpos)[0], atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(s.data.qpos)[0], np.asarray(nominal.data.qpos)[0])
+    body = int(t.group_body[cab[1]])
+    moved = np.asarray(s.data.xpos)[1, body] - np.asarray(nominal.data.xpos)[1, body]
+    assert np.abs(moved[:2] - (np.asarray(pb.shift)[1, cab[1]] + [0.03, -0.02])).max() < 1e-5
+    a = np.tile([0.2, 0.1, -0.1, 0, 0, 0, -1.0], (1, 1))
+    for _ in range(2):
+        s, _ = both.step(s, np.concatenate([a, a]))
+        s1, _ = own.step(s1, a)
+    np.testing.assert_allclose(np.asarray(s.data.qpos)[1], np.asarray(s1.data.qpos)[0], atol=1e-5)
+    # the cabinet's name is a group of both tasks: a shift needs the worlds' tasks
+    with pytest.raises(ValueError, match="'wooden_cabinet_1' is a group of several tasks"):
+        P.stack([{}, lp], t)
 
 
 @needs_sources

@@ -212,19 +212,22 @@ def test_tasks_of_one_scene_run_in_one_env(tmp_path):
 
 
 @needs_sources
-def test_sampled_layout_episodes_share_an_env_where_placement_groups_agree(tmp_path):
+def test_sampled_layout_episodes_share_their_scenes_env(tmp_path):
     """Our layout axis shifts placement groups (and adds objects): libero_spatial's tasks 0 and 1
-    have the same groups and share the env with distractor slots, task 3's differ and it runs alone;
-    the records and parameters are those of one env per task."""
+    have the same groups, task 3's differ (its objects start elsewhere); all three share the
+    scene's env with distractor slots, each world shifting its own task's groups, and the records
+    and parameters are those of one env per task."""
     args = ["--suite", "libero_spatial", "--tasks", "0", "1", "3", "--perturb", "layout", "--level", "4",
             "--episodes-per-task", "2", "--num-worlds", "4", "--max-steps", "2", "--wait-steps", "1",
             "--no-progress", "--policy", "zero", "--render", "never"]
     assert main(args + ["--out", str(tmp_path / "m")]) == 0
     res = json.loads((tmp_path / "m" / "results.json").read_text())
-    assert sorted((t["tasks"], t["worlds"], t["distractor_slots"] > 0) for t in res["summary"]["timings"]) == [
-        ([0, 1], 4, True), ([3], 2, True)]
-    # both kinds ran in the shared env (an env refuses shifts of tasks whose groups differ)
-    assert {e["params"]["kind"] for e in res["episodes"] if e["task"] in (0, 1)} == {"shift", "add"}
+    assert [(t["tasks"], t["worlds"], t["distractor_slots"] > 0) for t in res["summary"]["timings"]] == [
+        ([0, 1, 3], 4, True)]
+    # both kinds ran in the shared env, task 3's shifts too (an env refuses a shift of a group not
+    # of the world's task)
+    assert {e["params"]["kind"] for e in res["episodes"]} == {"shift", "add"}
+    assert any(e["params"]["kind"] == "shift" for e in res["episodes"] if e["task"] == 3)
     assert main(args + ["--out", str(tmp_path / "s"), "--no-merge-tasks"]) == 0
     sep = json.loads((tmp_path / "s" / "results.json").read_text())
     assert len(sep["summary"]["timings"]) == 3
