@@ -454,6 +454,7 @@ class LiberoEnv:
         # (the first task's with the env's slots; the other tasks' for their placement groups)
         self.targets = _env_targets(task_ids, [_perturb.Targets.from_model(m, info)]
                                     + [_perturb.Targets.from_model(*sc) for sc, _ in per_task[1:]])
+        self._group_owned = np.stack([_perturb.group_owned(self.targets, t) for t in task_ids])  # [T, G]
         # distractor slots (scene.PortSettings.distractors): free-joint qpos [K, 7] / dof [K, 6] addresses
         slot_j = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, o.free_joint) for o in info.distractors]
         self._slot_qadr = np.array([m.jnt_qposadr[j] + np.arange(7) for j in slot_j], np.int32).reshape(-1, 7)
@@ -823,8 +824,7 @@ class LiberoEnv:
         if task_index is not None and len(self.task_ids) > 1:
             # a world moves only its own task's placement groups (perturb.stack(..., tasks=) resolves them)
             t = self.targets
-            owns = np.array([[task in t.group_tasks[g] for g in range(len(t.group_names))] for task in self.task_ids],
-                            bool).reshape(len(self.task_ids), -1)[np.asarray(task_index)]  # [N, G]
+            owns = self._group_owned[np.asarray(task_index)]  # [N, G]
             for name in ("shift", "fixture_shift"):
                 moved = np.any(np.asarray(getattr(perturb, name)) != 0, axis=-1)  # [N, G]
                 bad = np.argwhere(moved & ~owns)

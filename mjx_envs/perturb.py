@@ -480,17 +480,24 @@ def background_params(t: Targets, values: dict, level: int, rng: np.random.Gener
     return {"mat_texid": texid, "mat_rgba": rgba}
 
 
+def group_owned(t: Targets, task: int | None) -> np.ndarray:
+    """[G] bool: the placement groups of ``t`` that are ``task``'s (all of them for task None or
+    targets of one scene, which have no ``group_tasks``)."""
+    if task is None or not t.group_tasks:
+        return np.ones(len(t.group_names), bool)
+    return np.array([task in owners for owners in t.group_tasks], bool)
+
+
 def _resolve_shift(cols: dict, i: int, names: Sequence[str], shift, t: Targets, task: int | None) -> None:
     """Set world i's layout shift from its own scene's groups (``names``, shift [G', 2]) against the
     env's groups of its task (``t.group_tasks``; tasks of one env may start their objects otherwise)."""
     shift = np.asarray(shift, float).reshape(len(names), 2)
     cols["shift"][i] = 0.0
+    owned = group_owned(t, task)
     for name, dxy in zip(names, shift):
-        g = [k for k, nm in enumerate(t.group_names)
-             if nm == name and (task is None or not t.group_tasks or task in t.group_tasks[k])]
+        g = [k for k, nm in enumerate(t.group_names) if nm == name and owned[k]]
         if len(g) != 1:
-            mine = [nm for k, nm in enumerate(t.group_names)
-                    if task is None or not t.group_tasks or task in t.group_tasks[k]]
+            mine = [nm for k, nm in enumerate(t.group_names) if owned[k]]
             raise ValueError(f"layout shift of world {i}: placement group {name!r} is "
                              + ("not a group of " + ("this scene" if task is None else f"task {task}")
                                 if not g else "a group of several tasks of this env (pass stack(..., tasks=))")
@@ -503,10 +510,10 @@ def _resolve_fixture_shifts(cols: dict, i: int, shifts: dict, t: Targets, task: 
     (tasks of one scene may order or split their groups otherwise; the fixtures are the same), in
     the group of the world's ``task`` where the env holds several of that fixture."""
     cols["fixture_shift"][i] = 0.0
+    owned = group_owned(t, task)
     for name, dxy in shifts.items():
         g = [k for k, n in enumerate(t.group_names) if n == name and t.group_body[k] >= 0]
-        if task is not None and t.group_tasks:
-            g = [k for k in g if task in t.group_tasks[k]] or g
+        g = [k for k in g if owned[k]] or g
         if not g:
             raise ValueError(f"fixture {name!r} of a layout shift is not a placement group of this scene "
                              f"(fixtures: {[n for n, b in zip(t.group_names, t.group_body) if b >= 0]})")
