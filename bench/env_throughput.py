@@ -110,7 +110,10 @@ def bench(env, steps: int) -> dict:
     med = statistics.median(times)
     # contacts in the shared buffer after the last step (all worlds): sizes naconmax_per_world
     nacon = int(np.asarray(state.data._impl.nacon).reshape(-1)[0])
-    return {"contacts_per_world": nacon / n, "step_s": med, "first_step_s": first, "control_steps_per_s": n / med,
+    # the broadphase's candidate geom pairs (all types; the convex ones each take a CCD slot): sizes
+    # naccdmax_per_world
+    ncollision = int(np.asarray(state.data._impl.ncollision).reshape(-1)[0])
+    return {"contacts_per_world": nacon / n, "collision_pairs_per_world": ncollision / n, "step_s": med, "first_step_s": first, "control_steps_per_s": n / med,
             "failed_worlds": int(np.asarray(state.failed).sum()),
             "nonfinite_eef": int((~np.isfinite(np.asarray(obs["robot0_eef_pos"]))).any(-1).sum()),
             **memory_in_use()}
@@ -141,16 +144,19 @@ def main(argv=None):
     ap.add_argument("--naconmax-per-world", type=int, default=None,
                     help="contact buffer per world (default: the env's, mjx_envs.env.NACONMAX_PER_WORLD)")
     ap.add_argument("--njmax", type=int, default=None, help="constraint rows per world (default: the env's)")
+    ap.add_argument("--naccdmax-per-world", type=int, default=None,
+                    help="CCD slots per world (default: the env's, as many as contacts); the convex narrowphase's "
+                         "scratch buffers scale with it (mjx_envs/env.py), a world that needs more is reported failed")
     ap.add_argument("--out", default="bench/results/env_throughput.json")
     args = ap.parse_args(argv)
-    buffers = {k: v for k, v in (("naconmax_per_world", args.naconmax_per_world), ("njmax", args.njmax))
-               if v is not None}
+    buffers = {k: v for k, v in (("naconmax_per_world", args.naconmax_per_world), ("njmax", args.njmax),
+                                 ("naccdmax_per_world", args.naccdmax_per_world)) if v is not None}
 
     dev = jax.devices()[0]
     device = f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
     print(f"device {device}  jax {jax.__version__}", flush=True)
     cols = ["suite", "worlds", "mode", "step_ms", "control_steps/s", "obs/s", "frames/s", "failed", "contacts/world",
-            "first_s", "mem_gb"]
+            "pairs/world", "first_s", "mem_gb"]
     print(" | ".join(f"{c:>15}" for c in cols), flush=True)
     rows = []
     render_worlds = [] if args.no_render else (args.worlds if args.render_worlds is None else args.render_worlds)
@@ -160,14 +166,14 @@ def main(argv=None):
             env = make_env(suite, args.task, n, args.image_size, mode == "render", args.bundle, **buffers)
             r = bench(env, args.steps)
             r.update(suite=suite, worlds=n, mode=mode, image_size=args.image_size if mode == "render" else None,
-                     naconmax_per_world=env.naconmax // n, njmax=env.njmax)
+                     naconmax_per_world=env.naconmax // n, naccdmax_per_world=env.naccdmax // n, njmax=env.njmax)
             if mode == "render":
                 r["obs_per_s"] = r["control_steps_per_s"]
                 r["frames_per_s"] = 2 * r["control_steps_per_s"]
             rows.append(r)
             vals = [suite, n, mode, f"{r['step_s'] * 1e3:.1f}", f"{r['control_steps_per_s']:.1f}",
                     f"{r.get('obs_per_s', 0):.1f}", f"{r.get('frames_per_s', 0):.1f}", r["failed_worlds"],
-                    f"{r['contacts_per_world']:.1f}", f"{r['first_step_s']:.1f}",
+                    f"{r['contacts_per_world']:.1f}", f"{r['collision_pairs_per_world']:.1f}", f"{r['first_step_s']:.1f}",
                     f"{r.get('device_used_gb', r.get('host_peak_rss_gb', 0)):.2f}"]
             print(" | ".join(f"{v:>15}" for v in vals), flush=True)
             del env

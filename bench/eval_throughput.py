@@ -13,8 +13,9 @@ them, episodes per hour, world-steps per second, and (with 50 episodes per task)
 ``--suites libero_plus`` runs LIBERO-Plus's own task list (one episode per task; ``--plus-suites``,
 ``--plus-categories`` and ``--tasks`` select a part) and projects the whole list (10,030 episodes) from
 the part: each base suite's measured wall time, scaled by its share of the list's episodes, and
-base suites not run at the mean cost per episode of those that ran (their episodes are as long as
-their suite's max steps, 220-520, so a part of libero_spatial alone projects low).
+base suites not run at the mean cost per episode-step of those that ran times their episodes'
+length (their suite's max steps, 220-520, plus the wait): a step costs about the same in every
+suite. A suite whose scenes hold fewer episodes per batch (libero_10's six) costs more than that.
 """
 
 from __future__ import annotations
@@ -35,11 +36,16 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 from bench._report import device_name, write_json  # noqa: E402
 
 
-def plus_projection(summary: dict, wall: float) -> float | None:
+def plus_projection(summary: dict, wall: float, max_steps: int | None = None) -> float | None:
     """Minutes for LIBERO-Plus's whole task list from a run of part of it (module docstring): per base
     suite, the wall time attributed to it (its share of the run's env steps) times the list's
-    episodes of that suite over the run's; suites not run at the run's mean wall time per episode."""
+    episodes of that suite over the run's; suites not run at the run's mean wall time per episode
+    scaled by their episodes' length over the run's (a step costs about the same whatever the
+    suite: BENCHMARKS.md), each episode being its suite's max steps plus the wait steps, or
+    ``max_steps`` plus the wait for every suite when given."""
     from mjx_envs import libero_plus
+    from mjx_envs.env import NUM_WAIT_STEPS
+    from mjx_envs.tasks import MAX_STEPS
 
     eps = {su: v["episodes"] for su, v in summary["suites"].items() if v["episodes"]}
     if not eps:
@@ -47,13 +53,14 @@ def plus_projection(summary: dict, wall: float) -> float | None:
     steps = {su: sum(t["env_steps"] for t in summary["timings"] if t["suite"] == su) for su in eps}
     total_steps = sum(steps.values()) or 1
     listed = collections.Counter(p.suite for p in libero_plus.load_tasks())
-    per_ep = wall / sum(eps.values())
+    length = {su: (MAX_STEPS[su] if max_steps is None else max_steps) + NUM_WAIT_STEPS for su in listed | eps}
+    per_ep_step = wall / sum(n * length[su] for su, n in eps.items())
     minutes = 0.0
     for su, n in listed.items():
         if su in eps:
             minutes += wall * steps[su] / total_steps * n / eps[su]
         else:
-            minutes += per_ep * n
+            minutes += per_ep_step * length[su] * n
     return round(minutes / 60, 1)
 
 
@@ -118,7 +125,7 @@ def main(argv=None) -> int:
                      # 40 tasks x the measured cost of one task's 50 episodes (only with 50 episodes per task)
                      "projected_full_libero_min": (round(40 * per_task / 60, 1) if args.episodes_per_task == 50
                                                    and not plus else None),
-                     "projected_full_libero_plus_min": plus_projection(s, wall) if plus else None,
+                     "projected_full_libero_plus_min": plus_projection(s, wall, args.max_steps) if plus else None,
                      "timings": tim})
         shutil.rmtree(out, ignore_errors=True)
         if args.json:

@@ -21,6 +21,15 @@ Worlds and MJX-warp buffers
     world cover LIBERO's C peaks (228 contacts / 693 rows in 500 substeps, LIBERO.md §7; 260
     contacts in the interpenetrating reference states) with 2x / 3x headroom; LIBERO.md §7 verified
     that warp matches C to 5e-7 in qpos with 512/2048.
+    CCD slots ``naccdmax = num_worlds * naccdmax_per_world`` (default: as many as contacts, MJX-warp's
+    default): the GJK/EPA and multi-contact scratch buffers of the convex narrowphase are sized by it,
+    about 11.5 KB per slot in the LIBERO scenes (35 CCD iterations, mesh polygons of up to 66
+    vertices), so at 4,096 worlds x 320 they take 15 GB per CUDA graph that captures them: the
+    4,096- and 2,048-world env rows ran out of the H100's memory there (2026-12-21), 1,536 did not.
+    A slot is taken per candidate geom pair of a convex type (mesh, cylinder, box) in the broadphase,
+    counted over all worlds; LIBERO's task-0 scenes had at most 56 candidate pairs of any type per
+    world under smooth random actions (CPU, 4 worlds, 40 steps; ``Data._impl.ncollision``). Too few
+    slots raise MJX-warp's CCD overflow bit, which fails the world (below), never silently.
 
 Fixture placement per world
     MJX-warp supports per-world model fields: ``body_pos`` / ``body_quat`` are passed batched
@@ -363,6 +372,7 @@ class LiberoEnv:
     def __init__(self, suite: str, task: int | Sequence[int] = 0, num_worlds: int = 1,
                  image_size: int | Sequence[int] = 224,
                  render: bool = True, *, naconmax_per_world: int = NACONMAX_PER_WORLD,
+                 naccdmax_per_world: int | None = None,
                  njmax: int = NJMAX_PER_WORLD, randomize_fixtures: bool = True, horizon: int | None = None,
                  freeze_done: bool = True, cameras: Sequence[str] = POLICY_CAMERAS,
                  settings: PortSettings | None = None, osc_config: OSCConfig = OSCConfig(),
@@ -402,7 +412,14 @@ class LiberoEnv:
         self.languages = tuple(t.language for t in self.tasks)
         self.max_steps = self.task.max_steps
         self.horizon = int(horizon) if horizon is not None else self.max_steps + NUM_WAIT_STEPS
+        for name, v in (("naconmax_per_world", naconmax_per_world), ("naccdmax_per_world", naccdmax_per_world)):
+            if v is not None and (not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1):
+                raise ValueError(f"{name} must be a positive int, got {v!r}")
+        if naccdmax_per_world is not None and naccdmax_per_world > naconmax_per_world:
+            raise ValueError(f"naccdmax_per_world ({naccdmax_per_world}) must be <= naconmax_per_world "
+                             f"({naconmax_per_world}): a CCD slot holds a contact")
         self.naconmax = self.num_worlds * int(naconmax_per_world)
+        self.naccdmax = self.num_worlds * int(naconmax_per_world if naccdmax_per_world is None else naccdmax_per_world)
         self.njmax = int(njmax)
         # default world -> task assignment: contiguous blocks (index into task_ids)
         self.world_tasks = (np.arange(self.num_worlds) * len(task_ids) // self.num_worlds).astype(np.int32)
@@ -493,7 +510,8 @@ class LiberoEnv:
         d = mujoco.MjData(m)
         d.qpos[:], d.qvel[:], d.time = qpos[0], qvel[0], times[0]
         mujoco.mj_forward(m, d)
-        template = mjx.put_data(m, d, impl="warp", naconmax=max(self.naconmax, d.ncon), njmax=self.njmax)
+        template = mjx.put_data(m, d, impl="warp", naconmax=max(self.naconmax, d.ncon), njmax=self.njmax,
+                                naccdmax=min(self.naccdmax, max(self.naconmax, d.ncon)))
         mx = mjx.put_model(m, impl="warp")
         dt = template.qpos.dtype
         self.params = EnvParams(mx=mx, template=template, init_qpos=jnp.asarray(qpos, dt),

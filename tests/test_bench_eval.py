@@ -20,12 +20,14 @@ class _Task:
 
 def test_plus_projection_scales_each_suite_by_its_share_of_the_list(monkeypatch):
     """The list has 4 libero_spatial and 2 libero_goal tasks; 2 spatial episodes ran in 10 s (all the
-    env steps): spatial projects to 10 * 4 / 2 = 20 s, goal (not run) to 2 x 5 s per episode."""
+    env steps): spatial projects to 10 * 4 / 2 = 20 s, goal (not run) to 2 x 5 s per episode times
+    its episodes' length over spatial's ((300 + 10) / (220 + 10)), or 2 x 5 s with one max_steps."""
     monkeypatch.setattr(libero_plus, "load_tasks", lambda *a, **k: [_Task("libero_spatial")] * 4
                         + [_Task("libero_goal")] * 2)
     summary = {"suites": {"libero_spatial": {"episodes": 2}},
                "timings": [{"suite": "libero_spatial", "env_steps": 100}]}
-    assert et.plus_projection(summary, 10.0) == pytest.approx(30.0 / 60, abs=0.05)
+    assert et.plus_projection(summary, 10.0) == pytest.approx((20.0 + 10.0 * 310 / 230) / 60, abs=0.05)
+    assert et.plus_projection(summary, 10.0, max_steps=50) == pytest.approx(30.0 / 60, abs=0.05)
     # two suites run: each gets its share of the wall time by env steps (goal's episodes are longer)
     summary = {"suites": {"libero_spatial": {"episodes": 2}, "libero_goal": {"episodes": 1}},
                "timings": [{"suite": "libero_spatial", "env_steps": 100}, {"suite": "libero_goal", "env_steps": 300}]}

@@ -729,6 +729,25 @@ def test_overflow_flag_fails_world(env, rollout):
 
 
 @needs_sources
+def test_too_few_ccd_slots_fail_the_worlds(env, rollout):
+    """naccdmax_per_world reaches MJX-warp: with one CCD slot per world the convex narrowphase
+    overflows (libero_goal's scene has tens of convex candidate pairs per world) and every world is
+    reported failed after its first step, with the CCD bit set; the default has room for them
+    (the rollout fixture's worlds do not fail). Bad values are refused before anything is built."""
+    assert env.naccdmax == env.naconmax and not np.any(rollout["sa"].failed)
+    small = mjx_envs.make("libero_goal", task=0, num_worlds=N, image_size=64, render=False, naccdmax_per_world=1)
+    assert small.naccdmax == N and small.params.template._impl.naccdmax == N
+    s, _ = small.reset(jax.random.PRNGKey(0), [0, 3])
+    s, _ = small.step(s, WAIT)
+    np.testing.assert_array_equal(s.failed, [True, True])
+    assert np.all(np.asarray(s.data._impl.overflow).reshape(N) & (1 << 4))  # OverflowType.CCD
+    for bad, msg in ((0, "naccdmax_per_world must be a positive int"), (True, "naccdmax_per_world must be"),
+                     (600, r"naccdmax_per_world \(600\) must be <= naconmax_per_world \(512\)")):
+        with pytest.raises(ValueError, match=msg):
+            mjx_envs.make("libero_goal", task=0, num_worlds=N, render=False, naccdmax_per_world=bad)
+
+
+@needs_sources
 @pytest.mark.slow
 def test_grasp_replay_matches_libero():
     """LIBERO's recorded scripted grasp of the alphabet soup (libero_object task 0), replayed

@@ -6,7 +6,8 @@
 # repeated in the next call after a call ended mid-stage.
 #   expert : bench/expert_success.py at 50 worlds, --resume (call again to go on); EXPERT_SUITES, JOBS
 #   env    : bench/env_throughput.py at 4096 worlds (render rows at 1024), one process per suite
-#            (ENV_SUITES); contact and constraint buffers from LIBERO's peaks (NACON, NJMAX; mjx_envs/env.py)
+#            (ENV_SUITES); contact and constraint buffers from LIBERO's peaks (NACON, NJMAX; mjx_envs/env.py), CCD
+#            slots NACCD (96) per world: at the default (as many as contacts) 2,048 worlds ran out of memory
 #   eval   : bench/eval_throughput.py on the full LIBERO (EVAL_SUITE: all, 2,000 episodes) in one run with
 #            --jobs EVAL_JOBS (4) workers, one per merged env (9), EVAL_WORLDS (500) worlds per batch: what
 #            `evaluate.py --suite all --jobs 4 --num-worlds 500` costs (its row is written when it ends: keep it to one call)
@@ -17,6 +18,9 @@
 #            whose base task is in PLUS_TASKS (0 1 2: 696 of its 2,402, one call's worth), all categories,
 #            PLUS_WORLDS (500) worlds per batch, merged, --jobs PLUS_JOBS (1), PLUS_MAX_STEPS (the suite's); projects all 10,030
 #            (needs .gpu/lp, the LIBERO-Plus wheel, carried in an earlier call)
+#   warpcache: Warp's kernel cache (~/.cache/warp, ~19 MB as xz) to $OUT as warpcache_aa, _ab (15 MiB parts);
+#            copied into .gpu/wk here, setup.sh unpacks it on the next fresh machine (run it last: it
+#            holds the kernels of every scene this machine compiled)
 # Device machine only: after each stage it kills every process of the machine whose command line
 # holds `--_child` or `mjx_envs.evaluation /` (the stage's orphans), so run elsewhere it kills other
 # evaluations too (2026-12-21: a local check of `plus` killed a test's --jobs worker in a CI run beside it).
@@ -41,7 +45,7 @@ for st in "$@"; do
       for s in ${ENV_SUITES:-libero_object libero_10 libero_spatial libero_goal}; do
         L=$((END - SECONDS)); [ $L -gt 30 ] || break; have /tmp/res/env_throughput_4096_$s.json && continue
         timeout $L python3 bench/env_throughput.py --bundle /tmp/bundle --suites $s --worlds 4096 --render-worlds 1024 \
-          --steps 10 --image-size 224 --naconmax-per-world ${NACON:-320} --njmax ${NJMAX:-1024} \
+          --steps 10 --image-size 224 --naconmax-per-world ${NACON:-320} --njmax ${NJMAX:-1024} --naccdmax-per-world ${NACCD:-96} \
           --out /tmp/res/env_throughput_4096_$s.json 2>&1 | quiet
       done ;;
     eval)  # the full LIBERO in one --jobs run (the merged envs of the four suites spread over the workers)
@@ -54,7 +58,7 @@ for st in "$@"; do
       for s in ${EVALM_SUITES:-libero_object libero_goal libero_spatial libero_10}; do
         L=$((END - SECONDS)); [ $L -gt 30 ] || break; have /tmp/res/eval_throughput_merged_$s.json && continue
         timeout $L python3 bench/eval_throughput.py --bundle /tmp/bundle --suites $s --tasks 0 1 2 3 4 5 6 7 8 9 \
-          --worlds ${EVALM_WORLDS:-500} --render ${EVALM_RENDER:-always} --merge on \
+          --worlds ${EVALM_WORLDS:-500} --render ${EVALM_RENDER:-always} --merge on --jobs ${EVALM_JOBS:-1} \
           --json /tmp/res/eval_throughput_merged_$s.json 2>&1 | quiet
         kill_children
       done ;;
@@ -66,7 +70,10 @@ for st in "$@"; do
           --jobs ${PLUS_JOBS:-1} ${PLUS_MAX_STEPS:+--max-steps $PLUS_MAX_STEPS} --json /tmp/res/eval_throughput_plus_$s.json 2>&1 | quiet
         kill_children
       done ;;
-    *) echo "[gpu] unknown stage $st (expert, env, eval, evalm, plus)" ;;
+    warpcache)
+      (cd $HOME/.cache && tar -cf - warp | xz -T8 -6) > /tmp/warpcache.tar.xz && split -b 15m /tmp/warpcache.tar.xz $OUT/warpcache_
+      ls -l /tmp/warpcache.tar.xz $OUT/warpcache_* ;;
+    *) echo "[gpu] unknown stage $st (expert, env, eval, evalm, plus, warpcache)" ;;
   esac
   cp /tmp/res/*.json $OUT/ 2>/dev/null; echo "[gpu] after $st: ${SECONDS}s"
 done
