@@ -136,6 +136,12 @@ __all__ = ["LiberoEnv", "State", "EnvParams", "make", "scene_signature", "Episod
            "quat2axisangle", "NACONMAX_PER_WORLD", "NJMAX_PER_WORLD", "NUM_WAIT_STEPS", "WAIT_ACTION", "srgb_textures_to_linear"]
 
 NACONMAX_PER_WORLD = 512
+# how MJX-warp runs its kernels inside a jitted step (mujoco.mjx.warp.types.GraphMode; the env's
+# warp_graph_mode, None = MJX's default: WARP on a GPU, JAX on the CPU): WARP captures a CUDA graph per
+# call site and buffer addresses and replays it; NONE launches every kernel on each call (slower, but
+# Warp's per-kernel timing sees them: bench/step_profile.py); the STAGED modes capture once with
+# staging buffers; JAX leaves the capture to XLA (MJX-warp's tests call it incompatible on a GPU).
+WARP_GRAPH_MODES = ("WARP", "NONE", "WARP_STAGED", "WARP_STAGED_EX", "JAX")
 NJMAX_PER_WORLD = 2048
 NUM_WAIT_STEPS = 10
 WAIT_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)
@@ -144,6 +150,12 @@ EEF_BODY = "robot0_right_hand"
 # BROADPHASE, NARROWPHASE, CCD, HFIELD. Not failures: solver ITERATIONS / LS_ITERATIONS limits and
 # EPA_HORIZON (a less precise contact, not a lost one).
 _OVERFLOW_MASK = (1 << 0) | (1 << 1) | (1 << 2) | (1 << 3) | (1 << 4) | (1 << 5)
+
+
+def _graph_mode(name: str):
+    from mujoco.mjx.warp import types as mjxw_types
+
+    return getattr(mjxw_types.GraphMode, name)
 
 
 @struct.dataclass
@@ -372,7 +384,7 @@ class LiberoEnv:
     def __init__(self, suite: str, task: int | Sequence[int] = 0, num_worlds: int = 1,
                  image_size: int | Sequence[int] = 224,
                  render: bool = True, *, naconmax_per_world: int = NACONMAX_PER_WORLD,
-                 naccdmax_per_world: int | None = None,
+                 naccdmax_per_world: int | None = None, warp_graph_mode: str | None = None,
                  njmax: int = NJMAX_PER_WORLD, randomize_fixtures: bool = True, horizon: int | None = None,
                  freeze_done: bool = True, cameras: Sequence[str] = POLICY_CAMERAS,
                  settings: PortSettings | None = None, osc_config: OSCConfig = OSCConfig(),
@@ -418,6 +430,9 @@ class LiberoEnv:
         if naccdmax_per_world is not None and naccdmax_per_world > naconmax_per_world:
             raise ValueError(f"naccdmax_per_world ({naccdmax_per_world}) must be <= naconmax_per_world "
                              f"({naconmax_per_world}): a CCD slot holds a contact")
+        if warp_graph_mode is not None and warp_graph_mode not in WARP_GRAPH_MODES:
+            raise ValueError(f"warp_graph_mode must be one of {', '.join(WARP_GRAPH_MODES)}, got {warp_graph_mode!r}")
+        self.warp_graph_mode = warp_graph_mode
         self.naconmax = self.num_worlds * int(naconmax_per_world)
         self.naccdmax = self.num_worlds * int(naconmax_per_world if naccdmax_per_world is None else naccdmax_per_world)
         self.njmax = int(njmax)
@@ -512,7 +527,8 @@ class LiberoEnv:
         mujoco.mj_forward(m, d)
         template = mjx.put_data(m, d, impl="warp", naconmax=max(self.naconmax, d.ncon), njmax=self.njmax,
                                 naccdmax=min(self.naccdmax, max(self.naconmax, d.ncon)))
-        mx = mjx.put_model(m, impl="warp")
+        mx = mjx.put_model(m, impl="warp", graph_mode=None if self.warp_graph_mode is None
+                           else _graph_mode(self.warp_graph_mode))
         dt = template.qpos.dtype
         self.params = EnvParams(mx=mx, template=template, init_qpos=jnp.asarray(qpos, dt),
                                 init_qvel=jnp.asarray(qvel, dt), init_time=jnp.asarray(times, dt))
