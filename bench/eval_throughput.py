@@ -75,8 +75,10 @@ def main(argv=None) -> int:
     ap.add_argument("--image-size", type=int, default=224)
     ap.add_argument("--max-steps", type=int, default=None)
     ap.add_argument("--bundle", default=None)
-    ap.add_argument("--render", nargs="+", default=["always"], choices=["always", "never"],
-                    help="rows with and/or without the two 224x224 cameras")
+    ap.add_argument("--render", nargs="+", default=["always"], choices=["always", "replan", "never"],
+                    help="rows with the two 224x224 cameras on every step, on the steps a replanning policy "
+                         "reads (every --replan-steps; evaluate.py's default for vision policies), or none")
+    ap.add_argument("--replan-steps", type=int, default=5, help="evaluate.py --replan-steps (for --render replan)")
     ap.add_argument("--jobs", type=int, nargs="+", default=[1],
                     help="worker processes (evaluate.py --jobs): rows for each value, same tasks")
     ap.add_argument("--merge", nargs="+", default=["on"], choices=["on", "off"],
@@ -98,7 +100,7 @@ def main(argv=None) -> int:
         cfg = EvalConfig(suite=suite, tasks=tuple(args.tasks), episodes_per_task=args.episodes_per_task,
                          num_worlds=n, policy=args.policy, perturb=args.perturb, image_size=args.image_size,
                          max_steps=args.max_steps, out=out, bundle=args.bundle, render=render, progress=False,
-                         jobs=jobs, merge_tasks=merge == "on",
+                         replan_steps=args.replan_steps, jobs=jobs, merge_tasks=merge == "on",
                          plus_suites=tuple(args.plus_suites) if plus and args.plus_suites else None,
                          plus_categories=tuple(args.plus_categories) if plus and args.plus_categories else None)
         t0 = time.time()
@@ -136,7 +138,7 @@ def main(argv=None) -> int:
           "full LIBERO (2,000) / LIBERO-Plus (10,030) projected (min) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['suite']} | {r['tasks']} | {r['envs']} ({r['merge']}) | {r['jobs']} | {r['worlds']} | {'2 x ' + str(args.image_size) + chr(178) if r['render'] == 'always' else 'none'} | {r['episodes']} | {r['wall_s']} | "
+        print(f"| {r['suite']} | {r['tasks']} | {r['envs']} ({r['merge']}) | {r['jobs']} | {r['worlds']} | {'none' if r['render'] == 'never' else '2 x ' + str(args.image_size) + chr(178) + ('' if r['render'] == 'always' else f' every {args.replan_steps}')} | {r['episodes']} | {r['wall_s']} | "
               f"{r['build_and_first_batch_s']} | {r['first_reset_and_step_s']} | {r['episodes_per_hour']:,} | {r['env_steps_per_s']:,} | "
               f"{r['stepping_world_steps_per_s']} | "
               f"{r['projected_full_libero_min'] if r['projected_full_libero_plus_min'] is None else r['projected_full_libero_plus_min']} |")

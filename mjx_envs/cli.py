@@ -45,8 +45,10 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--layout", default="mixed", choices=LAYOUT_KINDS,
                     help="layout axis: shift (placement groups moved by LEVEL cm), add (LEVEL stand-in objects at "
                          "LIBERO-Plus's added-object places), mixed (one of the two per episode, as LIBERO-Plus mixes them)")
-    ap.add_argument("--render", default="auto", choices=("auto", "always", "never"),
-                    help="auto: render only for image policies (forewam) or --video")
+    ap.add_argument("--render", default="auto", choices=("auto", "replan", "always", "never"),
+                    help="auto: render only for image policies (forewam) or --video, and only the steps whose "
+                         "images a replanning policy call reads (every step with --video); replan: so even for "
+                         "a policy that reads none (a vision policy's cost with --policy zero); always: every step")
     ap.add_argument("--policy-dtype", default=None, choices=("bfloat16", "float32"),
                     help="forewam policies: compute dtype (default: the checkpoint's; bfloat16 is the fast one on a GPU)")
     ap.add_argument("--attention", default=None, choices=("auto", "xla", "cudnn"),

@@ -116,6 +116,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 from typing import Any, Callable, Sequence
 
 import jax
@@ -543,6 +544,8 @@ class LiberoEnv:
             self._ctx = self._rc.pytree()
         self._reset_jit = jax.jit(self.reset_fn)
         self._step_jit = jax.jit(self.step_fn)
+        # the same step without the cameras (step(..., render=False)): the steps whose images nobody reads
+        self._step_blind_jit = jax.jit(functools.partial(self.step_fn, render=False)) if self.render_images else None
         self._obs_jit = jax.jit(self.observe)
 
     # ------------------------------------------------------------------------------------------
@@ -651,8 +654,10 @@ class LiberoEnv:
         # LIBERO's set_init_state runs _post_process (the burner's visibility) before the first images
         return state, self.observe(params, bp, bq, d, perturb, self._noise_keys(state), self.state_sites_shown(d))
 
-    def step_fn(self, params: EnvParams, state: State, actions: jax.Array):
-        """Pure step. actions [N, 7] (finite, already validated). Returns (State, obs)."""
+    def step_fn(self, params: EnvParams, state: State, actions: jax.Array, render: bool | None = None):
+        """Pure step. actions [N, 7] (finite, already validated). Returns (State, obs). ``render``
+        (static): False leaves the image keys out of this step's obs (default: the env's setting);
+        the state is the same either way."""
         n = self.num_worlds
         actions = jnp.asarray(actions, state.data.qpos.dtype)
 
@@ -687,7 +692,7 @@ class LiberoEnv:
         # LIBERO flips the burner's visibility in _post_process, after the substeps: this step's images
         # show it as the previous step left it
         return new, self.observe(params, state.body_pos, state.body_quat, od, state.perturb, self._noise_keys(new),
-                                 self.state_sites_shown(state.data))
+                                 self.state_sites_shown(state.data), render=render)
 
     def goal_fn(self, data, task_index: jax.Array) -> jax.Array:
         """[N] bool: each world's task goal on batched ``data`` (every task's predicates are
@@ -734,10 +739,11 @@ class LiberoEnv:
 
     def observe(self, params: EnvParams, body_pos: jax.Array, body_quat: jax.Array, data,
                 perturb: _perturb.Perturbation | None = None, noise_keys: jax.Array | None = None,
-                shown: jax.Array | None = None) -> dict:
+                shown: jax.Array | None = None, render: bool | None = None) -> dict:
         """LIBERO observations of batched data (module docstring). Returns dict of [N, ...] arrays.
         perturb: camera / light / background act on the render, noise on the agentview image.
-        shown [N, S]: state sites to show (default: :meth:`state_sites_shown` of ``data``)."""
+        shown [N, S]: state sites to show (default: :meth:`state_sites_shown` of ``data``).
+        render: False leaves the images out (default: the env's ``render``)."""
         eef_pos = data.site_xpos[:, self._site]
         wxyz = data.xquat[:, self._hand]
         xyzw = jnp.concatenate([wxyz[:, 1:], wxyz[:, :1]], axis=-1)
@@ -749,7 +755,7 @@ class LiberoEnv:
             "robot0_joint_pos": data.qpos[:, self.ctl.idx.arm_qpos],
             "proprio": jnp.concatenate([eef_pos, quat2axisangle(xyzw), grip], axis=-1),
         }
-        if self.render_images:
+        if self.render_images if render is None else render:
             if perturb is None:
                 perturb = self.nominal_perturbation()
             obs.update(self.render(params, body_pos, body_quat, data, perturb, shown))
@@ -903,11 +909,17 @@ class LiberoEnv:
             self._reset_fixed_jit = jax.jit(self.reset_fn)
         return self._reset_fixed_jit(self.params, rng, ids, bp, bq, perturb, ti)
 
-    def step(self, state: State, actions):
-        """actions [N, 7] (ValueError for a wrong shape or NaN/inf). Returns (State, obs)."""
+    def step(self, state: State, actions, render: bool | None = None):
+        """actions [N, 7] (ValueError for a wrong shape or NaN/inf). Returns (State, obs).
+        render=False: this step's obs without the images (the state is the same; a step whose images
+        nobody reads skips the ray tracing). Default: the env's ``render``."""
         if not isinstance(state, State):
             raise ValueError(f"state must be a State, got {type(state).__name__}")
+        if render and not self.render_images:
+            raise ValueError("env was made with render=False: it has no cameras to render")
         a = validate_action(actions, batch_shape=(self.num_worlds,))
+        if render is False and self._step_blind_jit is not None:
+            return self._step_blind_jit(self.params, state, jnp.asarray(a))
         return self._step_jit(self.params, state, jnp.asarray(a))
 
     def __repr__(self):
@@ -944,7 +956,7 @@ class EpisodeProtocol:
 def run_episode(env: LiberoEnv, policy: Callable[[dict, int], Any], rng=0, init_ids=None,
                 protocol: EpisodeProtocol | None = None, callback: Callable | None = None,
                 fixture_poses: dict | None = None, perturb=None, policy_gets_state: bool = False,
-                tasks=None) -> dict:
+                tasks=None, needs_images: Callable[[int], bool] | None = None) -> dict:
     """Run one batched episode with the evaluation protocol (``perturb``: optional per-world
     :class:`mjx_envs.perturb.Perturbation`).
 
@@ -953,6 +965,10 @@ def run_episode(env: LiberoEnv, policy: Callable[[dict, int], Any], rng=0, init_
     and ``state.done`` tells which worlds this step still counts for).
     init_ids: [N] (default arange(N) % 50). tasks: [N] task ids of a several-task env (default
     ``env.world_tasks``). callback(t, state, obs), optional, after every step.
+    needs_images(t) -> bool, optional (an env with cameras): whether the obs that policy step t gets
+    must hold the images, asked after policy step t - 1 (after the waits for t = 0); the other steps
+    skip the ray tracing (a policy that replans every k steps reads the images of one step in k).
+    The earlier wait steps render none then. Default: every step renders (the env's setting).
     Returns {'success' [N] bool, 'failed' [N] bool, 'steps' [N] int (policy steps until done or the
     limit), 'state', 'obs'}.
     """
@@ -962,8 +978,14 @@ def run_episode(env: LiberoEnv, policy: Callable[[dict, int], Any], rng=0, init_
         init_ids = np.arange(n) % env.n_init
     state, obs = env.reset(rng, init_ids, fixture_poses=fixture_poses, perturb=perturb, tasks=tasks)
     wait = np.tile(np.asarray(protocol.wait_action, np.float32), (n, 1))
+    on_demand = needs_images is not None and env.render_images
+
+    def render(t):  # whether to render the obs that policy step t reads (None: the env's setting)
+        return bool(needs_images(t)) if on_demand else None
+
     for t in range(protocol.num_wait):
-        state, obs = env.step(state, wait)
+        state, obs = env.step(state, wait, render=render(0) if t == protocol.num_wait - 1 else
+                              (False if on_demand else None))
         if callback is not None:
             callback(-protocol.num_wait + t, state, obs)
     # openpi ignores done during the waits; start the policy phase with clean flags
@@ -974,7 +996,8 @@ def run_episode(env: LiberoEnv, policy: Callable[[dict, int], Any], rng=0, init_
         active = ~np.asarray(state.done)
         if not active.any():
             break
-        state, obs = env.step(state, policy(obs, t, state) if policy_gets_state else policy(obs, t))
+        a = policy(obs, t, state) if policy_gets_state else policy(obs, t)
+        state, obs = env.step(state, a, render=render(t + 1))
         steps += active
         success |= np.asarray(state.goal) & active
         if callback is not None:

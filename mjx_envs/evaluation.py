@@ -82,6 +82,9 @@ SUITE_CHOICES = SUITES + ("all", "libero_plus")
 PERTURB_CHOICES = ("none",) + P.AXES + ("all",)
 
 
+RENDER_CHOICES = ("auto", "replan", "always", "never")
+
+
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
     suite: str = "libero_object"
@@ -105,7 +108,10 @@ class EvalConfig:
     text_cache: str | None = None  # forewam policies: instruction embeddings (python -m forewam_jax.text embed)
     robot_init: str = "libero_plus"  # libero_plus: dq acts through the controller (as upstream); joints: also start there
     layout: str = "mixed"  # layout axis: mixed (shift or added objects per episode, as LIBERO-Plus), shift, add
-    render: str = "auto"  # auto: images only if the policy needs them or videos are written; always; never
+    # auto: images only if the policy needs them or videos are written, and then only on the steps a
+    # replanning policy call reads (every step in a batch with videos); replan: so even for a policy
+    # that needs none (what a vision policy costs, with the zero policy); always: every step; never
+    render: str = "auto"
     progress: bool = True
     # forewam policies only, None = the checkpoint's: compute dtype, attention kernel, DiT layers per scan step
     policy_dtype: str | None = None
@@ -137,8 +143,8 @@ class EvalConfig:
             raise ValueError(f"--robot-init must be libero_plus or joints, got {self.robot_init!r}")
         if self.layout not in P.LAYOUT_KINDS:
             raise ValueError(f"--layout must be one of {P.LAYOUT_KINDS}, got {self.layout!r}")
-        if self.render not in ("auto", "always", "never"):
-            raise ValueError(f"--render must be auto, always or never, got {self.render!r}")
+        if self.render not in RENDER_CHOICES:
+            raise ValueError(f"--render must be one of {', '.join(RENDER_CHOICES)}, got {self.render!r}")
         if self.render == "never" and self.video:
             raise ValueError("--video needs images: drop --render never")
         if self.tasks is not None:
@@ -494,8 +500,15 @@ def _run_batch(env, specs: list[EpisodeSpec], policy, cfg: EvalConfig, videos: d
             if box["active"][i]:
                 v.add(a[i], w[i])
 
+    def replans(t):  # whether act(obs, t, ...) calls the policy, i.e. reads the images of obs
+        chunk = box["chunk"]
+        return chunk is None or box["j"] >= min(cfg.replan_steps, chunk.shape[1])
+
+    # videos record every step's frames; else only the steps a policy call reads are rendered
+    every_step = cfg.render == "always" or bool(videos)
     r = run_episode(env, act, rng=jax.random.PRNGKey(batch_seed), init_ids=init_ids, protocol=protocol,
-                    callback=record, perturb=pert, policy_gets_state=True, tasks=tasks)
+                    callback=record, perturb=pert, policy_gets_state=True, tasks=tasks,
+                    needs_images=None if every_step else replans)
     success, steps = r["success"], r["steps"]
     failed = r["failed"]
     recs = []
@@ -763,8 +776,10 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
         os.replace(tmp, jsonl)
     policy = policy if policy is not None else make_policy(cfg.policy, cfg.seed, cfg.text_cache, cfg.policy_execution())
     image_size = getattr(policy, "image_size", None) or cfg.image_size
-    # Render only when someone looks: a vision policy, videos, or --render always.
-    render = {"always": True, "never": False}.get(cfg.render, getattr(policy, "needs_images", True) or cfg.video > 0)
+    # Render only when someone looks: a vision policy, videos, or --render replan / always (and then,
+    # but for always, only the steps whose images a replanning policy call reads: _run_batch).
+    render = {"always": True, "replan": True, "never": False}.get(
+        cfg.render, getattr(policy, "needs_images", True) or cfg.video > 0)
 
     from mjx_envs.scene import task_scene, union_groups, union_has_slots, union_scene
 

@@ -366,6 +366,40 @@ def test_run_episode_protocol(env):
     np.testing.assert_array_equal(res["state"].step, [4, 4])
 
 
+def test_run_episode_renders_only_the_steps_a_policy_reads(env):
+    """needs_images(t): the obs of policy steps 0 and 3 (t % 3 == 0) carry the images, the others
+    none; those images are the ones an every-step run gives the policy, and the episode is the same."""
+    proto = EpisodeProtocol(num_wait=2, max_steps={"libero_goal": 5})
+    acts = np.random.default_rng(3).uniform(-0.6, 0.6, (5, N, 7)).astype(np.float32)
+
+    def recorder(store):
+        def policy(obs, t):
+            store[t] = {k: np.asarray(v) for k, v in obs.items() if k.endswith("_image")}
+            return acts[t]
+        return policy
+
+    every, some, asked = {}, {}, []
+    r_every = run_episode(env, recorder(every), rng=0, init_ids=[0, 3], protocol=proto)
+    r_some = run_episode(env, recorder(some), rng=0, init_ids=[0, 3], protocol=proto,
+                         needs_images=lambda t: asked.append(t) or t % 3 == 0)
+    assert asked == [0, 1, 2, 3, 4, 5]  # after the waits, then after each policy step
+    assert all(len(every[t]) == 2 for t in range(5))
+    assert [t for t in range(5) if some[t]] == [0, 3]
+    for t in (0, 3):
+        for k, im in some[t].items():
+            np.testing.assert_array_equal(im, every[t][k])
+    assert "agentview_image" not in r_some["obs"]  # the last step's images: read by no policy step
+    np.testing.assert_allclose(np.asarray(r_some["state"].data.qpos), np.asarray(r_every["state"].data.qpos), atol=1e-6)
+    np.testing.assert_array_equal(r_some["steps"], r_every["steps"])
+    blind = mjx_envs.make("libero_goal", task=0, num_worlds=N, render=False)
+    s, _ = blind.reset(0, [0, 3])
+    # wait for the reset: a computation still running at interpreter exit (its Warp callback needs
+    # the GIL) can hang JAX's CPU client teardown
+    jax.block_until_ready(s)
+    with pytest.raises(ValueError, match="render=False: it has no cameras"):
+        blind.step(s, WAIT, render=True)
+
+
 # ----------------------------------------------------------------------------------------------
 # several tasks of one scene in one env (libero_goal 0: open the middle drawer; 7: turn on the stove)
 # ----------------------------------------------------------------------------------------------

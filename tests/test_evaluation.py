@@ -188,6 +188,35 @@ def test_evaluate_forewam_checkpoint(tmp_path, capsys):
     assert "does not exist" in capsys.readouterr().err
 
 
+class _ImageCountingPolicy:
+    """A vision policy stand-in: 3-step chunks of zeros; records whether each call got images."""
+    name = "counting"
+    multi_task = True
+    needs_images = True
+
+    def __init__(self):
+        self.calls = []
+
+    def __call__(self, obs, ctx):
+        self.calls.append((ctx.t, "agentview_image" in obs and "robot0_eye_in_hand_image" in obs))
+        return np.zeros((len(ctx.instructions), 3, 7), np.float32)
+
+
+@needs_sources
+@pytest.mark.parametrize("render", ["auto", "always"])
+def test_a_vision_policy_gets_images_on_every_call(tmp_path, render):
+    """Replanning every 2 steps over 5: the policy is called at steps 0, 2 and 4 and each call gets
+    both images, whether the harness renders only the steps those calls read (auto) or every step;
+    the episodes are the same."""
+    pol = _ImageCountingPolicy()
+    cfg = E.EvalConfig(suite="libero_goal", tasks=(0,), episodes_per_task=2, num_worlds=2, max_steps=5, num_wait=1,
+                       replan_steps=2, image_size=32, render=render, out=str(tmp_path / render), progress=False)
+    E.run_evaluation(cfg, policy=pol)
+    assert pol.calls == [(0, True), (2, True), (4, True)]
+    eps = json.loads((tmp_path / render / "results.json").read_text())["episodes"]
+    assert [(e["steps"], e["success"], e["failed"]) for e in eps] == [(5, False, False)] * 2
+
+
 @needs_sources
 def test_tasks_of_one_scene_run_in_one_env(tmp_path):
     """libero_goal's tasks share one scene: one env for both tasks (a batch mixes them, each world
