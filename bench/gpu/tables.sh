@@ -10,7 +10,8 @@
 #            slots NACCD (96) per world: at the default (as many as contacts) 2,048 worlds ran out of memory
 #   eval   : bench/eval_throughput.py on the full LIBERO (EVAL_SUITE: all, 2,000 episodes) in one run with
 #            --jobs EVAL_JOBS (4) workers, one per merged env (9), EVAL_WORLDS (500) worlds per batch: what
-#            `evaluate.py --suite all --jobs 4 --num-worlds 500` costs (its row is written when it ends: keep it to one call)
+#            `evaluate.py --suite all --jobs 4 --num-worlds 500` costs (its row is written when it ends: keep it to one call);
+#            EVAL_RENDER (always; replan: the cameras only on the steps a policy replanning every 5 reads)
 #   evalm  : bench/eval_throughput.py on all 10 tasks of EVALM_SUITES (libero_object, libero_goal, libero_spatial,
 #            libero_10), tasks of one scene or one union scene merged (one env for each of the first three
 #            suites, six for libero_10), EVALM_WORLDS (500) worlds per batch, one process per suite
@@ -49,25 +50,28 @@ for st in "$@"; do
           --out /tmp/res/env_throughput_4096_$s.json 2>&1 | quiet
       done ;;
     eval)  # the full LIBERO in one --jobs run (the merged envs of the four suites spread over the workers)
-      have /tmp/res/eval_throughput_full_jobs.json ||
+      j=/tmp/res/eval_throughput_full_jobs${EVAL_JOBS:+$EVAL_JOBS}${EVAL_RENDER:+_$EVAL_RENDER}${EVAL_WORLDS:+_w$EVAL_WORLDS}.json
+      have $j ||
       timeout $L python3 bench/eval_throughput.py --bundle /tmp/bundle --suites ${EVAL_SUITE:-all} \
         --tasks 0 1 2 3 4 5 6 7 8 9 --worlds ${EVAL_WORLDS:-500} --jobs ${EVAL_JOBS:-4} --merge on \
-        --json /tmp/res/eval_throughput_full_jobs.json 2>&1 | quiet
+        --render ${EVAL_RENDER:-always} --json $j 2>&1 | quiet
       kill_children ;;
     evalm)  # tasks of one scene in one env (evaluate.py's default): all 10 tasks' 500 episodes in one batch
       for s in ${EVALM_SUITES:-libero_object libero_goal libero_spatial libero_10}; do
-        L=$((END - SECONDS)); [ $L -gt 30 ] || break; have /tmp/res/eval_throughput_merged_$s.json && continue
+        L=$((END - SECONDS)); [ $L -gt 30 ] || break; j=/tmp/res/eval_throughput_merged_$s${EVALM_JOBS:+_j$EVALM_JOBS}${EVALM_RENDER:+_$EVALM_RENDER}.json
+        have $j && continue
         timeout $L python3 bench/eval_throughput.py --bundle /tmp/bundle --suites $s --tasks 0 1 2 3 4 5 6 7 8 9 \
           --worlds ${EVALM_WORLDS:-500} --render ${EVALM_RENDER:-always} --merge on --jobs ${EVALM_JOBS:-1} \
-          --json /tmp/res/eval_throughput_merged_$s.json 2>&1 | quiet
+          --json $j 2>&1 | quiet
         kill_children
       done ;;
     plus)  # LIBERO-Plus's own task list, one base suite at a time (its envs merged as evaluate.py does)
       for s in ${PLUS_SUITES:-libero_spatial}; do
-        L=$((END - SECONDS)); [ $L -gt 30 ] || break; have /tmp/res/eval_throughput_plus_$s.json && continue
+        L=$((END - SECONDS)); [ $L -gt 30 ] || break; j=/tmp/res/eval_throughput_plus_$s${PLUS_TASKS:+_t${PLUS_TASKS// /}}${PLUS_RENDER:+_$PLUS_RENDER}.json
+        have $j && continue
         timeout $L python3 bench/eval_throughput.py --bundle /tmp/bundle --suites libero_plus --plus-suites $s \
           --tasks ${PLUS_TASKS:-0 1 2} --worlds ${PLUS_WORLDS:-500} --render ${PLUS_RENDER:-always} --merge on \
-          --jobs ${PLUS_JOBS:-1} ${PLUS_MAX_STEPS:+--max-steps $PLUS_MAX_STEPS} --json /tmp/res/eval_throughput_plus_$s.json 2>&1 | quiet
+          --jobs ${PLUS_JOBS:-1} ${PLUS_MAX_STEPS:+--max-steps $PLUS_MAX_STEPS} --json $j 2>&1 | quiet
         kill_children
       done ;;
     warpcache)
