@@ -63,6 +63,10 @@ def parser() -> argparse.ArgumentParser:
                     help="one env per task, also where tasks share a scene (libero_spatial, libero_goal) or a "
                          "union scene (libero_object; libero_10 0, 1, 4, 6, 7); by default they share one env and a "
                          "batch may mix them")
+    ap.add_argument("--naccdmax-per-world", type=int, default=None,
+                    help="CCD slots per world (default: as many as contacts, 512). MJX-warp's convex-collision "
+                         "scratch memory scales with num-worlds x this: batches of ~2,000 worlds and more need "
+                         "96-128 to fit an 80 GB GPU; a world that needs more slots is recorded as failed")
     ap.add_argument("--no-progress", action="store_true")
     return ap
 
@@ -78,7 +82,8 @@ def main(argv=None) -> int:
         plus_suites=tuple(args.plus_suites) if args.plus_suites else None, bundle=args.bundle,
         text_cache=args.text_cache, render=args.render, robot_init=args.robot_init, layout=args.layout,
         progress=not args.no_progress, policy_dtype=args.policy_dtype, attention=args.attention,
-        layer_unroll=args.layer_unroll, jobs=args.jobs, merge_tasks=not args.no_merge_tasks)
+        layer_unroll=args.layer_unroll, jobs=args.jobs, merge_tasks=not args.no_merge_tasks,
+        naccdmax_per_world=args.naccdmax_per_world)
     try:
         E.run_evaluation(cfg)
     except ValueError as e:

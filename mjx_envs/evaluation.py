@@ -117,6 +117,9 @@ class EvalConfig:
     policy_dtype: str | None = None
     attention: str | None = None
     layer_unroll: int | None = None
+    # CCD slots per world (mjx_envs/env.py; None: as many as contacts). The convex narrowphase's scratch
+    # buffers scale with it: batches of ~2,000 worlds and more need fewer (96-128) to fit a GPU
+    naccdmax_per_world: int | None = None
     jobs: int = 1  # worker processes, one task id each (module docstring)
     merge_tasks: bool = True  # tasks of one scene share one env (module docstring)
 
@@ -143,6 +146,8 @@ class EvalConfig:
             raise ValueError(f"--robot-init must be libero_plus or joints, got {self.robot_init!r}")
         if self.layout not in P.LAYOUT_KINDS:
             raise ValueError(f"--layout must be one of {P.LAYOUT_KINDS}, got {self.layout!r}")
+        if self.naccdmax_per_world is not None and self.naccdmax_per_world < 1:
+            raise ValueError(f"--naccdmax-per-world must be >= 1, got {self.naccdmax_per_world}")
         if self.render not in RENDER_CHOICES:
             raise ValueError(f"--render must be one of {', '.join(RENDER_CHOICES)}, got {self.render!r}")
         if self.render == "never" and self.video:
@@ -401,6 +406,8 @@ def _make_env(cfg: EvalConfig, task_scenes: list[tuple], suite: str, tasks: list
     horizon = (cfg.max_steps or MAX_STEPS[suite]) + cfg.num_wait
     kw = dict(num_worlds=n, image_size=image_size, render=render, horizon=horizon,
               robot_init_joints=cfg.robot_init == "joints")
+    if cfg.naccdmax_per_world is not None:
+        kw["naccdmax_per_world"] = cfg.naccdmax_per_world
     rows = [np.concatenate([r, np.stack(extra_rows[t])], axis=0) if extra_rows.get(t) else r
             for t, (_, r) in zip(tasks, task_scenes)]
     if len(tasks) > 1:

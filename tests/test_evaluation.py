@@ -79,6 +79,8 @@ def test_evaluate_layout_axis_adds_objects(tmp_path, capsys):
     (["--layout", "swap"], "invalid choice"),
     (["--layer-unroll", "30"], "--layer-unroll apply to forewam:CKPT policies only"),
     (["--policy-dtype", "float16"], "invalid choice"),
+    (["--naccdmax-per-world", "0"], "--naccdmax-per-world must be >= 1"),
+    (["--render", "sometimes"], "invalid choice"),
     (["--policy", "forewam:/nonexistent", "--layer-unroll", "0"], "--layer-unroll must be >= 1"),
 ])
 def test_bad_flags(tmp_path, capsys, flags, msg):
@@ -215,6 +217,18 @@ def test_a_vision_policy_gets_images_on_every_call(tmp_path, render):
     assert pol.calls == [(0, True), (2, True), (4, True)]
     eps = json.loads((tmp_path / render / "results.json").read_text())["episodes"]
     assert [(e["steps"], e["success"], e["failed"]) for e in eps] == [(5, False, False)] * 2
+
+
+@needs_sources
+def test_too_few_ccd_slots_are_recorded_as_failed_episodes(tmp_path):
+    """--naccdmax-per-world reaches the env: one slot per world overflows libero_goal's convex
+    narrowphase, and every episode is recorded as failed with the reason, not as a plain miss."""
+    assert main(["--suite", "libero_goal", "--tasks", "0", "--episodes-per-task", "2", "--num-worlds", "2",
+                 "--max-steps", "2", "--wait-steps", "1", "--no-progress", "--policy", "zero", "--render", "never",
+                 "--naccdmax-per-world", "1", "--out", str(tmp_path / "o")]) == 0
+    eps = json.loads((tmp_path / "o" / "results.json").read_text())["episodes"]
+    assert len(eps) == 2 and all(e["failed"] and not e["success"] for e in eps)
+    assert all(e["reason"].startswith("unstable") for e in eps)
 
 
 @needs_sources

@@ -11,7 +11,8 @@
 #   eval   : bench/eval_throughput.py on the full LIBERO (EVAL_SUITE: all, 2,000 episodes) in one run with
 #            --jobs EVAL_JOBS (4) workers, one per merged env (9), EVAL_WORLDS (500) worlds per batch: what
 #            `evaluate.py --suite all --jobs 4 --num-worlds 500` costs (its row is written when it ends: keep it to one call);
-#            EVAL_RENDER (always; replan: the cameras only on the steps a policy replanning every 5 reads)
+#            EVAL_RENDER (always; replan: the cameras only on the steps a policy replanning every 5 reads);
+#            EVAL_NACCD: CCD slots per world (set 96-128 with EVAL_WORLDS of ~2,000 and more)
 #   evalm  : bench/eval_throughput.py on all 10 tasks of EVALM_SUITES (libero_object, libero_goal, libero_spatial,
 #            libero_10), tasks of one scene or one union scene merged (one env for each of the first three
 #            suites, six for libero_10), EVALM_WORLDS (500) worlds per batch, one process per suite
@@ -54,7 +55,7 @@ for st in "$@"; do
       have $j ||
       timeout $L python3 bench/eval_throughput.py --bundle /tmp/bundle --suites ${EVAL_SUITE:-all} \
         --tasks 0 1 2 3 4 5 6 7 8 9 --worlds ${EVAL_WORLDS:-500} --jobs ${EVAL_JOBS:-4} --merge on \
-        --render ${EVAL_RENDER:-always} --json $j 2>&1 | quiet
+        --render ${EVAL_RENDER:-always} ${EVAL_NACCD:+--naccdmax-per-world $EVAL_NACCD} --json $j 2>&1 | quiet
       kill_children ;;
     evalm)  # tasks of one scene in one env (evaluate.py's default): all 10 tasks' 500 episodes in one batch
       for s in ${EVALM_SUITES:-libero_object libero_goal libero_spatial libero_10}; do
