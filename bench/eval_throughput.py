@@ -53,7 +53,7 @@ def plus_projection(summary: dict, wall: float, max_steps: int | None = None) ->
     steps = {su: sum(t["env_steps"] for t in summary["timings"] if t["suite"] == su) for su in eps}
     total_steps = sum(steps.values()) or 1
     listed = collections.Counter(p.suite for p in libero_plus.load_tasks())
-    length = {su: (MAX_STEPS[su] if max_steps is None else max_steps) + NUM_WAIT_STEPS for su in listed | eps}
+    length = {su: (MAX_STEPS[su] if max_steps is None else max_steps) + NUM_WAIT_STEPS for su in set(listed) | set(eps)}
     per_ep_step = wall / sum(n * length[su] for su, n in eps.items())
     minutes = 0.0
     for su, n in listed.items():

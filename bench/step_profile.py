@@ -16,8 +16,8 @@ wait action) three ways, each in its own env:
 
 If the kernels' summed time is far below the step's wall time, the step waits on launches and on
 the gaps between dependent kernels; if it is close, the heaviest kernels are where the time goes.
-On the CPU there is no CUDA activity to time: the kernel table is empty and the walls are the CPU
-path's. Prints tables and writes JSON (``--out``) with the device.
+On the CPU (no CUDA graphs, no CUDA activity to time) it times one env in MJX's default mode there
+and prints no kernel table. Prints tables and writes JSON (``--out``) with the device.
 """
 
 from __future__ import annotations
@@ -36,8 +36,7 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # Warp allocate
 import numpy as np  # noqa: E402
 
 from bench._report import save_json  # noqa: E402
-
-SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
+from mjx_envs.tasks import SUITES  # noqa: E402
 
 
 def kernel_table(results, steps: int) -> list[dict]:
@@ -80,7 +79,6 @@ def time_step(env, steps: int, timing: bool = False) -> dict:
     state, obs = step(env.params, state, act)
     jax.block_until_ready(obs)
     first = time.perf_counter() - t0
-    results = None
     if timing:
         import warp as wp
 
@@ -91,14 +89,10 @@ def time_step(env, steps: int, timing: bool = False) -> dict:
         state, obs = step(env.params, state, act)
         jax.block_until_ready(obs)
         walls.append(time.perf_counter() - t0)
-    if timing:
-        import warp as wp
-
-        results = wp.timing_end()
     out = {"first_step_s": first, "step_s": statistics.median(walls),
            "failed_worlds": int(np.asarray(state.failed).sum())}
     if timing:
-        out["kernels"] = kernel_table(results, steps)
+        out["kernels"] = kernel_table(wp.timing_end(), steps)
     return out
 
 

@@ -45,7 +45,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--layout", default="mixed", choices=LAYOUT_KINDS,
                     help="layout axis: shift (placement groups moved by LEVEL cm), add (LEVEL stand-in objects at "
                          "LIBERO-Plus's added-object places), mixed (one of the two per episode, as LIBERO-Plus mixes them)")
-    ap.add_argument("--render", default="auto", choices=("auto", "replan", "always", "never"),
+    ap.add_argument("--render", default="auto", choices=E.RENDER_CHOICES,
                     help="auto: render only for image policies (forewam) or --video, and only the steps whose "
                          "images a replanning policy call reads (every step with --video); replan: so even for "
                          "a policy that reads none (a vision policy's cost with --policy zero); always: every step")

@@ -480,10 +480,13 @@ def _run_batch(env, specs: list[EpisodeSpec], policy, cfg: EvalConfig, videos: d
     protocol = EpisodeProtocol(num_wait=cfg.num_wait, max_steps={env.suite: cfg.max_steps or MAX_STEPS[env.suite]})
     box = {"chunk": None, "j": 0, "key": jax.random.PRNGKey(batch_seed + 1), "active": None}
 
+    def replans(t=None):  # whether the next act(obs, t, ...) calls the policy, i.e. reads obs's images
+        chunk = box["chunk"]
+        return chunk is None or box["j"] >= min(cfg.replan_steps, chunk.shape[1])
+
     def act(obs, t, state):
         box["active"] = ~np.asarray(state.done)  # the worlds this step counts for (video frames)
-        chunk = box["chunk"]
-        if chunk is None or box["j"] >= min(cfg.replan_steps, chunk.shape[1]):
+        if replans():
             box["key"], sub = jax.random.split(box["key"])
             ctx = PolicyContext(state=state, instructions=instructions, rng=sub, env=env, init_ids=init_ids, t=t)
             chunk = box["chunk"] = np.asarray(policy(obs, ctx), np.float32)
@@ -494,7 +497,7 @@ def _run_batch(env, specs: list[EpisodeSpec], policy, cfg: EvalConfig, videos: d
                 raise ValueError(f"policy {getattr(policy, 'name', policy)} returned non-finite actions")
             box["j"] = 0
         box["j"] += 1
-        return np.clip(chunk[:, box["j"] - 1], -1.0, 1.0)
+        return np.clip(box["chunk"][:, box["j"] - 1], -1.0, 1.0)
 
     def record(t, state, obs):
         if stats is not None and "first_step_s" not in stats:
@@ -506,10 +509,6 @@ def _run_batch(env, specs: list[EpisodeSpec], policy, cfg: EvalConfig, videos: d
         for i, v in videos.items():
             if box["active"][i]:
                 v.add(a[i], w[i])
-
-    def replans(t):  # whether act(obs, t, ...) calls the policy, i.e. reads the images of obs
-        chunk = box["chunk"]
-        return chunk is None or box["j"] >= min(cfg.replan_steps, chunk.shape[1])
 
     # videos record every step's frames; else only the steps a policy call reads are rendered
     every_step = cfg.render == "always" or bool(videos)
