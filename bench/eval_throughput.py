@@ -23,7 +23,9 @@ from __future__ import annotations
 import argparse
 import collections
 import itertools
+import json
 import os
+import signal
 import shutil
 import sys
 import tempfile
@@ -64,6 +66,32 @@ def plus_projection(summary: dict, wall: float, max_steps: int | None = None) ->
     return round(minutes / 60, 1)
 
 
+class Stopped(Exception):
+    """SIGTERM (a call's time limit, ``timeout``) arrived mid-run."""
+
+
+def partial_row(out: str, wall: float) -> dict:
+    """What a run stopped mid-way had done: its episodes so far (the main episode file and each
+    ``--jobs`` worker's), and per worker whether it finished and its env timings then."""
+    from pathlib import Path
+
+    from mjx_envs.env import NUM_WAIT_STEPS
+    from mjx_envs.evaluation import _read_done
+
+    out = Path(out)
+    recs = _read_done(out / "episodes.jsonl", quiet=True)
+    workers = []
+    for d in sorted(p.parent for p in (out / "jobs").glob("*/episodes.jsonl")):
+        mine = _read_done(d / "episodes.jsonl", quiet=True)
+        recs.update(mine)
+        res = d / "results.json"
+        tim = json.loads(res.read_text())["summary"]["timings"] if res.exists() else None
+        workers.append({"unit": d.name, "episodes": len(mine), "finished": tim is not None,
+                        "timings": tim, "last_write_s": round(os.path.getmtime(d / "episodes.jsonl") - (time.time() - wall), 1)})
+    return {"stopped_after_s": round(wall, 1), "episodes_done": len(recs),
+            "env_steps_done": sum(r["steps"] + NUM_WAIT_STEPS for r in recs.values()), "workers": workers}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suites", nargs="+", default=["libero_object"])
@@ -88,24 +116,42 @@ def main(argv=None) -> int:
     ap.add_argument("--plus-suites", nargs="+", default=None,
                     help="--suites libero_plus: base suites whose LIBERO-Plus tasks run (default all four)")
     ap.add_argument("--plus-categories", nargs="+", default=None, help="--suites libero_plus: categories (default all)")
+    ap.add_argument("--check-done-every", type=int, nargs="+", default=[0],
+                    help="EvalConfig.check_done_every: the host reads the done flags every K steps (0: every "
+                         "--replan-steps, the default; 1: after every step, as before 2026-12-22); several compare")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
+
+    def stop(signum, frame):
+        raise Stopped(f"signal {signum}")
+
+    signal.signal(signal.SIGTERM, stop)
 
     from mjx_envs.evaluation import EvalConfig, run_evaluation
 
     rows = []
-    for merge, jobs, n, render, suite in itertools.product(args.merge, args.jobs, args.worlds, args.render,
-                                                           args.suites):
+    for merge, jobs, n, render, check, suite in itertools.product(args.merge, args.jobs, args.worlds, args.render,
+                                                                  args.check_done_every, args.suites):
         out = tempfile.mkdtemp(prefix="evalbench_")
         plus = suite == "libero_plus"
         cfg = EvalConfig(suite=suite, tasks=tuple(args.tasks), episodes_per_task=args.episodes_per_task,
                          num_worlds=n, policy=args.policy, perturb=args.perturb, image_size=args.image_size,
                          max_steps=args.max_steps, out=out, bundle=args.bundle, render=render, progress=False,
                          replan_steps=args.replan_steps, naccdmax_per_world=args.naccdmax_per_world, jobs=jobs, merge_tasks=merge == "on",
+                         check_done_every=check or None,
                          plus_suites=tuple(args.plus_suites) if plus and args.plus_suites else None,
                          plus_categories=tuple(args.plus_categories) if plus and args.plus_categories else None)
         t0 = time.time()
-        s = run_evaluation(cfg)
+        try:
+            s = run_evaluation(cfg)
+        except Stopped:  # keep what the run had done: the row says it was stopped
+            row = {"suite": suite, "merge": merge, "jobs": jobs, "worlds": n, "render": render,
+                   "check_done_every": check or args.replan_steps, **partial_row(out, time.time() - t0)}
+            rows.append(row)
+            write_json(args.json, args, rows)
+            print(f"[eval_throughput] stopped after {row['stopped_after_s']} s: {row['episodes_done']} episodes done; "
+                  f"workers finished {[w['unit'] for w in row['workers'] if w['finished']]}; partial row in {args.json}")
+            return 124
         wall = time.time() - t0
         tim = s["timings"]
         first = sum(t["env_build_s"] + t["batch_s"][0] for t in tim)
@@ -117,7 +163,8 @@ def main(argv=None) -> int:
         env_steps = sum(t["env_steps"] for t in tim)
         n_tasks = len({(t["suite"], k) for t in tim for k in t.get("tasks", [t["task"]])})
         per_task = wall / max(n_tasks, 1)
-        rows.append({"suite": suite, "tasks": n_tasks, "envs": len(tim), "merge": merge, "jobs": jobs, "worlds": n, "render": render, "episodes": eps, "wall_s": round(wall, 1),
+        rows.append({"suite": suite, "tasks": n_tasks, "envs": len(tim), "merge": merge, "jobs": jobs, "worlds": n, "render": render,
+                     "check_done_every": check or args.replan_steps, "episodes": eps, "wall_s": round(wall, 1),
                      "build_and_first_batch_s": round(first, 1),
                      "first_reset_and_step_s": round(sum(first_steps), 1) if first_steps else None,
                      "stepping_world_steps_per_s": (round(env_steps / stepping, 1) if first_steps and stepping > 0
@@ -134,12 +181,12 @@ def main(argv=None) -> int:
         if args.json:
             write_json(args.json, args, rows)  # after every row: a run stopped by a time limit keeps its rows
     print(f"device: {device_name()}  policy {args.policy}  image {args.image_size}")
-    print("| suite | tasks | envs (merge) | jobs | worlds/batch | cameras | episodes | wall (s) | env build + first batch (s) | "
+    print("| suite | tasks | envs (merge) | jobs | worlds/batch | cameras | done read every | episodes | wall (s) | env build + first batch (s) | "
           "first reset + step, compile incl. (s) | episodes/h | world steps/s | after the first step | "
           "full LIBERO (2,000) / LIBERO-Plus (10,030) projected (min) |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['suite']} | {r['tasks']} | {r['envs']} ({r['merge']}) | {r['jobs']} | {r['worlds']} | {'none' if r['render'] == 'never' else '2 x ' + str(args.image_size) + chr(178) + ('' if r['render'] == 'always' else f' every {args.replan_steps}')} | {r['episodes']} | {r['wall_s']} | "
+        print(f"| {r['suite']} | {r['tasks']} | {r['envs']} ({r['merge']}) | {r['jobs']} | {r['worlds']} | {'none' if r['render'] == 'never' else '2 x ' + str(args.image_size) + chr(178) + ('' if r['render'] == 'always' else f' every {args.replan_steps}')} | {r['check_done_every']} | {r['episodes']} | {r['wall_s']} | "
               f"{r['build_and_first_batch_s']} | {r['first_reset_and_step_s']} | {r['episodes_per_hour']:,} | {r['env_steps_per_s']:,} | "
               f"{r['stepping_world_steps_per_s']} | "
               f"{r['projected_full_libero_min'] if r['projected_full_libero_plus_min'] is None else r['projected_full_libero_plus_min']} |")

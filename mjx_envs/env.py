@@ -956,7 +956,8 @@ class EpisodeProtocol:
 def run_episode(env: LiberoEnv, policy: Callable[[dict, int], Any], rng=0, init_ids=None,
                 protocol: EpisodeProtocol | None = None, callback: Callable | None = None,
                 fixture_poses: dict | None = None, perturb=None, policy_gets_state: bool = False,
-                tasks=None, needs_images: Callable[[int], bool] | None = None) -> dict:
+                tasks=None, needs_images: Callable[[int], bool] | None = None,
+                check_done_every: int = 1) -> dict:
     """Run one batched episode with the evaluation protocol (``perturb``: optional per-world
     :class:`mjx_envs.perturb.Perturbation`).
 
@@ -969,6 +970,11 @@ def run_episode(env: LiberoEnv, policy: Callable[[dict, int], Any], rng=0, init_
     must hold the images, asked after policy step t - 1 (after the waits for t = 0); the other steps
     skip the ray tracing (a policy that replans every k steps reads the images of one step in k).
     The earlier wait steps render none then. Default: every step renders (the env's setting).
+    check_done_every: the host reads the done flags, and stops once every world is done, only
+    before policy steps t with t % check_done_every == 0. The tallies stay on the device and count
+    only the steps a world was not yet done, so the result is the same for any value; with more
+    than 1 the host need not wait for each step to finish before queueing the next (a few steps
+    more may run after the last world is done).
     Returns {'success' [N] bool, 'failed' [N] bool, 'steps' [N] int (policy steps until done or the
     limit), 'state', 'obs'}.
     """
@@ -990,16 +996,26 @@ def run_episode(env: LiberoEnv, policy: Callable[[dict, int], Any], rng=0, init_
             callback(-protocol.num_wait + t, state, obs)
     # openpi ignores done during the waits; start the policy phase with clean flags
     state = state.replace(success=jnp.zeros(n, bool), done=state.failed, goal=jnp.zeros(n, bool))
-    success = np.zeros(n, bool)
-    steps = np.zeros(n, np.int64)
+    if check_done_every < 1:
+        raise ValueError(f"check_done_every must be >= 1, got {check_done_every}")
+    success = jnp.zeros(n, bool)
+    steps = jnp.zeros(n, jnp.int32)
     for t in range(protocol.steps_for(env.suite)):
-        active = ~np.asarray(state.done)
-        if not active.any():
+        if t % check_done_every == 0 and bool(np.asarray(state.done).all()):
             break
+        done_before = state.done
         a = policy(obs, t, state) if policy_gets_state else policy(obs, t)
         state, obs = env.step(state, a, render=render(t + 1))
-        steps += active
-        success |= np.asarray(state.goal) & active
+        steps, success = _tally(done_before, state.goal, steps, success)
         if callback is not None:
             callback(t, state, obs)
-    return {"success": success, "failed": np.asarray(state.failed), "steps": steps, "state": state, "obs": obs}
+    return {"success": np.asarray(success), "failed": np.asarray(state.failed),
+            "steps": np.asarray(steps).astype(np.int64), "state": state, "obs": obs}
+
+
+@jax.jit
+def _tally(done_before, goal, steps, success):
+    """run_episode's per-world counts after a step, on the device: steps [N] int32 and success [N]
+    bool count only worlds not done before the step."""
+    active = ~done_before
+    return steps + active.astype(steps.dtype), success | (goal & active)

@@ -122,6 +122,10 @@ class EvalConfig:
     naccdmax_per_world: int | None = None
     jobs: int = 1  # worker processes, one task id each (module docstring)
     merge_tasks: bool = True  # tasks of one scene share one env (module docstring)
+    # the host reads the done flags every this many steps (run_episode's check_done_every; None: every
+    # replan_steps, when the policy call reads its chunk back anyway); the records are the same for any
+    # value, 1 makes the host wait for every step before queueing the next
+    check_done_every: int | None = None
 
     def policy_execution(self) -> dict:
         """The set forewam execution overrides, as CheckpointPolicy's keyword arguments."""
@@ -146,6 +150,8 @@ class EvalConfig:
             raise ValueError(f"--robot-init must be libero_plus or joints, got {self.robot_init!r}")
         if self.layout not in P.LAYOUT_KINDS:
             raise ValueError(f"--layout must be one of {P.LAYOUT_KINDS}, got {self.layout!r}")
+        if self.check_done_every is not None and self.check_done_every < 1:
+            raise ValueError(f"check_done_every must be >= 1, got {self.check_done_every}")
         if self.naccdmax_per_world is not None and self.naccdmax_per_world < 1:
             raise ValueError(f"--naccdmax-per-world must be >= 1, got {self.naccdmax_per_world}")
         if self.render not in RENDER_CHOICES:
@@ -485,7 +491,8 @@ def _run_batch(env, specs: list[EpisodeSpec], policy, cfg: EvalConfig, videos: d
         return chunk is None or box["j"] >= min(cfg.replan_steps, chunk.shape[1])
 
     def act(obs, t, state):
-        box["active"] = ~np.asarray(state.done)  # the worlds this step counts for (video frames)
+        if videos:  # the worlds this step counts for (their frames); read only then: it waits for the step
+            box["active"] = ~np.asarray(state.done)
         if replans():
             box["key"], sub = jax.random.split(box["key"])
             ctx = PolicyContext(state=state, instructions=instructions, rng=sub, env=env, init_ids=init_ids, t=t)
@@ -514,7 +521,8 @@ def _run_batch(env, specs: list[EpisodeSpec], policy, cfg: EvalConfig, videos: d
     every_step = cfg.render == "always" or bool(videos)
     r = run_episode(env, act, rng=jax.random.PRNGKey(batch_seed), init_ids=init_ids, protocol=protocol,
                     callback=record, perturb=pert, policy_gets_state=True, tasks=tasks,
-                    needs_images=None if every_step else replans)
+                    needs_images=None if every_step else replans,
+                    check_done_every=cfg.check_done_every or cfg.replan_steps)
     success, steps = r["success"], r["steps"]
     failed = r["failed"]
     recs = []

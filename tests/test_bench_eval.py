@@ -51,3 +51,41 @@ def test_libero_plus_row_runs_the_selected_part(tmp_path):
     r = rows[0]
     assert 0 < r["first_reset_and_step_s"] < r["build_and_first_batch_s"]
     assert r["stepping_world_steps_per_s"] > r["env_steps_per_s"] > 0
+
+
+def test_a_run_stopped_by_sigterm_keeps_a_partial_row(tmp_path, monkeypatch):
+    """A call's time limit (SIGTERM) mid-run: the row written names the episodes done so far in the
+    workers' files, which workers had finished (with their timings), and main returns 124."""
+    import os
+    import signal
+    import time
+
+    from mjx_envs import evaluation
+
+    def run(cfg):  # two --jobs workers: one finished, one mid-batch, then the limit arrives
+        jobs = tmp_path / "out" / "jobs"
+        for unit, n, done in (("libero_goal", 3, True), ("libero_10_2", 1, False)):
+            (jobs / unit).mkdir(parents=True)
+            (jobs / unit / "episodes.jsonl").write_text("".join(
+                json.dumps({"key": f"{unit}/{i}", "steps": 7, "success": False}) + "\n" for i in range(n)))
+            if done:
+                (jobs / unit / "results.json").write_text(json.dumps(
+                    {"summary": {"timings": [{"suite": "libero_goal", "env_steps": 21}]}}))
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(5)
+        raise AssertionError("SIGTERM did not stop the run")
+
+    monkeypatch.setattr(evaluation, "run_evaluation", run)
+    monkeypatch.setattr(et.tempfile, "mkdtemp", lambda prefix: str(tmp_path / "out"))
+    old = signal.getsignal(signal.SIGTERM)
+    try:
+        rc = et.main(["--suites", "all", "--jobs", "4", "--json", str(tmp_path / "r.json")])
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    assert rc == 124
+    (row,) = json.loads((tmp_path / "r.json").read_text())["rows"]
+    assert row["episodes_done"] == 4 and row["env_steps_done"] == 4 * (7 + 10)
+    assert [(w["unit"], w["episodes"], w["finished"]) for w in row["workers"]] == [
+        ("libero_10_2", 1, False), ("libero_goal", 3, True)]
+    assert row["workers"][1]["timings"] == [{"suite": "libero_goal", "env_steps": 21}]
+    assert row["jobs"] == 4 and 0 <= row["stopped_after_s"] < 5

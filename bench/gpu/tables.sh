@@ -12,10 +12,13 @@
 #            --jobs EVAL_JOBS (4) workers, one per merged env (9), EVAL_WORLDS (500) worlds per batch: what
 #            `evaluate.py --suite all --jobs 4 --num-worlds 500` costs (its row is written when it ends: keep it to one call);
 #            EVAL_RENDER (always; replan: the cameras only on the steps a policy replanning every 5 reads);
-#            EVAL_NACCD: CCD slots per world (set 96-128 with EVAL_WORLDS of ~2,000 and more)
+#            EVAL_NACCD: CCD slots per world (set 96-128 with EVAL_WORLDS of ~2,000 and more); EVAL_CHECK: the
+#            host reads the done flags every K steps (--check-done-every; default every --replan-steps, 5).
+#            A run stopped by the limit still writes its row, with the episodes done and the finished workers
 #   evalm  : bench/eval_throughput.py on all 10 tasks of EVALM_SUITES (libero_object, libero_goal, libero_spatial,
 #            libero_10), tasks of one scene or one union scene merged (one env for each of the first three
-#            suites, six for libero_10), EVALM_WORLDS (500) worlds per batch, one process per suite
+#            suites, six for libero_10), EVALM_WORLDS (500) worlds per batch, one process per suite;
+#            EVALM_CHECK="1 5": one row per done-check interval (1: the host waits for every step, as before)
 #   plus   : bench/eval_throughput.py --suites libero_plus on the LIBERO-Plus tasks of PLUS_SUITES (libero_spatial)
 #            whose base task is in PLUS_TASKS (0 1 2: 696 of its 2,402, one call's worth), all categories,
 #            PLUS_WORLDS (500) worlds per batch, merged, --jobs PLUS_JOBS (1), PLUS_MAX_STEPS (the suite's); projects all 10,030
@@ -51,18 +54,20 @@ for st in "$@"; do
           --out /tmp/res/env_throughput_4096_$s.json 2>&1 | quiet
       done ;;
     eval)  # the full LIBERO in one --jobs run (the merged envs of the four suites spread over the workers)
-      j=/tmp/res/eval_throughput_full_jobs${EVAL_JOBS:+$EVAL_JOBS}${EVAL_RENDER:+_$EVAL_RENDER}${EVAL_WORLDS:+_w$EVAL_WORLDS}.json
+      j=/tmp/res/eval_throughput_full_jobs${EVAL_JOBS:+$EVAL_JOBS}${EVAL_RENDER:+_$EVAL_RENDER}${EVAL_WORLDS:+_w$EVAL_WORLDS}${EVAL_CHECK:+_c$EVAL_CHECK}.json
       have $j ||
       timeout $L python3 bench/eval_throughput.py --bundle /tmp/bundle --suites ${EVAL_SUITE:-all} \
         --tasks 0 1 2 3 4 5 6 7 8 9 --worlds ${EVAL_WORLDS:-500} --jobs ${EVAL_JOBS:-4} --merge on \
-        --render ${EVAL_RENDER:-always} ${EVAL_NACCD:+--naccdmax-per-world $EVAL_NACCD} --json $j 2>&1 | quiet
+        --render ${EVAL_RENDER:-always} ${EVAL_NACCD:+--naccdmax-per-world $EVAL_NACCD} \
+        ${EVAL_CHECK:+--check-done-every $EVAL_CHECK} --json $j 2>&1 | quiet
       kill_children ;;
     evalm)  # tasks of one scene in one env (evaluate.py's default): all 10 tasks' 500 episodes in one batch
       for s in ${EVALM_SUITES:-libero_object libero_goal libero_spatial libero_10}; do
-        L=$((END - SECONDS)); [ $L -gt 30 ] || break; j=/tmp/res/eval_throughput_merged_$s${EVALM_JOBS:+_j$EVALM_JOBS}${EVALM_RENDER:+_$EVALM_RENDER}.json
+        L=$((END - SECONDS)); [ $L -gt 30 ] || break; j=/tmp/res/eval_throughput_merged_$s${EVALM_JOBS:+_j$EVALM_JOBS}${EVALM_RENDER:+_$EVALM_RENDER}${EVALM_CHECK:+_c${EVALM_CHECK// /}}.json
         have $j && continue
         timeout $L python3 bench/eval_throughput.py --bundle /tmp/bundle --suites $s --tasks 0 1 2 3 4 5 6 7 8 9 \
           --worlds ${EVALM_WORLDS:-500} --render ${EVALM_RENDER:-always} --merge on --jobs ${EVALM_JOBS:-1} \
+          ${EVALM_CHECK:+--check-done-every $EVALM_CHECK} \
           --json $j 2>&1 | quiet
         kill_children
       done ;;
