@@ -91,6 +91,17 @@ def time_step(env, steps: int, timing: bool = False) -> dict:
         walls.append(time.perf_counter() - t0)
     out = {"first_step_s": first, "step_s": statistics.median(walls),
            "failed_worlds": int(np.asarray(state.failed).sum())}
+    if not timing:
+        # the same steps queued back to back: how long the host takes to hand them over (dispatch;
+        # the FFI calls' host work included) against their end: dispatch close to the whole means
+        # the host, not the GPU, sets the pace
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            state, obs = step(env.params, state, act)
+        t1 = time.perf_counter()
+        jax.block_until_ready(obs)
+        t2 = time.perf_counter()
+        out.update(dispatch_s_per_step=(t1 - t0) / steps, queued_s_per_step=(t2 - t0) / steps)
     if timing:
         out["kernels"] = kernel_table(wp.timing_end(), steps)
     return out
@@ -107,6 +118,8 @@ def main(argv=None) -> int:
     ap.add_argument("--bundle", type=Path, help="folder written by `env_throughput.py export-bundle`")
     ap.add_argument("--naccdmax-per-world", type=int, default=None, help="CCD slots per world (mjx_envs/env.py)")
     ap.add_argument("--top", type=int, default=25, help="kernels shown in the table (the JSON has all)")
+    ap.add_argument("--modes", nargs="+", default=["WARP", "NONE", "NONE+timing"],
+                    choices=["WARP", "NONE", "NONE+timing"], help="GPU: which of the three timings to run")
     ap.add_argument("--out", default="bench/results/step_profile.json")
     args = ap.parse_args(argv)
     if args.worlds < 1 or args.steps < 1:
@@ -122,14 +135,16 @@ def main(argv=None) -> int:
     report = {"device": device, "jax": jax.__version__, "args": {k: (str(v) if isinstance(v, Path) else v)
                                                                   for k, v in vars(args).items()}, "modes": {}}
     # on the CPU MJX-warp has no graphs (its default there is JAX's capture): one plain row
-    plan = [("WARP", False), ("NONE", False), ("NONE", True)] if gpu else [(None, False)]
+    plan = ([(m.split("+")[0], m.endswith("+timing")) for m in args.modes] if gpu else [(None, False)])
     for mode, timing in plan:
         env = _env(args, mode)
         r = time_step(env, args.steps, timing=timing)
         key = (mode or "default") + (" + kernel timing" if timing else "")
         report["modes"][key] = r
+        queued = (f"   queued: dispatch {1e3 * r['dispatch_s_per_step']:8.2f} ms, done {1e3 * r['queued_s_per_step']:8.2f} ms"
+                  " a step" if "dispatch_s_per_step" in r else "")
         print(f"{key:<22} step {1e3 * r['step_s']:9.2f} ms   first (compile) {r['first_step_s']:7.1f} s   "
-              f"failed worlds {r['failed_worlds']}", flush=True)
+              f"failed worlds {r['failed_worlds']}{queued}", flush=True)
         del env
         save_json(args.out, report)
     timed = report["modes"].get("NONE + kernel timing")
@@ -138,9 +153,9 @@ def main(argv=None) -> int:
         total = sum(k["ms_per_step"] for k in ks)
         report["kernel_ms_per_step"] = total
         print(f"\n{len(ks)} kernels, {sum(k['launches_per_step'] for k in ks):.0f} launches and {total:.2f} ms of "
-              f"kernel time per control step; step wall {1e3 * timed['step_s']:.2f} ms timed, "
-              f"{1e3 * report['modes']['NONE']['step_s']:.2f} ms untimed, "
-              f"{1e3 * report['modes']['WARP']['step_s']:.2f} ms with graphs")
+              f"kernel time per control step; step wall {1e3 * timed['step_s']:.2f} ms timed"
+              + "".join(f", {1e3 * report['modes'][m]['step_s']:.2f} ms {what}"
+                        for m, what in (("NONE", "untimed"), ("WARP", "with graphs")) if m in report["modes"]))
         print(f"{'kernel':<72} {'launches':>9} {'ms/step':>9} {'us/launch':>10} {'share':>7}")
         for k in ks[:args.top]:
             print(f"{k['kernel'][:72]:<72} {k['launches_per_step']:9.0f} {k['ms_per_step']:9.3f} "

@@ -45,5 +45,7 @@ def test_step_profile_runs_on_the_cpu(tmp_path):
     assert rep["device"].startswith("cpu") and rep["args"]["worlds"] == 1
     row = rep["modes"]["default"]  # the CPU has no CUDA graphs to compare: one row
     assert row["step_s"] > 0 and row["first_step_s"] > 0 and row["failed_worlds"] == 0
+    # the queued steps: handing them over cannot take longer than their finishing
+    assert 0 < row["dispatch_s_per_step"] <= row["queued_s_per_step"]
     with pytest.raises(SystemExit):
         sp.main(["--worlds", "0", "--out", str(out)])
