@@ -324,7 +324,39 @@ def scene_signature(m: mujoco.MjModel, info) -> dict[str, str]:
 # Parts of a scene signature that may differ between the tasks of one env: a union scene's tasks
 # (scene.build_union_scene) hold other objects of the one model, map their init states onto it
 # their own way and park the rest.
-PER_TASK_PARTS = ("info.objects", "info.state_layout", "info.parked", "info.distractors", "info.distractor_park")
+PER_TASK_PARTS = ("info.objects", "info.state_layout", "info.parked", "info.distractors", "info.distractor_park",
+                  "info.fixture_placements")
+
+
+def _stack_fixture_placements(m: mujoco.MjModel, infos, task_ids) -> dict:
+    """The fixture samplers of an env's tasks (:func:`mjx_envs.scene.fixture_placement_arrays` per
+    task, stacked): body_id [F], ranges [T, F, R, 4], n_ranges [T, F], z [T, F], yaw [T, F, 2],
+    the poses of each task's own scene nominal_pos [T, F, 3] / nominal_quat [T, F, 4] (centre of the
+    first range, mid yaw, as the port places them), per_task: whether the tasks' samplers differ.
+    The tasks must re-place the same fixture bodies."""
+    from mjx_envs.scene import _quat_yaw as quat_yaw_np
+
+    per = [{k: np.asarray(v) for k, v in fixture_placement_arrays(m, it).items()} for it in infos]
+    for t, f in zip(task_ids[1:], per[1:]):
+        if not np.array_equal(f["body_id"], per[0]["body_id"]):
+            raise ValueError(f"tasks {task_ids[0]} and {t} re-place different fixture bodies "
+                             f"({per[0]['body_id'].tolist()} vs {f['body_id'].tolist()}): they cannot share an env")
+    nf = len(per[0]["body_id"])
+    r = max([f["ranges"].shape[1] for f in per if nf] or [1])
+    ranges = np.zeros((len(per), nf, r, 4))
+    for t, f in enumerate(per):
+        for i in range(nf):  # rows past a fixture's own count repeat its last range, as per task
+            ranges[t, i] = np.concatenate([f["ranges"][i], np.repeat(f["ranges"][i, -1:], r - f["ranges"].shape[1], 0)])
+    out = {"body_id": per[0]["body_id"], "ranges": ranges, "n_ranges": np.stack([f["n_ranges"] for f in per]),
+           "z": np.stack([f["z"] for f in per]).reshape(len(per), nf),
+           "yaw": np.stack([f["yaw"] for f in per]).reshape(len(per), nf, 2)}
+    first = ranges[:, :, 0]  # [T, F, 4]
+    out["nominal_pos"] = np.concatenate([(first[..., :2] + first[..., 2:]) / 2, out["z"][..., None]], -1)
+    out["nominal_quat"] = np.array([[quat_yaw_np(float(out["yaw"][t, i].sum()) / 2) for i in range(nf)]
+                                    for t in range(len(per))]).reshape(len(per), nf, 4)
+    out["per_task"] = any(not all(np.array_equal(f[k], per[0][k]) for k in ("ranges", "n_ranges", "z", "yaw"))
+                          for f in per[1:])
+    return out
 
 
 def env_slots(infos) -> tuple[tuple, tuple]:
@@ -483,7 +515,7 @@ class LiberoEnv:
         self._hand = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, EEF_BODY)
         if self._hand < 0:
             raise ValueError(f"model has no body {EEF_BODY!r}")
-        self._fix = {k: np.asarray(v) for k, v in fixture_placement_arrays(m, info).items()}
+        self._fix = _stack_fixture_placements(m, [info] + [it for (_, it), _ in per_task[1:]], task_ids)
         # (the first task's with the env's slots; the other tasks' for their placement groups)
         self.targets = _env_targets(task_ids, [_perturb.Targets.from_model(m, info)]
                                     + [_perturb.Targets.from_model(*sc) for sc, _ in per_task[1:]])
@@ -554,22 +586,31 @@ class LiberoEnv:
     def _model(self, params: EnvParams, bp, bq):
         return params.mx.replace(body_pos=bp, body_quat=bq)
 
-    def sample_fixture_poses(self, params: EnvParams, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """One world's model body poses with every fixture re-placed: ([nbody, 3], [nbody, 4])."""
+    def sample_fixture_poses(self, params: EnvParams, key: jax.Array, task: jax.Array | int = 0
+                             ) -> tuple[jax.Array, jax.Array]:
+        """One world's model body poses with every fixture re-placed from the regions of its task
+        (``task``: index into ``task_ids``; a union scene's tasks may place a fixture from other
+        regions, libero_10's stove in tasks 2 and 8): ([nbody, 3], [nbody, 4]). Without fixture
+        randomization: the model's poses, or the task's own scene's when its regions differ."""
         bp, bq = params.mx.body_pos, params.mx.body_quat
         f = self._fix
-        if len(f["body_id"]) == 0 or not self.randomize_fixtures:
+        if len(f["body_id"]) == 0:
             return bp, bq
+        ids = jnp.asarray(f["body_id"])
+        if not self.randomize_fixtures:
+            if not f["per_task"]:
+                return bp, bq
+            return (bp.at[ids].set(jnp.asarray(f["nominal_pos"], bp.dtype)[task]),
+                    bq.at[ids].set(jnp.asarray(f["nominal_quat"], bq.dtype)[task]))
         nf = len(f["body_id"])
         kr, kx, ky, ka = jax.random.split(key, 4)
-        r = jax.random.randint(kr, (nf,), 0, jnp.asarray(f["n_ranges"]))
-        rng = jnp.asarray(f["ranges"], bp.dtype)[jnp.arange(nf), r]  # [F, 4] x_lo, y_lo, x_hi, y_hi
+        r = jax.random.randint(kr, (nf,), 0, jnp.asarray(f["n_ranges"])[task])
+        rng = jnp.asarray(f["ranges"], bp.dtype)[task][jnp.arange(nf), r]  # [F, 4] x_lo, y_lo, x_hi, y_hi
         x = jax.random.uniform(kx, (nf,), bp.dtype, rng[:, 0], rng[:, 2])
         y = jax.random.uniform(ky, (nf,), bp.dtype, rng[:, 1], rng[:, 3])
-        yaw = jnp.asarray(np.sort(f["yaw"], axis=1), bp.dtype)
+        yaw = jnp.asarray(np.sort(f["yaw"], axis=-1), bp.dtype)[task]
         a = jax.random.uniform(ka, (nf,), bp.dtype, yaw[:, 0], yaw[:, 1])
-        pos = jnp.stack([x, y, jnp.asarray(f["z"], bp.dtype)], -1)
-        ids = jnp.asarray(f["body_id"])
+        pos = jnp.stack([x, y, jnp.asarray(f["z"], bp.dtype)[task]], -1)
         return bp.at[ids].set(pos), bq.at[ids].set(_quat_yaw(a).astype(bq.dtype))
 
     def _place_static_geoms(self, params: EnvParams, d):
@@ -619,10 +660,10 @@ class LiberoEnv:
         q_nom = jnp.asarray(self.ctl._q0, params.template.qpos.dtype)
         arm = jnp.asarray(self.ctl.idx.arm_qpos)
 
-        def world(key, iid, bp, bq, pt):
+        def world(key, iid, bp, bq, pt, ti):
             kf, kw = jax.random.split(key)
             if bp is None:
-                bp, bq = self.sample_fixture_poses(params, kf)
+                bp, bq = self.sample_fixture_poses(params, kf, ti)
             t = params.template
             qpos = params.init_qpos[iid]  # iid: the world's row (task offset + init id)
             dq = pt.robot_dq.astype(qpos.dtype)
@@ -645,9 +686,10 @@ class LiberoEnv:
             return d, cs, bp, bq, kw
 
         if body_pos is None:
-            d, cs, bp, bq, kw = jax.vmap(lambda k, i, pt: world(k, i, None, None, pt))(keys, rows, perturb)
+            d, cs, bp, bq, kw = jax.vmap(lambda k, i, pt, ti: world(k, i, None, None, pt, ti))(keys, rows, perturb,
+                                                                                              task_index)
         else:
-            d, cs, bp, bq, kw = jax.vmap(world)(keys, rows, body_pos, body_quat, perturb)
+            d, cs, bp, bq, kw = jax.vmap(world)(keys, rows, body_pos, body_quat, perturb, task_index)
         z = jnp.zeros(n, bool)
         state = State(data=d, ctrl=cs, body_pos=bp, body_quat=bq, step=jnp.zeros(n, jnp.int32), goal=z,
                       success=z, done=z, failed=z, init_id=init_ids, rng=kw, perturb=perturb, task_index=task_index)

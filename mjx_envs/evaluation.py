@@ -20,7 +20,8 @@ libero_10's tasks 0 and 1; ``mjx_envs.env.scene_signature``) share one env (``me
 default; ``--no-merge-tasks`` turns it off): one env build and compilation per scene instead of
 per task, and a batch of ``--num-worlds`` may hold episodes of several tasks, each world with its
 own init state, goal and instruction. Tasks of one arena and fixture set whose objects differ (all
-ten of libero_object, libero_10's tasks 0, 1, 4, 6, 7; ``mjx_envs.scene.union_groups``) share one
+ten of libero_object, libero_10's tasks 0, 1, 4, 6, 7, and its tasks 2 and 8, whose stoves each world
+re-places from its own task's region; ``mjx_envs.scene.union_groups``) share one
 union scene the same way: one model with every task's objects, where each world parks the objects
 its task lacks out of sight (background textures are planned by name, so they mean the same in
 either model). This applies to policies that read only observations and instructions (``zero``,

@@ -985,7 +985,8 @@ def _fixture_regions(problem: Problem) -> dict[str, tuple]:
 
 def union_incompatibility(problems: Sequence[Problem]) -> str | None:
     """Why these tasks' objects cannot share one union scene (:func:`build_union_scene`), or None.
-    They need one arena, the same fixtures re-placed from the same regions, one category per
+    They need one arena, the same fixtures (re-placed from each task's own regions: the env samples a
+    world's fixture poses from its task's, e.g. libero_10's stove in tasks 2 and 8), one category per
     object name, and free (parkable) objects wherever the object sets differ, no stove among them.
     (A goal zone whose name another task's zone of other geometry holds is renamed for its task:
     :func:`union_problem`.)"""
@@ -995,8 +996,8 @@ def union_incompatibility(problems: Sequence[Problem]) -> str | None:
             return f"arenas differ ({p0.problem_name} vs {p.problem_name})"
         if sorted(p.fixtures) != sorted(p0.fixtures):
             return f"fixtures differ ({sorted(p0.fixtures)} vs {sorted(p.fixtures)})"
-        if _fixture_regions(p) != _fixture_regions(p0):
-            return "fixtures are placed from different regions"
+        if set(_fixture_regions(p)) != set(_fixture_regions(p0)):
+            return "different fixtures are re-placed at reset"
     cats: dict[str, str] = {}
     for p in problems:
         for n, c in p.objects:
@@ -1047,7 +1048,7 @@ def union_problem(problems: Sequence[Problem]) -> tuple[Problem, tuple[str, ...]
 def union_groups(suite: str, bundle: str | Path | None = None) -> tuple[tuple[int, ...], ...]:
     """The task groups of ``suite`` (two or more tasks each) that share a union scene: tasks of one
     arena and one set of fixtures whose objects differ (all of libero_object; libero_10's living-room
-    tasks 0, 1, 4, 6, 7). Suites
+    tasks 0, 1, 4, 6, 7 and kitchen tasks 2 and 8, whose stoves stand in other regions). Suites
     whose tasks all have one scene (libero_spatial, libero_goal) have none: their tasks share the
     scene itself. ``bundle``: the union scenes the bundle holds (:func:`export_bundle_union`), for
     a machine without the LIBERO sources."""
@@ -1062,7 +1063,7 @@ def union_groups(suite: str, bundle: str | Path | None = None) -> tuple[tuple[in
     groups: dict[tuple, list[int]] = {}
     for t in ids:
         p = problems[t]
-        key = (p.problem_name, tuple(sorted(p.fixtures)), repr(sorted(_fixture_regions(p).items())))
+        key = (p.problem_name, tuple(sorted(p.fixtures)), tuple(sorted(_fixture_regions(p))))
         groups.setdefault(key, []).append(t)
     out = []
     for g in groups.values():
@@ -1138,7 +1139,8 @@ def build_union_scene(suite: str, task_ids: Sequence[int], *, settings: PortSett
         # a task's slots are those of its own stand-in categories, in its own order (as in its own
         # scene); the model's other slots are other tasks' (the env keeps them parked)
         slots = [slot_cats.index(c) for c in own_slots[k]] if settings.distractors else []
-        tf = {"arena": facts["arena"], "objects": own, "placements": facts["placements"],
+        # the task's own fixture regions (the model's default poses are the first task's)
+        tf = {"arena": facts["arena"], "objects": own, "placements": _fixture_placements(prob, facts["arena"], objs),
               "distractors": [facts["distractors"][i] for i in slots], "distractor_slots": slots,
               "all_distractors": facts["distractors"]}
         infos.append(_scene_info(task, prob, model, tf, str(scene_xml), key, stats, parked=off,

@@ -529,6 +529,48 @@ def test_tasks_of_different_scenes_or_bad_task_ids_are_refused(env, goal_pair):
         expert.ScriptedExpert(goal_pair)
 
 
+@needs_sources
+def test_union_of_tasks_whose_fixtures_stand_in_other_regions():
+    """libero_10 tasks 2 and 8 (kitchen, one flat stove: at y ~ +0.2 in task 2, ~ -0.2 in task 8)
+    share a union scene: each world re-places the stove from its own task's region, without
+    randomization stands it where its task's own scene does, and runs as in that scene."""
+    from mjx_envs.scene import union_groups, union_scene
+
+    assert (2, 8) in union_groups("libero_10") and (0, 1, 4, 6, 7) in union_groups("libero_10")
+    (m, infos), rows = union_scene("libero_10", (2, 8))
+    assert [p.region for p in infos[0].fixture_placements] == [p.region for p in infos[1].fixture_placements]
+    y = [i.fixture_placements[0].ranges[0][1] for i in infos]
+    assert y[0] > 0.1 and y[1] < -0.1  # the tasks' own stove regions, not the union's first
+    kw = dict(num_worlds=8, image_size=32, render=False, scene=[(m, infos[0]), (m, infos[1])],
+              init_states=rows)
+    ue = mjx_envs.make("libero_10", task=[2, 8], **kw)
+    s, _ = ue.reset(0, np.arange(8) % 4)
+    stove = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, infos[0].fixture_placements[0].body)
+    for w, task in enumerate(np.asarray(ue.world_tasks)):
+        x0, y0, x1, y1 = infos[task].fixture_placements[0].ranges[0]
+        x, yy = np.asarray(s.body_pos[w, stove, :2])
+        assert x0 <= x <= x1 and y0 <= yy <= y1, (w, task, x, yy)
+    # without randomization: task 8's worlds run as in task 8's own scene
+    fixed = mjx_envs.make("libero_10", task=[2, 8], randomize_fixtures=False, **{**kw, "num_worlds": 2})
+    own = mjx_envs.make("libero_10", task=8, num_worlds=1, image_size=32, render=False, randomize_fixtures=False)
+    su, _ = fixed.reset(0, [1, 1])
+    so, _ = own.reset(0, [1])
+    own_stove = mujoco.mj_name2id(own.mj_model, mujoco.mjtObj.mjOBJ_BODY, infos[1].fixture_placements[0].body)
+    np.testing.assert_allclose(np.asarray(su.body_pos[1, stove]), own.mj_model.body_pos[own_stove], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(su.body_quat[1, stove]), own.mj_model.body_quat[own_stove], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(su.body_pos[0, stove]), m.body_pos[stove], atol=1e-6)  # task 2's
+    ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, x.body) for x in own.info.objects]
+    oids = [mujoco.mj_name2id(own.mj_model, mujoco.mjtObj.mjOBJ_BODY, x.body) for x in own.info.objects]
+    act = np.random.default_rng(1).uniform(-1, 1, (3, 1, 7)).astype(np.float32)
+    for a in act:
+        su, _ = fixed.step(su, np.concatenate([a, a]))
+        so, _ = own.step(so, a)
+        np.testing.assert_allclose(np.asarray(su.data.xpos[1])[ids], np.asarray(so.data.xpos[0])[oids], atol=1e-6)
+        np.testing.assert_allclose(np.asarray(su.data.qpos[1])[fixed.ctl.idx.arm_qpos],
+                                   np.asarray(so.data.qpos[0])[own.ctl.idx.arm_qpos], atol=1e-6)
+    jax.block_until_ready(so)
+
+
 # ----------------------------------------------------------------------------------------------
 # a union scene: tasks whose objects differ in one model (libero_object 0: the alphabet soup into
 # the basket; 5: the tomato sauce), each world parking the objects its task lacks
@@ -689,8 +731,10 @@ def test_union_scene_refuses_incompatible_tasks():
         build_union_scene("libero_10", [2, 5])
     with pytest.raises(ValueError, match="two or more distinct"):
         build_union_scene("libero_object", [3, 3])
-    # libero_10's living-room tasks, and no others
-    assert union_groups("libero_10") == ((0, 1, 4, 6, 7),)
+    # libero_10's living-room tasks, and its kitchen tasks with a stove (2, 8; other stove regions)
+    assert union_groups("libero_10") == ((0, 1, 4, 6, 7), (2, 8))
+    with pytest.raises(ValueError, match="fixtures differ"):
+        build_union_scene("libero_10", [2, 9])  # a stove and a microwave
 
 
 @needs_sources
@@ -722,7 +766,7 @@ def test_union_scene_task_with_a_renamed_zone_runs_as_in_its_own_scene():
     not task 4's of the same BDDL name."""
     from mjx_envs.scene import union_groups, union_scene
 
-    (g,) = union_groups("libero_10")
+    g = union_groups("libero_10")[0]  # the living room's
     (m, infos), rows = union_scene("libero_10", g)
     k4, k6 = g.index(4), g.index(6)
     assert rows[k4].shape[1] != rows[k6].shape[1]
