@@ -33,8 +33,9 @@ tasks of one scene may start their objects elsewhere). LIBERO-Plus's layout task
 distractor slots, and a scene with such episodes runs all of its episodes in its scene with slots
 (parked, out of sight, where an episode adds nothing). A union scene with slots holds every
 stand-in category of its tasks once, and each task places its own (those of its own scene with
-slots, matched by category). A full LIBERO-Plus run then needs 9 envs instead of 90 (one per
-scene: libero_spatial, libero_goal and libero_object one each, libero_10 six). A merged batch
+slots, matched by category). A full LIBERO-Plus run then needs 8 envs instead of 90 (one per
+scene: libero_spatial, libero_goal and libero_object one each, libero_10 five; 9 before its tasks
+2 and 8 shared a union, 2026-12-22). A merged batch
 draws other fixture poses than the same episodes run task by task (its reset key is the batch's).
 
 ``--jobs K`` runs the task ids in K worker processes at once (``python -m mjx_envs.evaluation
@@ -42,9 +43,10 @@ CONFIG``, each an evaluation of one task id in ``out/jobs/task<k>/`` (``<suite>_
 ``--suite all``) with its own log), the first alone so that it fills the Warp and XLA caches.
 Tasks that share an env (above) form one worker (``out/jobs/<suite>_tasks0-1-...``), started
 right after the first; with ``--suite libero_plus`` too (a worker then runs one base suite's
-tasks, ``plus_suites``), so that ``--jobs`` keeps the 9 envs of the merged LIBERO-Plus run. One
+tasks, ``plus_suites``), so that ``--jobs`` keeps the 8 envs of the merged LIBERO-Plus run. One
 task's episodes are latency-bound at 50 worlds and pay an env build plus compilation; workers
-overlap that and their host-side work per control step. Finished workers' episodes are merged
+overlap that and their host-side work per control step, but on one GPU not their stepping (four
+workers side by side each stepped about 4x slower than one alone; BENCHMARKS.md, 2026-12-22). Finished workers' episodes are merged
 into ``episodes.jsonl``; ``--resume`` merges those of an interrupted run first. Each worker
 builds its own policy (a forewam checkpoint is loaded K times).
 
