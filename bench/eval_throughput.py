@@ -72,11 +72,16 @@ class Stopped(Exception):
 
 def partial_row(out: str, wall: float) -> dict:
     """What a run stopped mid-way had done: its episodes so far (the main episode file and each
-    ``--jobs`` worker's), and per worker whether it finished and its env timings then."""
+    ``--jobs`` worker's), the env timings of its finished batches (``timings.json``, written after
+    every batch), and per worker whether it finished and its timings."""
     from pathlib import Path
 
     from mjx_envs.env import NUM_WAIT_STEPS
     from mjx_envs.evaluation import _read_done
+
+    def timings(d: Path):
+        f = d / "timings.json"
+        return json.loads(f.read_text())["timings"] if f.exists() else None
 
     out = Path(out)
     recs = _read_done(out / "episodes.jsonl", quiet=True)
@@ -85,11 +90,12 @@ def partial_row(out: str, wall: float) -> dict:
         mine = _read_done(d / "episodes.jsonl", quiet=True)
         recs.update(mine)
         res = d / "results.json"
-        tim = json.loads(res.read_text())["summary"]["timings"] if res.exists() else None
-        workers.append({"unit": d.name, "episodes": len(mine), "finished": tim is not None,
-                        "timings": tim, "last_write_s": round(os.path.getmtime(d / "episodes.jsonl") - (time.time() - wall), 1)})
+        workers.append({"unit": d.name, "episodes": len(mine), "finished": res.exists(),
+                        "timings": json.loads(res.read_text())["summary"]["timings"] if res.exists() else timings(d),
+                        "last_write_s": round(os.path.getmtime(d / "episodes.jsonl") - (time.time() - wall), 1)})
     return {"stopped_after_s": round(wall, 1), "episodes_done": len(recs),
-            "env_steps_done": sum(r["steps"] + NUM_WAIT_STEPS for r in recs.values()), "workers": workers}
+            "env_steps_done": sum(r["steps"] + NUM_WAIT_STEPS for r in recs.values()),
+            "timings": timings(out), "workers": workers}
 
 
 def main(argv=None) -> int:

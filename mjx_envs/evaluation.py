@@ -969,6 +969,8 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
                 for v in videos.values():
                     v.close()
                 write(recs)
+                # each env's cost so far, for a run stopped mid-way (bench/eval_throughput.py's partial row)
+                write_json_atomic(out / "timings.json", {"wall_s": round(time.time() - t0, 1), "timings": timings})
                 n_succ += sum(r["success"] for r in recs)
                 n_run += len(recs)
                 bar.update(len(recs))

@@ -71,6 +71,9 @@ def test_a_run_stopped_by_sigterm_keeps_a_partial_row(tmp_path, monkeypatch):
             if done:
                 (jobs / unit / "results.json").write_text(json.dumps(
                     {"summary": {"timings": [{"suite": "libero_goal", "env_steps": 21}]}}))
+            else:  # its first batch done, the second in flight
+                (jobs / unit / "timings.json").write_text(json.dumps(
+                    {"wall_s": 3.0, "timings": [{"suite": "libero_10", "batch_s": [2.5]}]}))
         os.kill(os.getpid(), signal.SIGTERM)
         time.sleep(5)
         raise AssertionError("SIGTERM did not stop the run")
@@ -88,4 +91,6 @@ def test_a_run_stopped_by_sigterm_keeps_a_partial_row(tmp_path, monkeypatch):
     assert [(w["unit"], w["episodes"], w["finished"]) for w in row["workers"]] == [
         ("libero_10_2", 1, False), ("libero_goal", 3, True)]
     assert row["workers"][1]["timings"] == [{"suite": "libero_goal", "env_steps": 21}]
+    assert row["workers"][0]["timings"] == [{"suite": "libero_10", "batch_s": [2.5]}]
+    assert row["timings"] is None  # no serial batch of its own
     assert row["jobs"] == 4 and 0 <= row["stopped_after_s"] < 5

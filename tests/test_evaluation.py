@@ -33,6 +33,9 @@ def test_evaluate_end_to_end_and_resume(tmp_path, capsys):
         assert e["axis"] == "camera" and e["level"] == 2 and e["success"] is False and e["steps"] == 3
         assert {"azimuth_deg", "distance_scale", "plus_task"} <= set(e["params"])
     assert res["summary"]["overall"]["episodes"] == 3
+    # the cost of each finished batch, written as it ends (what a stopped run leaves behind)
+    prog = json.loads((out / "timings.json").read_text())
+    assert prog["timings"][0]["batch_s"] == res["summary"]["timings"][0]["batch_s"] and len(prog["timings"][0]["batch_s"]) == 2
     assert res["summary"]["axes"]["camera"]["levels"]["2"]["success_rate"] == 0.0
     assert (out / "success.png").stat().st_size > 0
     assert len(list((out / "videos").glob("*.mp4"))) == 1
