@@ -13,6 +13,7 @@ suite's max steps (220/280/300/520); success = the goal held after some policy s
 Output under ``--out``: ``episodes.jsonl`` (one line per finished episode, appended and fsynced
 after every batch, so a crash loses at most the batch in flight; ``--resume`` skips the episodes
 already there), ``results.json`` (summary + all episodes, written atomically at the end),
+``timings.json`` (each env's build and batch seconds so far, rewritten after every batch),
 ``success.png`` (success per axis and level) and ``videos/*.mp4``.
 
 Tasks whose ported scenes are identical (all ten of libero_spatial, all ten of libero_goal, and
