@@ -140,6 +140,7 @@ def main(argv=None) -> int:
                                                                   args.check_done_every, args.suites):
         out = tempfile.mkdtemp(prefix="evalbench_")
         plus = suite == "libero_plus"
+        done_every = check or args.replan_steps  # 0 = EvalConfig's default
         cfg = EvalConfig(suite=suite, tasks=tuple(args.tasks), episodes_per_task=args.episodes_per_task,
                          num_worlds=n, policy=args.policy, perturb=args.perturb, image_size=args.image_size,
                          max_steps=args.max_steps, out=out, bundle=args.bundle, render=render, progress=False,
@@ -152,7 +153,7 @@ def main(argv=None) -> int:
             s = run_evaluation(cfg)
         except Stopped:  # keep what the run had done: the row says it was stopped
             row = {"suite": suite, "merge": merge, "jobs": jobs, "worlds": n, "render": render,
-                   "check_done_every": check or args.replan_steps, **partial_row(out, time.time() - t0)}
+                   "check_done_every": done_every, **partial_row(out, time.time() - t0)}
             rows.append(row)
             write_json(args.json, args, rows)
             print(f"[eval_throughput] stopped after {row['stopped_after_s']} s: {row['episodes_done']} episodes done; "
@@ -170,7 +171,7 @@ def main(argv=None) -> int:
         n_tasks = len({(t["suite"], k) for t in tim for k in t.get("tasks", [t["task"]])})
         per_task = wall / max(n_tasks, 1)
         rows.append({"suite": suite, "tasks": n_tasks, "envs": len(tim), "merge": merge, "jobs": jobs, "worlds": n, "render": render,
-                     "check_done_every": check or args.replan_steps, "episodes": eps, "wall_s": round(wall, 1),
+                     "check_done_every": done_every, "episodes": eps, "wall_s": round(wall, 1),
                      "build_and_first_batch_s": round(first, 1),
                      "first_reset_and_step_s": round(sum(first_steps), 1) if first_steps else None,
                      "stepping_world_steps_per_s": (round(env_steps / stepping, 1) if first_steps and stepping > 0

@@ -334,26 +334,21 @@ def _stack_fixture_placements(m: mujoco.MjModel, infos, task_ids) -> dict:
     the poses of each task's own scene nominal_pos [T, F, 3] / nominal_quat [T, F, 4] (centre of the
     first range, mid yaw, as the port places them), per_task: whether the tasks' samplers differ.
     The tasks must re-place the same fixture bodies."""
-    from mjx_envs.scene import _quat_yaw as quat_yaw_np
+    from mjx_envs.scene import fixture_nominal_pose
 
-    per = [{k: np.asarray(v) for k, v in fixture_placement_arrays(m, it).items()} for it in infos]
+    r = max([len(p.ranges) for it in infos for p in it.fixture_placements] + [1])
+    per = [fixture_placement_arrays(m, it, num_ranges=r) for it in infos]
     for t, f in zip(task_ids[1:], per[1:]):
         if not np.array_equal(f["body_id"], per[0]["body_id"]):
             raise ValueError(f"tasks {task_ids[0]} and {t} re-place different fixture bodies "
                              f"({per[0]['body_id'].tolist()} vs {f['body_id'].tolist()}): they cannot share an env")
     nf = len(per[0]["body_id"])
-    r = max([f["ranges"].shape[1] for f in per if nf] or [1])
-    ranges = np.zeros((len(per), nf, r, 4))
-    for t, f in enumerate(per):
-        for i in range(nf):  # rows past a fixture's own count repeat its last range, as per task
-            ranges[t, i] = np.concatenate([f["ranges"][i], np.repeat(f["ranges"][i, -1:], r - f["ranges"].shape[1], 0)])
-    out = {"body_id": per[0]["body_id"], "ranges": ranges, "n_ranges": np.stack([f["n_ranges"] for f in per]),
-           "z": np.stack([f["z"] for f in per]).reshape(len(per), nf),
-           "yaw": np.stack([f["yaw"] for f in per]).reshape(len(per), nf, 2)}
-    first = ranges[:, :, 0]  # [T, F, 4]
-    out["nominal_pos"] = np.concatenate([(first[..., :2] + first[..., 2:]) / 2, out["z"][..., None]], -1)
-    out["nominal_quat"] = np.array([[quat_yaw_np(float(out["yaw"][t, i].sum()) / 2) for i in range(nf)]
-                                    for t in range(len(per))]).reshape(len(per), nf, 4)
+    out = {"body_id": per[0]["body_id"]}
+    for k, shape in (("ranges", (nf, r, 4)), ("n_ranges", (nf,)), ("z", (nf,)), ("yaw", (nf, 2))):
+        out[k] = np.stack([np.asarray(f[k]).reshape(shape) for f in per])
+    poses = [[fixture_nominal_pose(p) for p in it.fixture_placements] for it in infos]
+    out["nominal_pos"] = np.array([[pq[0] for pq in ps] for ps in poses]).reshape(len(per), nf, 3)
+    out["nominal_quat"] = np.array([[pq[1] for pq in ps] for ps in poses]).reshape(len(per), nf, 4)
     out["per_task"] = any(not all(np.array_equal(f[k], per[0][k]) for k in ("ranges", "n_ranges", "z", "yaw"))
                           for f in per[1:])
     return out

@@ -80,6 +80,7 @@ __all__ = [
     "format_mismatch",
     "reference_model_diff",
     "fixture_placement_arrays",
+    "fixture_nominal_pose",
 ]
 
 PORT_VERSION = 5  # bump when the composition or port output changes
@@ -1258,9 +1259,9 @@ def _load_spec(scene_xml: Path, placements, mounted: bool, object_prefixes: tupl
     for p in placements:
         b = spec.body(p.body)
         frames[p.body] = ([float(x) for x in b.pos], [float(x) for x in b.quat])
-        x0, y0, x1, y1 = p.ranges[0]
-        b.pos = [(x0 + x1) / 2, (y0 + y1) / 2, p.z]
-        b.quat = _quat_yaw(sum(p.yaw) / 2)
+        pos, quat = fixture_nominal_pose(p)
+        b.pos = list(pos)
+        b.quat = quat
     if xml_frames is not None:
         frames = xml_frames
     if mounted and not pedestal_collision:
@@ -1701,15 +1702,23 @@ def reference_model_diff(model: mujoco.MjModel, ref: dict, arrays, tol: float = 
     return rows
 
 
-def fixture_placement_arrays(model: mujoco.MjModel, info: SceneInfo) -> dict[str, np.ndarray]:
+def fixture_nominal_pose(p: FixturePlacement) -> tuple[np.ndarray, np.ndarray]:
+    """Where the port stands a fixture (the model's default pose): the centre of its first range
+    at height z, the middle of its yaw range. (pos [3], quat_wxyz [4])."""
+    x0, y0, x1, y1 = p.ranges[0]
+    return np.array([(x0 + x1) / 2, (y0 + y1) / 2, p.z]), _quat_yaw(sum(p.yaw) / 2)
+
+
+def fixture_placement_arrays(model: mujoco.MjModel, info: SceneInfo, num_ranges: int = 1) -> dict[str, np.ndarray]:
     """The fixture samplers as arrays, for per-world sampling in JAX.
 
-    Returns body_id [F] int32, ranges [F, R, 4] (x_lo, y_lo, x_hi, y_hi; world frame; rows past a
-    fixture's own count repeat its last range, n_ranges [F] says how many are real), z [F],
-    yaw [F, 2] (lo, hi). Pose: pos = (U(x), U(y), z), quat = (cos(a/2), 0, 0, sin(a/2)).
+    Returns body_id [F] int32, ranges [F, R, 4] (x_lo, y_lo, x_hi, y_hi; world frame; R = the
+    largest range count, at least ``num_ranges``; rows past a fixture's own count repeat its last
+    range, n_ranges [F] says how many are real), z [F], yaw [F, 2] (lo, hi). Pose: pos = (U(x),
+    U(y), z), quat = (cos(a/2), 0, 0, sin(a/2)).
     """
     ps = info.fixture_placements
-    r = max((len(p.ranges) for p in ps), default=1)
+    r = max([len(p.ranges) for p in ps] + [num_ranges])
     ranges = np.zeros((len(ps), r, 4))
     for i, p in enumerate(ps):
         rr = list(p.ranges) + [p.ranges[-1]] * (r - len(p.ranges))
