@@ -256,16 +256,17 @@ def _static_fixture_geoms(m: mujoco.MjModel, roots) -> np.ndarray:
     return np.nonzero(inside[m.geom_bodyid] & static[m.geom_bodyid])[0].astype(np.int32)
 
 
-def _state_site_geoms(m: mujoco.MjModel, info) -> list[tuple[int, Any, tuple]]:
-    """Per ``info.state_sites`` entry: (twin geom id, the compiled joint atom that shows it, the site's
-    rgba shown at alpha 1). ValueError if the model lacks a twin (a model not loaded by
+def _state_site_geoms(m: mujoco.MjModel, infos) -> list[tuple[int, Any, tuple]]:
+    """Per ``state_sites`` entry of any of an env's task infos (once; a union scene's tasks may lack
+    the stove whose burner another shows): (twin geom id, the compiled joint atom that shows it,
+    the site's rgba shown at alpha 1). ValueError if the model lacks a twin (a model not loaded by
     mjx_envs.scene)."""
     from mjx_envs.predicates import joint_atom
     from mjx_envs.scene import STATE_GEOM_SUFFIX
 
-    fixtures = {o.name: o for o in info.fixtures + info.objects}
+    fixtures = {o.name: o for info in infos for o in info.fixtures + info.objects}
     out = []
-    for fixture, pred, site in info.state_sites:
+    for fixture, pred, site in dict.fromkeys(e for info in infos for e in info.state_sites):
         g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, site + STATE_GEOM_SUFFIX)
         if g < 0:
             raise ValueError(f"model has no geom {site + STATE_GEOM_SUFFIX!r} (the render twin of state site "
@@ -322,10 +323,10 @@ def scene_signature(m: mujoco.MjModel, info) -> dict[str, str]:
 
 
 # Parts of a scene signature that may differ between the tasks of one env: a union scene's tasks
-# (scene.build_union_scene) hold other objects of the one model, map their init states onto it
-# their own way and park the rest.
-PER_TASK_PARTS = ("info.objects", "info.state_layout", "info.parked", "info.distractors", "info.distractor_park",
-                  "info.fixture_placements")
+# (scene.build_union_scene) hold other objects and fixtures of the one model (a stove's burner
+# site is then one task's), map their init states onto it their own way and park the rest.
+PER_TASK_PARTS = ("info.objects", "info.fixtures", "info.state_sites", "info.state_layout", "info.parked",
+                  "info.distractors", "info.distractor_park", "info.fixture_placements")
 
 
 def _stack_fixture_placements(m: mujoco.MjModel, infos, task_ids) -> dict:
@@ -401,7 +402,8 @@ class LiberoEnv:
     theirs; they differ only in the goal,
     the init states and the instruction), or tasks of one union scene
     (``scene=[(model, info_k), ...]`` from :func:`mjx_envs.scene.union_scene`: one model holding
-    every task's objects, e.g. all of libero_object's; a world parks the objects its task lacks,
+    every task's objects and fixtures, e.g. all of libero_object's, or libero_10's kitchen with its
+    stove, cabinet, wine rack and microwave; a world parks the objects and fixtures its task lacks,
     out of sight, for the whole episode). The worlds then share one MJX model, one compilation and
     one render context, and each world runs its own task: its init states, its goal predicates, its
     instruction (:meth:`instructions`). ``reset(..., tasks=)`` assigns tasks to worlds (default:
@@ -520,7 +522,7 @@ class LiberoEnv:
         self._slot_qadr = np.array([m.jnt_qposadr[j] + np.arange(7) for j in slot_j], np.int32).reshape(-1, 7)
         self._slot_dadr = np.array([m.jnt_dofadr[j] + np.arange(6) for j in slot_j], np.int32).reshape(-1, 6)
         self._static_geoms = _static_fixture_geoms(m, self._fix["body_id"])
-        self._state_geoms = _state_site_geoms(m, info)
+        self._state_geoms = _state_site_geoms(m, [info] + [it for (_, it), _ in per_task[1:]])
 
         # objects some task of a union scene lacks: parked at their pose by the worlds of that task
         park = {}
@@ -585,7 +587,8 @@ class LiberoEnv:
                              ) -> tuple[jax.Array, jax.Array]:
         """One world's model body poses with every fixture re-placed from the regions of its task
         (``task``: index into ``task_ids``; a union scene's tasks may place a fixture from other
-        regions, libero_10's stove in tasks 2 and 8): ([nbody, 3], [nbody, 4]). Without fixture
+        regions, libero_10's stove in tasks 2 and 8; a fixture the task lacks stands at its park
+        pose, :func:`mjx_envs.scene.union_fixture_park`): ([nbody, 3], [nbody, 4]). Without fixture
         randomization: the model's poses, or the task's own scene's when its regions differ."""
         bp, bq = params.mx.body_pos, params.mx.body_quat
         f = self._fix

@@ -20,10 +20,11 @@ Tasks whose ported scenes are identical (all ten of libero_spatial, all ten of l
 libero_10's tasks 0 and 1; ``mjx_envs.env.scene_signature``) share one env (``merge_tasks``, on by
 default; ``--no-merge-tasks`` turns it off): one env build and compilation per scene instead of
 per task, and a batch of ``--num-worlds`` may hold episodes of several tasks, each world with its
-own init state, goal and instruction. Tasks of one arena and fixture set whose objects differ (all
-ten of libero_object, libero_10's tasks 0, 1, 4, 6, 7, and its tasks 2 and 8, whose stoves each world
-re-places from its own task's region; ``mjx_envs.scene.union_groups``) share one
-union scene the same way: one model with every task's objects, where each world parks the objects
+own init state, goal and instruction. Tasks of one arena whose objects or fixtures differ (all
+ten of libero_object, libero_10's living-room tasks 0, 1, 4, 6, 7, and its kitchen tasks 2, 3, 8, 9:
+a stove in two regions, a cabinet and a wine rack, a microwave; ``mjx_envs.scene.union_groups``)
+share one union scene the same way: one model with every task's objects and fixtures, where each
+world re-places its task's fixtures from the task's own regions and parks the objects and fixtures
 its task lacks out of sight (background textures are planned by name, so they mean the same in
 either model). This applies to policies that read only observations and instructions (``zero``,
 ``random``, ``forewam``); ``scripted`` and ``replay`` plan per task. Our sampled layout episodes
@@ -34,9 +35,9 @@ tasks of one scene may start their objects elsewhere). LIBERO-Plus's layout task
 distractor slots, and a scene with such episodes runs all of its episodes in its scene with slots
 (parked, out of sight, where an episode adds nothing). A union scene with slots holds every
 stand-in category of its tasks once, and each task places its own (those of its own scene with
-slots, matched by category). A full LIBERO-Plus run then needs 8 envs instead of 90 (one per
-scene: libero_spatial, libero_goal and libero_object one each, libero_10 five; 9 before its tasks
-2 and 8 shared a union, 2026-12-22). A merged batch
+slots, matched by category). A full LIBERO-Plus run then needs 6 envs instead of 90 (one per
+scene: libero_spatial, libero_goal and libero_object one each, libero_10 three: its living room,
+kitchen and study; 9 before its kitchen tasks shared a union, 2026-12-22). A merged batch
 draws other fixture poses than the same episodes run task by task (its reset key is the batch's).
 
 ``--jobs K`` runs the task ids in K worker processes at once (``python -m mjx_envs.evaluation
@@ -44,7 +45,7 @@ CONFIG``, each an evaluation of one task id in ``out/jobs/task<k>/`` (``<suite>_
 ``--suite all``) with its own log), the first alone so that it fills the Warp and XLA caches.
 Tasks that share an env (above) form one worker (``out/jobs/<suite>_tasks0-1-...``), started
 right after the first; with ``--suite libero_plus`` too (a worker then runs one base suite's
-tasks, ``plus_suites``), so that ``--jobs`` keeps the 8 envs of the merged LIBERO-Plus run. One
+tasks, ``plus_suites``), so that ``--jobs`` keeps the 6 envs of the merged LIBERO-Plus run. One
 task's episodes are latency-bound at 50 worlds and pay an env build plus compilation; workers
 overlap that and their host-side work per control step, but on one GPU not their stepping (four
 workers side by side each stepped about 4x slower than one alone; BENCHMARKS.md, 2026-12-22). Finished workers' episodes are merged

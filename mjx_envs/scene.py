@@ -162,6 +162,18 @@ def union_park(slot: int) -> tuple[float, ...]:
     return (x + float(slot), y + _UNION_PARK_DY, z, 1.0, 0.0, 0.0, 0.0)
 
 
+# Fixtures of a union scene that a task lacks (a cabinet, a microwave) park in a third row on the
+# other side, 2 m apart (they are up to ~0.6 m wide): the env stands them there as that task's
+# fixture "placement", through the per-world body poses that re-place fixtures at every reset.
+_FIXTURE_PARK_DY, _FIXTURE_PARK_DX = -3.0, 2.0
+
+
+def union_fixture_park(slot: int) -> tuple[float, ...]:
+    """Parked pose (pos + quat wxyz) of the ``slot``-th fixture of a union scene that some task lacks."""
+    x, y, z = _PARK_XYZ
+    return (x + _FIXTURE_PARK_DX * slot, y + _FIXTURE_PARK_DY, z, 1.0, 0.0, 0.0, 0.0)
+
+
 # robosuite MUJOCO_NAMED_ATTRIBUTES: attributes that hold names and get the prefix.
 _NAMED_ATTRS = (
     "class", "childclass", "name", "objname", "material", "texture", "joint", "joint1", "joint2",
@@ -566,13 +578,14 @@ def _fixture_placements(problem: Problem, arena: ArenaSpec, objs: dict[str, _Obj
 
 
 def compose_xml(problem: Problem, distractors: bool = False, parked: Sequence[str] = (),
-                slot_categories: Sequence[str] | None = None) -> tuple[str, dict]:
+                slot_categories: Sequence[str] | None = None,
+                parked_fixtures: Sequence[str] = ()) -> tuple[str, dict]:
     """The full MJCF of a task (absolute asset paths, LIBERO's fixture XML-default poses) and
     composition facts (objects, fixtures, placements; ``distractors``: the parked distractor
     slots, appended last so that LIBERO's joints keep their qpos addresses; their categories are
     :func:`distractor_categories` unless ``slot_categories`` names them, as a union scene does).
     ``parked``: objects (of a union problem) whose bodies start at :func:`union_park` poses, in
-    this order."""
+    this order; ``parked_fixtures``: fixtures that start at :func:`union_fixture_park` poses."""
     arena = arena_for(problem.problem_name)
     world = ET.fromstring(_BASE_XML)
     arena_xml = _arena(arena, problem)
@@ -589,6 +602,10 @@ def compose_xml(problem: Problem, distractors: bool = False, parked: Sequence[st
     ordered = [o for o in objs.values() if not o.is_fixture] + [o for o in objs.values() if o.is_fixture]
     for i, name in enumerate(parked):
         park = union_park(i)
+        objs[name].body.set("pos", _fmt(park[:3]))
+        objs[name].body.set("quat", _fmt(park[3:]))
+    for i, name in enumerate(parked_fixtures):
+        park = union_fixture_park(i)
         objs[name].body.set("pos", _fmt(park[:3]))
         objs[name].body.set("quat", _fmt(park[3:]))
     for o in ordered:
@@ -986,27 +1003,38 @@ def _fixture_regions(problem: Problem) -> dict[str, tuple]:
 
 def union_incompatibility(problems: Sequence[Problem]) -> str | None:
     """Why these tasks' objects cannot share one union scene (:func:`build_union_scene`), or None.
-    They need one arena, the same fixtures (re-placed from each task's own regions: the env samples a
-    world's fixture poses from its task's, e.g. libero_10's stove in tasks 2 and 8), one category per
-    object name, and free (parkable) objects wherever the object sets differ, no stove among them.
-    (A goal zone whose name another task's zone of other geometry holds is renamed for its task:
-    :func:`union_problem`.)"""
+    They need one arena, one category per object or fixture name, free (parkable) objects wherever
+    the object sets differ (no stove among them), and fixtures that LIBERO re-places at every reset
+    wherever the fixture sets differ: each world stands its task's fixtures from the task's own
+    regions (libero_10's stove in tasks 2 and 8) and parks the fixtures its task lacks
+    (:func:`union_fixture_park`; libero_10's kitchen tasks 2, 3, 8, 9 hold a stove, a cabinet and a
+    wine rack, or a microwave). A fixture that every task holds is re-placed in all of them or in
+    none. (A goal zone whose name another task's zone of other geometry holds is renamed for its
+    task: :func:`union_problem`.)"""
     p0 = problems[0]
     for p in problems[1:]:
         if p.problem_name != p0.problem_name:
             return f"arenas differ ({p0.problem_name} vs {p.problem_name})"
-        if sorted(p.fixtures) != sorted(p0.fixtures):
-            return f"fixtures differ ({sorted(p0.fixtures)} vs {sorted(p.fixtures)})"
-        if set(_fixture_regions(p)) != set(_fixture_regions(p0)):
-            return "different fixtures are re-placed at reset"
-    cats: dict[str, str] = {}
+    cats: dict[str, tuple[str, str]] = {}
     for p in problems:
-        for n, c in p.objects:
-            if cats.setdefault(n, c) != c:
-                return f"object {n} is a {cats[n]} in one task and a {c} in another"
+        for kind, items in (("object", p.objects), ("fixture", p.fixtures)):
+            for n, c in items:
+                if cats.setdefault(n, (kind, c)) != (kind, c):
+                    return f"{n} is the {cats[n][0]} {cats[n][1]} in one task and the {kind} {c} in another"
+    fixture_sets = [{n for n, _ in p.fixtures} for p in problems]
+    placed = [set(_fixture_regions(p)) for p in problems]
+    every = set.intersection(*fixture_sets)
+    for n in sorted(set.union(*fixture_sets)):
+        holders = [k for k, fs in enumerate(fixture_sets) if n in fs]
+        re_placed = [k for k in holders if n in placed[k]]
+        if n in every and re_placed and len(re_placed) != len(holders):
+            return "different fixtures are re-placed at reset"
+        if n not in every and len(re_placed) != len(holders):
+            return (f"fixture {n} is missing from some tasks and is not re-placed at reset in all the others "
+                    "(a parked fixture's worlds of the other tasks need its pose from their own regions)")
     common = set.intersection(*[{n for n, _ in p.objects} for p in problems])
-    for n, c in cats.items():
-        if n not in common and (c in NO_FREE_JOINT or c in STOVE_CATEGORIES):
+    for n, (kind, c) in cats.items():
+        if kind == "object" and n not in common and (c in NO_FREE_JOINT or c in STOVE_CATEGORIES):
             return f"object {n} ({c}) is missing from some tasks and cannot be parked (stoves, with their state sites, must be fixtures of every task)"
     return None
 
@@ -1042,14 +1070,46 @@ def union_problem(problems: Sequence[Problem]) -> tuple[Problem, tuple[str, ...]
         held.append(p)
     common = set.intersection(*[set(p.objects) for p in problems])
     parked = tuple(n for n, c in objects if (n, c) not in common)
-    up = dataclasses.replace(problems[0], objects=tuple(objects), regions=tuple(regions.values()))
+    fixtures = list(problems[0].fixtures)
+    for p in problems[1:]:
+        fixtures += [f for f in p.fixtures if f not in fixtures]
+    up = dataclasses.replace(problems[0], objects=tuple(objects), regions=tuple(regions.values()),
+                             fixtures=tuple(fixtures))
     return up, parked, tuple(held)
+
+
+def union_parked_fixtures(problems: Sequence[Problem]) -> tuple[str, ...]:
+    """The fixtures of a union scene that some of its tasks lack (parked in those tasks' worlds),
+    in the union problem's fixture order (:func:`union_problem`)."""
+    up, _, _ = union_problem(problems)
+    return tuple(n for n, c in up.fixtures if any((n, c) not in p.fixtures for p in problems))
+
+
+def _union_fixture_placements(problems: Sequence[Problem], arena: ArenaSpec, objs: dict[str, _Obj],
+                              parked_fixtures: Sequence[str]) -> list[list[FixturePlacement]]:
+    """Per task, the samplers of every fixture that some task re-places or lacks, in one order (the
+    env stacks them per task): the task's own (LIBERO's regions), or a one-point sampler at the
+    fixture's :func:`union_fixture_park` pose where the task lacks it (region "")."""
+    own = [{fp.fixture: fp for fp in _fixture_placements(p, arena, objs)} for p in problems]
+    order = list(dict.fromkeys([n for o in own for n in o] + list(parked_fixtures)))
+    out = []
+    for o in own:
+        row = []
+        for n in order:
+            if n in o:
+                row.append(o[n])
+                continue
+            x, y, z = union_fixture_park(list(parked_fixtures).index(n))[:3]
+            row.append(FixturePlacement(n, f"{n}_main", "", ((x, y, x, y),), z, (0.0, 0.0)))
+        out.append(row)
+    return out
 
 
 def union_groups(suite: str, bundle: str | Path | None = None) -> tuple[tuple[int, ...], ...]:
     """The task groups of ``suite`` (two or more tasks each) that share a union scene: tasks of one
-    arena and one set of fixtures whose objects differ (all of libero_object; libero_10's living-room
-    tasks 0, 1, 4, 6, 7 and kitchen tasks 2 and 8, whose stoves stand in other regions). Suites
+    arena whose objects or fixtures differ (:func:`union_incompatibility`; all of libero_object;
+    libero_10's living-room tasks 0, 1, 4, 6, 7 and kitchen tasks 2, 3, 8, 9, whose fixtures are a
+    stove, a cabinet and a wine rack, or a microwave; greedily, in task order). Suites
     whose tasks all have one scene (libero_spatial, libero_goal) have none: their tasks share the
     scene itself. ``bundle``: the union scenes the bundle holds (:func:`export_bundle_union`), for
     a machine without the LIBERO sources."""
@@ -1064,8 +1124,7 @@ def union_groups(suite: str, bundle: str | Path | None = None) -> tuple[tuple[in
     groups: dict[tuple, list[int]] = {}
     for t in ids:
         p = problems[t]
-        key = (p.problem_name, tuple(sorted(p.fixtures)), tuple(sorted(_fixture_regions(p))))
-        groups.setdefault(key, []).append(t)
+        groups.setdefault(p.problem_name, []).append(t)
     out = []
     for g in groups.values():
         subs: list[list[int]] = []  # greedy: each task joins the first subgroup it is compatible with
@@ -1076,8 +1135,9 @@ def union_groups(suite: str, bundle: str | Path | None = None) -> tuple[tuple[in
                     break
             else:
                 subs.append([t])
-        for sub in subs:
-            if len(sub) > 1 and len({tuple(sorted(problems[t].objects)) for t in sub}) > 1:
+        for sub in subs:  # tasks whose scenes differ (tasks of one scene share the scene itself)
+            if len(sub) > 1 and len({(tuple(sorted(problems[t].objects)), tuple(sorted(problems[t].fixtures)))
+                                     for t in sub}) > 1:
                 out.append(tuple(sub))
     return tuple(out)
 
@@ -1122,8 +1182,10 @@ def build_union_scene(suite: str, task_ids: Sequence[int], *, settings: PortSett
         return load_union_scene(out_dir, pedestal_collision=settings.pedestal_collision)
     own_slots = [distractor_categories(p) for p in problems] if settings.distractors else []
     slot_cats = union_slot_categories(problems) if settings.distractors else None
+    parked_fixtures = union_parked_fixtures(problems)
     up, parked, problems = union_problem(problems)
-    xml, facts = compose_xml(up, distractors=settings.distractors, parked=parked, slot_categories=slot_cats)
+    xml, facts = compose_xml(up, distractors=settings.distractors, parked=parked, slot_categories=slot_cats,
+                             parked_fixtures=parked_fixtures)
     if settings.background_bank:
         xml = _add_background_bank(xml)
     stats = _port_cached(xml, out_dir, settings, f"{suite} tasks {list(task_ids)} (union)")
@@ -1133,19 +1195,22 @@ def build_union_scene(suite: str, task_ids: Sequence[int], *, settings: PortSett
     candidates = tuple(site for o in facts["objects"] if (site := _state_site(o)))
     model, xml_frames = _load_model(scene_xml, facts["placements"], facts["arena"].mounted, prefixes, True,
                                     state_sites=tuple(name for _, _, name in candidates))
+    placements = _union_fixture_placements(problems, facts["arena"], objs, parked_fixtures)
     infos = []
     for k, (task, prob) in enumerate(zip(tasks, problems)):
         own = [objs[n] for n, _ in prob.objects] + [objs[n] for n, _ in prob.fixtures if n in objs]
         off = [objs[n] for n in parked if n not in {m for m, _ in prob.objects}]
+        off_fixtures = [objs[n] for n in parked_fixtures if n not in {m for m, _ in prob.fixtures}]
         # a task's slots are those of its own stand-in categories, in its own order (as in its own
         # scene); the model's other slots are other tasks' (the env keeps them parked)
         slots = [slot_cats.index(c) for c in own_slots[k]] if settings.distractors else []
-        # the task's own fixture regions (the model's default poses are the first task's)
-        tf = {"arena": facts["arena"], "objects": own, "placements": _fixture_placements(prob, facts["arena"], objs),
+        # the task's own fixture regions, and park poses for the fixtures it lacks (the model's
+        # default poses are the first task's)
+        tf = {"arena": facts["arena"], "objects": own, "placements": placements[k],
               "distractors": [facts["distractors"][i] for i in slots], "distractor_slots": slots,
               "all_distractors": facts["distractors"]}
         infos.append(_scene_info(task, prob, model, tf, str(scene_xml), key, stats, parked=off,
-                                 model_regions={r.name: r for r in up.regions}))
+                                 parked_fixtures=off_fixtures, model_regions={r.name: r for r in up.regions}))
     (out_dir / "scene_info.json").write_text(json.dumps(_info_to_dict(infos[0], xml_frames), indent=1))
     tmp = out_dir / f"union_info.json.tmp{os.getpid()}"
     tmp.write_text(json.dumps({"suite": suite, "tasks": list(task_ids),
@@ -1384,11 +1449,13 @@ def _subtree_bodies(model: mujoco.MjModel, root: int) -> list[int]:
 
 
 def _scene_info(task, problem: Problem, model, facts, scene_xml: str, key: str, stats: dict,
-                parked: Sequence[_Obj] = (), model_regions: dict | None = None) -> SceneInfo:
+                parked: Sequence[_Obj] = (), model_regions: dict | None = None,
+                parked_fixtures: Sequence[_Obj] = ()) -> SceneInfo:
     """The SceneInfo of ``task`` in ``model``. ``facts["objects"]``: the task's objects then fixtures,
     in LIBERO's order. Union scenes (:func:`build_union_scene`): ``parked`` = the model's objects
-    the task lacks; ``model_regions`` = {name: Region} of the zones the model holds (a task's zone
-    that another task's same-named zone displaced is 'absent' for it)."""
+    the task lacks, ``parked_fixtures`` its fixtures the task lacks (their joints are not in the
+    task's LIBERO state layout); ``model_regions`` = {name: Region} of the zones the model holds (a
+    task's zone that another task's same-named zone displaced is 'absent' for it)."""
     def name(obj, i):
         return mujoco.mj_id2name(model, obj, i) or ""
 
@@ -1419,9 +1486,10 @@ def _scene_info(task, problem: Problem, model, facts, scene_xml: str, key: str, 
     extra = [info_for(o) for o in facts.get("distractors", ())]
     slot_ids = facts.get("distractor_slots", range(len(extra)))  # each slot's index in the model (its park row)
     off = [info_for(o) for o in parked]
+    off_fixtures = [info_for(o) for o in parked_fixtures]
     every_slot = [info_for(o) for o in facts.get("all_distractors", ())] or extra
-    slot_joints = {j for o in every_slot + off for j in o.joints}
-    if off:  # a union scene: LIBERO's layout of this task is its own objects' order, not the model's
+    slot_joints = {j for o in every_slot + off + off_fixtures for j in o.joints}
+    if off or off_fixtures:  # a union scene: LIBERO's layout of this task is its own objects' order, not the model's
         layout = _task_layout(model, objs, slot_joints)
     else:
         layout = [e for e in _own_layout(model) if e[0] not in slot_joints]

@@ -530,44 +530,68 @@ def test_tasks_of_different_scenes_or_bad_task_ids_are_refused(env, goal_pair):
 
 
 @needs_sources
-def test_union_of_tasks_whose_fixtures_stand_in_other_regions():
-    """libero_10 tasks 2 and 8 (kitchen, one flat stove: at y ~ +0.2 in task 2, ~ -0.2 in task 8)
-    share a union scene: each world re-places the stove from its own task's region, without
-    randomization stands it where its task's own scene does, and runs as in that scene."""
-    from mjx_envs.scene import union_groups, union_scene
+def test_union_of_tasks_whose_fixtures_differ():
+    """libero_10's kitchen tasks share a union scene: 2 and 8 stand one flat stove (at y ~ +0.2 in
+    task 2, ~ -0.2 in task 8), 3 a cabinet and a wine rack, 9 a microwave. Each world re-places its
+    task's fixtures from its task's own regions and parks the others out of every view; without
+    randomization it stands them where its task's own scene does, and runs and looks as there."""
+    from mjx_envs.scene import build_scene, union_groups, union_scene
 
-    assert (2, 8) in union_groups("libero_10") and (0, 1, 4, 6, 7) in union_groups("libero_10")
-    (m, infos), rows = union_scene("libero_10", (2, 8))
-    assert [p.region for p in infos[0].fixture_placements] == [p.region for p in infos[1].fixture_placements]
-    y = [i.fixture_placements[0].ranges[0][1] for i in infos]
+    assert (2, 3, 8, 9) in union_groups("libero_10") and (0, 1, 4, 6, 7) in union_groups("libero_10")
+    tasks = (2, 3, 8, 9)
+    (m, infos), rows = union_scene("libero_10", tasks)
+    bodies = [p.body for p in infos[0].fixture_placements]
+    assert sorted(bodies) == sorted(f"{n}_main" for n in ("flat_stove_1", "white_cabinet_1", "wine_rack_1", "microwave_1"))
+    for it in infos:  # one sampler per fixture body, in one order; a parked one where the task lacks it
+        assert [p.body for p in it.fixture_placements] == bodies
+        assert {p.fixture for p in it.fixture_placements if p.region} == {o.name for o in it.fixtures}
+    y = [i.fixture_placements[0].ranges[0][1] for i in (infos[0], infos[2])]
     assert y[0] > 0.1 and y[1] < -0.1  # the tasks' own stove regions, not the union's first
-    kw = dict(num_worlds=8, image_size=32, render=False, scene=[(m, infos[0]), (m, infos[1])],
-              init_states=rows)
-    ue = mjx_envs.make("libero_10", task=[2, 8], **kw)
+    kw = dict(image_size=32, scene=[(m, i) for i in infos], init_states=rows)
+    ue = mjx_envs.make("libero_10", task=list(tasks), num_worlds=8, render=False, **kw)
     s, _ = ue.reset(0, np.arange(8) % 4)
-    stove = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, infos[0].fixture_placements[0].body)
+    ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, b) for b in bodies]
     for w, task in enumerate(np.asarray(ue.world_tasks)):
-        x0, y0, x1, y1 = infos[task].fixture_placements[0].ranges[0]
-        x, yy = np.asarray(s.body_pos[w, stove, :2])
-        assert x0 <= x <= x1 and y0 <= yy <= y1, (w, task, x, yy)
-    # without randomization: task 8's worlds run as in task 8's own scene
-    fixed = mjx_envs.make("libero_10", task=[2, 8], randomize_fixtures=False, **{**kw, "num_worlds": 2})
-    own = mjx_envs.make("libero_10", task=8, num_worlds=1, image_size=32, render=False, randomize_fixtures=False)
-    su, _ = fixed.reset(0, [1, 1])
-    so, _ = own.reset(0, [1])
-    own_stove = mujoco.mj_name2id(own.mj_model, mujoco.mjtObj.mjOBJ_BODY, infos[1].fixture_placements[0].body)
-    np.testing.assert_allclose(np.asarray(su.body_pos[1, stove]), own.mj_model.body_pos[own_stove], atol=1e-6)
-    np.testing.assert_allclose(np.asarray(su.body_quat[1, stove]), own.mj_model.body_quat[own_stove], atol=1e-6)
-    np.testing.assert_allclose(np.asarray(su.body_pos[0, stove]), m.body_pos[stove], atol=1e-6)  # task 2's
-    ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, x.body) for x in own.info.objects]
-    oids = [mujoco.mj_name2id(own.mj_model, mujoco.mjtObj.mjOBJ_BODY, x.body) for x in own.info.objects]
-    act = np.random.default_rng(1).uniform(-1, 1, (3, 1, 7)).astype(np.float32)
-    for a in act:
-        su, _ = fixed.step(su, np.concatenate([a, a]))
-        so, _ = own.step(so, a)
-        np.testing.assert_allclose(np.asarray(su.data.xpos[1])[ids], np.asarray(so.data.xpos[0])[oids], atol=1e-6)
-        np.testing.assert_allclose(np.asarray(su.data.qpos[1])[fixed.ctl.idx.arm_qpos],
-                                   np.asarray(so.data.qpos[0])[own.ctl.idx.arm_qpos], atol=1e-6)
+        for p, b in zip(infos[task].fixture_placements, ids):
+            x, yy = np.asarray(s.body_pos[w, b, :2])
+            assert any(x0 <= x <= x1 and y0 <= yy <= y1 for x0, y0, x1, y1 in p.ranges), (w, task, p.fixture, x, yy)
+            assert (x > 10) == (p.region == ""), (w, task, p.fixture)  # parked behind the camera, far away
+    # without randomization: every world's fixtures stand as in its task's own scene (parked ones
+    # where the union model parks them), and tasks 3 and 9 run and look as in their own envs
+    fixed = mjx_envs.make("libero_10", task=list(tasks), num_worlds=4, randomize_fixtures=False, **kw)
+    su, ou = fixed.reset(0, [1, 1, 1, 1])
+    assert np.asarray(fixed.world_tasks).tolist() == [0, 1, 2, 3]
+    for w, t in enumerate(tasks):
+        om = build_scene("libero_10", t)[0]
+        for p, b in zip(infos[w].fixture_placements, ids):
+            want = (om.body_pos[mujoco.mj_name2id(om, mujoco.mjtObj.mjOBJ_BODY, p.body)] if p.region
+                    else np.asarray([p.ranges[0][0], p.ranges[0][1], p.z]))
+            np.testing.assert_allclose(np.asarray(su.body_pos[w, b]), want, atol=1e-6, err_msg=f"task {t} {p.fixture}")
+    act = np.random.default_rng(1).uniform(-1, 1, (2, 1, 7)).astype(np.float32)
+    for w, t in ((1, 3), (3, 9)):
+        own = mjx_envs.make("libero_10", task=t, num_worlds=1, image_size=32, randomize_fixtures=False)
+        so, oo = own.reset(0, [1])
+        names = [x.body for x in own.info.objects + own.info.fixtures]
+        bid = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n) for n in names]
+        oid = [mujoco.mj_name2id(own.mj_model, mujoco.mjtObj.mjOBJ_BODY, n) for n in names]
+        sw, ow = su, ou
+        for k in range(len(act) + 1):
+            for cam in ("agentview_image", "robot0_eye_in_hand_image"):
+                # the parked fixtures and objects are out of every view
+                assert np.abs(ow[cam][w].astype(int) - oo[cam][0].astype(int)).max() <= 2, (t, k, cam)
+            np.testing.assert_allclose(np.asarray(sw.data.xpos[w])[bid], np.asarray(so.data.xpos[0])[oid], atol=1e-6)
+            np.testing.assert_allclose(np.asarray(sw.data.qpos[w])[fixed.ctl.idx.arm_qpos],
+                                       np.asarray(so.data.qpos[0])[own.ctl.idx.arm_qpos], atol=1e-6)
+            # the fixtures' own joints (the cabinet's drawers, the microwave's door) as in its own scene
+            for o in own.info.fixtures:
+                for j in o.joints:
+                    qa = fixed.mj_model.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)]
+                    qo = own.mj_model.jnt_qposadr[mujoco.mj_name2id(own.mj_model, mujoco.mjtObj.mjOBJ_JOINT, j)]
+                    np.testing.assert_allclose(float(sw.data.qpos[w, qa]), float(so.data.qpos[0, qo]), atol=1e-6)
+            assert bool(sw.goal[w]) == bool(so.goal[0])
+            if k < len(act):
+                sw, ow = fixed.step(sw, np.repeat(act[k], 4, axis=0))
+                so, oo = own.step(so, act[k])
     jax.block_until_ready(so)
 
 
@@ -725,16 +749,27 @@ def test_layout_shifts_of_tasks_whose_placement_groups_differ_share_an_env():
 
 @needs_sources
 def test_union_scene_refuses_incompatible_tasks():
-    from mjx_envs.scene import build_union_scene, union_groups
+    from mjx_envs.scene import build_union_scene, union_groups, union_incompatibility
+    from mjx_envs.tasks import get_task
 
     with pytest.raises(ValueError, match="arenas differ"):
         build_union_scene("libero_10", [2, 5])
     with pytest.raises(ValueError, match="two or more distinct"):
         build_union_scene("libero_object", [3, 3])
-    # libero_10's living-room tasks, and its kitchen tasks with a stove (2, 8; other stove regions)
-    assert union_groups("libero_10") == ((0, 1, 4, 6, 7), (2, 8))
-    with pytest.raises(ValueError, match="fixtures differ"):
-        build_union_scene("libero_10", [2, 9])  # a stove and a microwave
+    # libero_10's living-room tasks, and its kitchen tasks (a stove in other regions, a cabinet and
+    # a wine rack, a microwave: each parked where a task lacks it); the study's task 5 alone
+    assert union_groups("libero_10") == ((0, 1, 4, 6, 7), (2, 3, 8, 9))
+    p2, p9 = (get_task("libero_10", t).problem() for t in (2, 9))
+    assert union_incompatibility([p2, p9]) is None
+    # a fixture some task lacks must be re-placed at reset by the tasks that hold it (its pose per world)
+    fixed_mw = dataclasses.replace(p9, init=tuple(a for a in p9.init if a[:2] != ("on", "microwave_1")))
+    assert "fixture microwave_1 is missing from some tasks and is not re-placed" in union_incompatibility([p2, fixed_mw])
+    # one name is one thing in every task
+    clash = dataclasses.replace(p9, fixtures=p9.fixtures + (("moka_pot_1", "flat_stove"),))
+    assert union_incompatibility([p2, clash]) == ("moka_pot_1 is the object moka_pot in one task and the fixture "
+                                                  "flat_stove in another")
+    with pytest.raises(ValueError, match="arenas differ"):
+        build_union_scene("libero_10", [3, 5])
 
 
 @needs_sources
