@@ -116,7 +116,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import functools
 from typing import Any, Callable, Sequence
 
 import jax
@@ -571,10 +570,13 @@ class LiberoEnv:
                                                  cam_active=list(self.cameras), render_depth=False,
                                                  enabled_geom_groups=[1, 2])
             self._ctx = self._rc.pytree()
-        self._reset_jit = jax.jit(self.reset_fn)
+        self._reset_jit = jax.jit(self.physics_reset_fn)
         self._step_jit = jax.jit(self.step_fn)
-        # the same step without the cameras (step(..., render=False)): the steps whose images nobody reads
-        self._step_blind_jit = jax.jit(functools.partial(self.step_fn, render=False)) if self.render_images else None
+        # step() runs the physics as one executable whether or not the step renders, and the cameras
+        # as a call of their own on the steps that read them: one physics compilation per env, not
+        # two (a blind and a rendering step would each hold the whole physics)
+        self._physics_jit = jax.jit(self.physics_step_fn)
+        self._images_jit = jax.jit(self.frame_images) if self.render_images else None
         self._obs_jit = jax.jit(self.observe)
 
     # ------------------------------------------------------------------------------------------
@@ -648,6 +650,16 @@ class LiberoEnv:
         offsets and layout shifts act here; camera, light, background and noise in ``observe``.
         task_index [N] int32: each world's task, an index into ``task_ids`` (default
         :attr:`world_tasks`). Returns (State, obs)."""
+        state, obs, frame = self.physics_reset_fn(params, rng, init_ids, body_pos, body_quat, perturb, task_index)
+        if self.render_images:
+            obs.update(self.frame_images(params, state, frame))
+        return state, obs
+
+    def physics_reset_fn(self, params: EnvParams, rng: jax.Array, init_ids: jax.Array,
+                         body_pos: jax.Array | None = None, body_quat: jax.Array | None = None,
+                         perturb: _perturb.Perturbation | None = None, task_index: jax.Array | None = None):
+        """:meth:`reset_fn` without the cameras: (State, obs without the images, frame for
+        :meth:`frame_images`), as :meth:`physics_step_fn`."""
         n = self.num_worlds
         keys = jax.random.split(rng, n)
         init_ids = jnp.asarray(init_ids, jnp.int32)
@@ -692,12 +704,50 @@ class LiberoEnv:
         state = State(data=d, ctrl=cs, body_pos=bp, body_quat=bq, step=jnp.zeros(n, jnp.int32), goal=z,
                       success=z, done=z, failed=z, init_id=init_ids, rng=kw, perturb=perturb, task_index=task_index)
         # LIBERO's set_init_state runs _post_process (the burner's visibility) before the first images
-        return state, self.observe(params, bp, bq, d, perturb, self._noise_keys(state), self.state_sites_shown(d))
+        return state, self.observe(params, bp, bq, d, render=False), self._frame(d, state, self.state_sites_shown(d))
 
     def step_fn(self, params: EnvParams, state: State, actions: jax.Array, render: bool | None = None):
         """Pure step. actions [N, 7] (finite, already validated). Returns (State, obs). ``render``
         (static): False leaves the image keys out of this step's obs (default: the env's setting);
-        the state is the same either way."""
+        the state is the same either way. (:meth:`step` runs it in two calls, :meth:`physics_step_fn`
+        and :meth:`frame_images`, with the same result.)"""
+        new, obs, frame = self.physics_step_fn(params, state, actions)
+        if self.render_images if render is None else render:
+            obs.update(self.frame_images(params, new, frame))
+        return new, obs
+
+    def physics_step_fn(self, params: EnvParams, state: State, actions: jax.Array):
+        """Pure step without the cameras: (State, obs without the images, frame), ``frame`` holding
+        what :meth:`frame_images` needs for this step's images (the poses at the observation, the
+        state sites shown, the noise keys)."""
+        new, od = self._advance(params, state, actions)
+        obs = self.observe(params, state.body_pos, state.body_quat, od, render=False)
+        # LIBERO flips the burner's visibility in _post_process, after the substeps: this step's
+        # images show it as the previous step left it
+        return new, obs, self._frame(od, new, self.state_sites_shown(state.data))
+
+    def _frame(self, od, state: State, shown: jax.Array) -> dict:
+        """What the renderer reads of the data ``od`` at a step's observation (the poses; the rest
+        of its buffers it takes from the State), with the state sites ``shown`` and the noise keys."""
+        return {"geom_xpos": od.geom_xpos, "geom_xmat": od.geom_xmat, "cam_xpos": od.cam_xpos,
+                "cam_xmat": od.cam_xmat, "light_xpos": od._impl.light_xpos, "light_xdir": od._impl.light_xdir,
+                "flexvert_xpos": od._impl.flexvert_xpos, "noise_keys": self._noise_keys(state), "shown": shown}
+
+    def frame_images(self, params: EnvParams, state: State, frame: dict) -> dict:
+        """The image keys of a step's obs from the ``frame`` of :meth:`physics_step_fn` and the
+        State it returned (body poses, perturbation, and the buffers the renderer reads besides the
+        frame's poses)."""
+        d = state.data
+        impl = d._impl.replace(light_xpos=frame["light_xpos"], light_xdir=frame["light_xdir"],
+                               flexvert_xpos=frame["flexvert_xpos"])
+        d = d.replace(geom_xpos=frame["geom_xpos"], geom_xmat=frame["geom_xmat"], cam_xpos=frame["cam_xpos"],
+                      cam_xmat=frame["cam_xmat"], _impl=impl)
+        obs = self.observe(params, state.body_pos, state.body_quat, d, state.perturb, frame["noise_keys"],
+                           frame["shown"], render=True)
+        return {k: v for k, v in obs.items() if k.endswith("_image")}
+
+    def _advance(self, params: EnvParams, state: State, actions: jax.Array):
+        """The physics of a step: (new State, the data its observation reads)."""
         n = self.num_worlds
         actions = jnp.asarray(actions, state.data.qpos.dtype)
 
@@ -729,10 +779,7 @@ class LiberoEnv:
         step = state.step + (~keep_old).astype(jnp.int32)
         done = state.done | success | failed | (step >= self.horizon)
         new = state.replace(data=d, ctrl=cs, step=step, goal=goal, success=success, done=done, failed=failed)
-        # LIBERO flips the burner's visibility in _post_process, after the substeps: this step's images
-        # show it as the previous step left it
-        return new, self.observe(params, state.body_pos, state.body_quat, od, state.perturb, self._noise_keys(new),
-                                 self.state_sites_shown(state.data), render=render)
+        return new, od
 
     def goal_fn(self, data, task_index: jax.Array) -> jax.Array:
         """[N] bool: each world's task goal on batched ``data`` (every task's predicates are
@@ -933,7 +980,7 @@ class LiberoEnv:
             perturb = self.nominal_perturbation()
         perturb = self.check_perturbation(perturb, ti)
         if fixture_poses is None:
-            return self._reset_jit(self.params, rng, ids, None, None, perturb, ti)
+            return self._with_images(*self._reset_jit(self.params, rng, ids, None, None, perturb, ti))
         bp = np.array(self.mj_model.body_pos, np.float64)
         bq = np.array(self.mj_model.body_quat, np.float64)
         for name, (pos, quat) in fixture_poses.items():
@@ -946,8 +993,15 @@ class LiberoEnv:
         bp = jnp.broadcast_to(jnp.asarray(bp, dt), (n,) + bp.shape)
         bq = jnp.broadcast_to(jnp.asarray(bq, dt), (n,) + bq.shape)
         if not hasattr(self, "_reset_fixed_jit"):
-            self._reset_fixed_jit = jax.jit(self.reset_fn)
-        return self._reset_fixed_jit(self.params, rng, ids, bp, bq, perturb, ti)
+            self._reset_fixed_jit = jax.jit(self.physics_reset_fn)
+        return self._with_images(*self._reset_fixed_jit(self.params, rng, ids, bp, bq, perturb, ti))
+
+    def _with_images(self, state: State, obs: dict, frame: dict, render: bool | None = None):
+        """(state, obs with the images of ``frame`` when rendering): the cameras' own call, one
+        executable for every reset and step of the env."""
+        if self.render_images if render is None else render:
+            obs = {**obs, **self._images_jit(self.params, state, frame)}
+        return state, obs
 
     def step(self, state: State, actions, render: bool | None = None):
         """actions [N, 7] (ValueError for a wrong shape or NaN/inf). Returns (State, obs).
@@ -958,9 +1012,7 @@ class LiberoEnv:
         if render and not self.render_images:
             raise ValueError("env was made with render=False: it has no cameras to render")
         a = validate_action(actions, batch_shape=(self.num_worlds,))
-        if render is False and self._step_blind_jit is not None:
-            return self._step_blind_jit(self.params, state, jnp.asarray(a))
-        return self._step_jit(self.params, state, jnp.asarray(a))
+        return self._with_images(*self._physics_jit(self.params, state, jnp.asarray(a)), render=render)
 
     def __repr__(self):
         task = self.task_id if len(self.task_ids) == 1 else list(self.task_ids)

@@ -273,10 +273,26 @@ def test_nonfinite_world_is_flagged_and_frozen(env, rollout):
 
 @needs_sources
 def test_jitted_core_is_pure(env, rollout):
+    """The pure reset and step, jitted as one function each, give what env.reset and env.step give
+    in their two calls (the physics, then the cameras); env.step compiles the physics once,
+    rendering or not, and one camera executable serves resets and steps."""
+    r, ro = jax.jit(env.reset_fn)(env.params, jax.random.PRNGKey(0), jnp.asarray([0, 3], jnp.int32))
+    np.testing.assert_array_equal(r.data.qpos, rollout["s0"].data.qpos)
+    assert set(ro) == set(rollout["o0"])
+    for k in ro:
+        np.testing.assert_array_equal(ro[k], rollout["o0"][k], err_msg=k)
     step = jax.jit(env.step_fn)
     s, o = step(env.params, rollout["s0"], jnp.asarray(rollout["act"]))
     np.testing.assert_array_equal(s.data.qpos, rollout["sa"].data.qpos)
-    np.testing.assert_array_equal(o["agentview_image"], rollout["oa"]["agentview_image"])
+    assert set(o) == set(rollout["oa"])
+    for k in o:
+        np.testing.assert_array_equal(o[k], rollout["oa"][k], err_msg=k)
+    sb, ob = env.step(rollout["s0"], rollout["act"], render=False)
+    assert not any(k.endswith("_image") for k in ob)
+    np.testing.assert_array_equal(sb.data.qpos, rollout["sa"].data.qpos)
+    np.testing.assert_array_equal(ob["proprio"], rollout["oa"]["proprio"])
+    env.step(sb, rollout["act"])
+    assert env._physics_jit._cache_size() == 1 and env._images_jit._cache_size() == 1
 
 
 # ----------------------------------------------------------------------------------------------
