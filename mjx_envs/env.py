@@ -98,6 +98,9 @@ renderer effectively shows them (:func:`srgb_textures_to_linear`). No anti-alias
 (LIBERO's lights cast none), Phong shading per pixel. A stove's burner (a red disc LIBERO shows while
 the stove is on) is drawn through a twin geom of its site, per world: the images of a step show it as
 the previous step left it, as LIBERO toggles it after the substeps (:meth:`LiberoEnv.state_sites_shown`).
+``env.reset``/``env.step`` run the physics and the cameras as two jitted calls (the physics one
+executable whether or not a step renders, so ``step(..., render=False)`` costs no second physics
+compilation); the pure ``reset_fn``/``step_fn`` give the same, fused.
 
 Verified against the real LIBERO (tests/test_env.py, tests/test_predicates.py; CPU, 2026-12-13):
 predicates 309/309 recorded states of all 40 tasks; libero_object task 0 replay of the recorded
