@@ -574,7 +574,6 @@ class LiberoEnv:
                                                  enabled_geom_groups=[1, 2])
             self._ctx = self._rc.pytree()
         self._reset_jit = jax.jit(self.physics_reset_fn)
-        self._step_jit = jax.jit(self.step_fn)
         # step() runs the physics as one executable whether or not the step renders, and the cameras
         # as a call of their own on the steps that read them: one physics compilation per env, not
         # two (a blind and a rendering step would each hold the whole physics)

@@ -600,12 +600,9 @@ def compose_xml(problem: Problem, distractors: bool = False, parked: Sequence[st
     _merge(world, arena_xml, world.find("worldbody"))
     _merge(world, robot_xml, world.find("worldbody"))
     ordered = [o for o in objs.values() if not o.is_fixture] + [o for o in objs.values() if o.is_fixture]
-    for i, name in enumerate(parked):
-        park = union_park(i)
-        objs[name].body.set("pos", _fmt(park[:3]))
-        objs[name].body.set("quat", _fmt(park[3:]))
-    for i, name in enumerate(parked_fixtures):
-        park = union_fixture_park(i)
+    parks = [(n, union_park(i)) for i, n in enumerate(parked)]
+    parks += [(n, union_fixture_park(i)) for i, n in enumerate(parked_fixtures)]
+    for name, park in parks:
         objs[name].body.set("pos", _fmt(park[:3]))
         objs[name].body.set("quat", _fmt(park[3:]))
     for o in ordered:
@@ -1078,10 +1075,9 @@ def union_problem(problems: Sequence[Problem]) -> tuple[Problem, tuple[str, ...]
     return up, parked, tuple(held)
 
 
-def union_parked_fixtures(problems: Sequence[Problem]) -> tuple[str, ...]:
-    """The fixtures of a union scene that some of its tasks lack (parked in those tasks' worlds),
-    in the union problem's fixture order (:func:`union_problem`)."""
-    up, _, _ = union_problem(problems)
+def union_parked_fixtures(up: Problem, problems: Sequence[Problem]) -> tuple[str, ...]:
+    """The fixtures of the union problem ``up`` (:func:`union_problem`) that some of its tasks lack
+    (parked in those tasks' worlds), in its fixture order."""
     return tuple(n for n, c in up.fixtures if any((n, c) not in p.fixtures for p in problems))
 
 
@@ -1182,8 +1178,8 @@ def build_union_scene(suite: str, task_ids: Sequence[int], *, settings: PortSett
         return load_union_scene(out_dir, pedestal_collision=settings.pedestal_collision)
     own_slots = [distractor_categories(p) for p in problems] if settings.distractors else []
     slot_cats = union_slot_categories(problems) if settings.distractors else None
-    parked_fixtures = union_parked_fixtures(problems)
     up, parked, problems = union_problem(problems)
+    parked_fixtures = union_parked_fixtures(up, problems)
     xml, facts = compose_xml(up, distractors=settings.distractors, parked=parked, slot_categories=slot_cats,
                              parked_fixtures=parked_fixtures)
     if settings.background_bank:
