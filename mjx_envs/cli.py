@@ -61,7 +61,7 @@ def parser() -> argparse.ArgumentParser:
                          "compilation and host work; each loads its own policy)")
     ap.add_argument("--no-merge-tasks", action="store_true",
                     help="one env per task, also where tasks share a scene (libero_spatial, libero_goal) or a "
-                         "union scene (libero_object; libero_10 0, 1, 4, 6, 7); by default they share one env and a "
+                         "union scene (libero_object, libero_10); by default they share one env and a "
                          "batch may mix them")
     ap.add_argument("--naccdmax-per-world", type=int, default=None,
                     help="CCD slots per world (default: as many as contacts, 512). MJX-warp's convex-collision "

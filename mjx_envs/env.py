@@ -326,9 +326,10 @@ def scene_signature(m: mujoco.MjModel, info) -> dict[str, str]:
 
 # Parts of a scene signature that may differ between the tasks of one env: a union scene's tasks
 # (scene.build_union_scene) hold other objects and fixtures of the one model (a stove's burner
-# site is then one task's), map their init states onto it their own way and park the rest.
+# site is then one task's), map their init states onto it their own way and park the rest; in a
+# union scene of several arenas their robots stand on other mounts (the model carries one).
 PER_TASK_PARTS = ("info.objects", "info.fixtures", "info.state_sites", "info.state_layout", "info.parked",
-                  "info.distractors", "info.distractor_park", "info.fixture_placements")
+                  "info.distractors", "info.distractor_park", "info.fixture_placements", "info.robot")
 
 
 def _stack_fixture_placements(m: mujoco.MjModel, infos, task_ids) -> dict:
@@ -352,8 +353,13 @@ def _stack_fixture_placements(m: mujoco.MjModel, infos, task_ids) -> dict:
     poses = [[fixture_nominal_pose(p) for p in it.fixture_placements] for it in infos]
     out["nominal_pos"] = np.array([[pq[0] for pq in ps] for ps in poses]).reshape(len(per), nf, 3)
     out["nominal_quat"] = np.array([[pq[1] for pq in ps] for ps in poses]).reshape(len(per), nf, 4)
-    out["per_task"] = any(not all(np.array_equal(f[k], per[0][k]) for k in ("ranges", "n_ranges", "z", "yaw"))
-                          for f in per[1:])
+    # per-task poses where the tasks' samplers differ, or where a task's nominal poses are not the
+    # model's (a union scene of several arenas: the model's are the first task's arena and robot base)
+    ids = out["body_id"]
+    out["per_task"] = (any(not all(np.array_equal(f[k], per[0][k]) for k in ("ranges", "n_ranges", "z", "yaw"))
+                           for f in per[1:])
+                       or not np.allclose(out["nominal_pos"], m.body_pos[ids][None], atol=1e-9)
+                       or not np.allclose(out["nominal_quat"], m.body_quat[ids][None], atol=1e-9))
     return out
 
 
@@ -390,9 +396,26 @@ def _env_targets(task_ids: Sequence[int], per_task: Sequence[_perturb.Targets]) 
                 index[k] = len(names)
                 names.append(n), bodies.append(int(b)), qadrs.append(tuple(q)), regions.append(r), owners.append([])
             owners[index[k]].append(int(task))
+    extra = {}
+    # a union scene of several arenas: each task's agentview pose and lights, and the background
+    # materials of every arena (a world's background perturbation swaps its role's in each)
+    view = ("cam_pos", "cam_quat", "light_diffuse", "light_ambient", "light_specular", "light_castshadow")
+    if any(not np.array_equal(getattr(tg, f), getattr(per_task[0], f)) for tg in per_task[1:] for f in view):
+        extra["task_nominal"] = {int(task): {f: np.asarray(getattr(tg, f)) for f in view}
+                                 for task, tg in zip(task_ids, per_task)}
+    if any(len(tg.light_ids) != len(tg.light_pos) for tg in per_task):
+        extra["task_lights"] = {int(task): np.asarray(tg.light_ids) for task, tg in zip(task_ids, per_task)}
+    mats = list(dict.fromkeys((int(m), r, int(c)) for tg in per_task
+                              for m, r, c in zip(tg.mats, tg.mat_roles, tg.mat_col)))
+    if len(mats) != len(per_task[0].mats):
+        m0 = per_task[0].model
+        extra.update(mats=np.array([m for m, _, _ in mats], np.int32), mat_roles=tuple(r for _, r, _ in mats),
+                     mat_col=np.array([c for _, _, c in mats], np.int32),
+                     mat_texid=np.array([m0.mat_texid[m, c] for m, _, c in mats], np.int32),
+                     mat_rgba=np.array([m0.mat_rgba[m] for m, _, _ in mats]))
     return dataclasses.replace(per_task[0], group_names=tuple(names), group_body=np.array(bodies, np.int32),
                                group_qadr=tuple(qadrs), group_region=tuple(regions),
-                               group_tasks=tuple(tuple(o) for o in owners))
+                               group_tasks=tuple(tuple(o) for o in owners), **extra)
 
 
 class LiberoEnv:
@@ -404,9 +427,10 @@ class LiberoEnv:
     theirs; they differ only in the goal,
     the init states and the instruction), or tasks of one union scene
     (``scene=[(model, info_k), ...]`` from :func:`mjx_envs.scene.union_scene`: one model holding
-    every task's objects and fixtures, e.g. all of libero_object's, or libero_10's kitchen with its
-    stove, cabinet, wine rack and microwave; a world parks the objects and fixtures its task lacks,
-    out of sight, for the whole episode). The worlds then share one MJX model, one compilation and
+    every task's objects and fixtures, e.g. all of libero_object's, or all of libero_10's: its living
+    room, its kitchen with a stove, a cabinet, a wine rack and a microwave, and its study; a world
+    parks the arenas, objects and fixtures its task lacks, out of sight, for the whole episode, and
+    stands its robot and looks and lights as its task's own scene does). The worlds then share one MJX model, one compilation and
     one render context, and each world runs its own task: its init states, its goal predicates, its
     instruction (:meth:`instructions`). ``reset(..., tasks=)`` assigns tasks to worlds (default:
     contiguous blocks, :attr:`world_tasks`). ``scene`` / ``init_states`` are then sequences with one
@@ -626,9 +650,19 @@ class LiberoEnv:
         return d.replace(geom_xpos=d.geom_xpos.at[g].set(pos.astype(d.geom_xpos.dtype)),
                          geom_xmat=d.geom_xmat.at[g].set(mat.reshape(d.geom_xmat[g].shape).astype(d.geom_xmat.dtype)))
 
-    def nominal_perturbation(self) -> _perturb.Perturbation:
-        """The unperturbed :class:`~mjx_envs.perturb.Perturbation` of all worlds."""
-        return _perturb.nominal(self.targets, self.num_worlds, self.params.mx.body_pos.dtype)
+    def nominal_perturbation(self, task_index=None) -> _perturb.Perturbation:
+        """The unperturbed :class:`~mjx_envs.perturb.Perturbation` of all worlds (task_index [N]:
+        each world's task, an index into ``task_ids``; default :attr:`world_tasks`: a union scene of
+        several arenas gives each world its task's agentview pose and lights)."""
+        ti = np.asarray(self.world_tasks if task_index is None else task_index)
+        return _perturb.nominal(self.targets, self.num_worlds, self.params.mx.body_pos.dtype,
+                                tasks=[self.task_ids[int(k)] for k in ti])
+
+    def _nominal_of(self, task_index: jax.Array) -> _perturb.Perturbation:
+        """:meth:`nominal_perturbation` of traced task indices [N] (the pure cores' default)."""
+        per_task = _perturb.nominal(self.targets, len(self.task_ids), self.params.mx.body_pos.dtype,
+                                    tasks=self.task_ids)
+        return jax.tree.map(lambda x: x[task_index], per_task)
 
     def _apply_layout(self, bp, qpos, shift, fixture_shift):
         """Move each placement group by its xy shift [G, 2]: fixture body pose and the free-joint
@@ -668,7 +702,7 @@ class LiberoEnv:
         task_index = jnp.asarray(self.world_tasks if task_index is None else task_index, jnp.int32)
         rows = jnp.asarray(self.init_offsets)[task_index] + init_ids  # [N] rows of params.init_*
         if perturb is None:
-            perturb = self.nominal_perturbation()
+            perturb = self._nominal_of(task_index)
         q_nom = jnp.asarray(self.ctl._q0, params.template.qpos.dtype)
         arm = jnp.asarray(self.ctl.idx.arm_qpos)
 
@@ -977,9 +1011,9 @@ class LiberoEnv:
             rng = jax.random.PRNGKey(int(rng))
         ti = np.asarray(self.world_tasks if tasks is None else self.check_task_index(tasks))
         ids = jnp.asarray(self.check_init_ids(init_ids, ti))
-        ti = jnp.asarray(ti)
         if perturb is None:
-            perturb = self.nominal_perturbation()
+            perturb = self.nominal_perturbation(ti)
+        ti = jnp.asarray(ti)
         perturb = self.check_perturbation(perturb, ti)
         if fixture_poses is None:
             return self._with_images(*self._reset_jit(self.params, rng, ids, None, None, perturb, ti))

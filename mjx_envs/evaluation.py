@@ -20,13 +20,15 @@ Tasks whose ported scenes are identical (all ten of libero_spatial, all ten of l
 libero_10's tasks 0 and 1; ``mjx_envs.env.scene_signature``) share one env (``merge_tasks``, on by
 default; ``--no-merge-tasks`` turns it off): one env build and compilation per scene instead of
 per task, and a batch of ``--num-worlds`` may hold episodes of several tasks, each world with its
-own init state, goal and instruction. Tasks of one arena whose objects or fixtures differ (all
-ten of libero_object, libero_10's living-room tasks 0, 1, 4, 6, 7, and its kitchen tasks 2, 3, 8, 9:
-a stove in two regions, a cabinet and a wine rack, a microwave; ``mjx_envs.scene.union_groups``)
-share one union scene the same way: one model with every task's objects and fixtures, where each
-world re-places its task's fixtures from the task's own regions and parks the objects and fixtures
-its task lacks out of sight (background textures are planned by name, so they mean the same in
-either model). This applies to policies that read only observations and instructions (``zero``,
+own init state, goal and instruction. Tasks whose arenas, objects or fixtures differ (all ten of
+libero_object; all ten of libero_10: its living room, its kitchen with a stove in two regions, a
+cabinet and a wine rack, a microwave, and its study; ``mjx_envs.scene.union_groups``) share one
+union scene the same way: one model with every task's arenas, objects and fixtures, where each
+world stands its task's arena, robot base and mount, re-places its task's fixtures from the task's
+own regions and parks the arenas, objects and fixtures its task lacks out of sight, and sees
+through its task's agentview pose under its arena's lights (camera, light and background
+perturbations are planned on the task's own scene and mapped by name and arena, so they mean the
+same in either model). This applies to policies that read only observations and instructions (``zero``,
 ``random``, ``forewam``); ``scripted`` and ``replay`` plan per task. Our sampled layout episodes
 share their scene's env too: a shift is planned on the task's own placement groups and moves, in
 the env, the groups of the world's task (found by name; the env holds every task's groups, since
@@ -35,9 +37,9 @@ tasks of one scene may start their objects elsewhere). LIBERO-Plus's layout task
 distractor slots, and a scene with such episodes runs all of its episodes in its scene with slots
 (parked, out of sight, where an episode adds nothing). A union scene with slots holds every
 stand-in category of its tasks once, and each task places its own (those of its own scene with
-slots, matched by category). A full LIBERO-Plus run then needs 6 envs instead of 90 (one per
-scene: libero_spatial, libero_goal and libero_object one each, libero_10 three: its living room,
-kitchen and study; 9 before its kitchen tasks shared a union, 2026-12-22). A merged batch
+slots, matched by category). A full LIBERO-Plus run then needs 4 envs instead of 90 (one per
+suite; 6 before libero_10's living room, kitchen and study shared a union, 2026-12-23, 9 before
+its kitchen tasks did, 2026-12-22). A merged batch
 draws other fixture poses than the same episodes run task by task (its reset key is the batch's).
 
 ``--jobs K`` runs the task ids in K worker processes at once (``python -m mjx_envs.evaluation
@@ -45,7 +47,7 @@ CONFIG``, each an evaluation of one task id in ``out/jobs/task<k>/`` (``<suite>_
 ``--suite all``) with its own log), the first alone so that it fills the Warp and XLA caches.
 Tasks that share an env (above) form one worker (``out/jobs/<suite>_tasks0-1-...``), started
 right after the first; with ``--suite libero_plus`` too (a worker then runs one base suite's
-tasks, ``plus_suites``), so that ``--jobs`` keeps the 6 envs of the merged LIBERO-Plus run. One
+tasks, ``plus_suites``), so that ``--jobs`` keeps the 4 envs of the merged LIBERO-Plus run. One
 task's episodes are latency-bound at 50 worlds and pay an env build plus compilation; workers
 overlap that and their host-side work per control step, but on one GPU not their stepping (four
 workers side by side each stepped about 4x slower than one alone; BENCHMARKS.md, 2026-12-22). Finished workers' episodes are merged
@@ -64,6 +66,7 @@ the per-world instructions and a PRNG key.
 from __future__ import annotations
 
 import dataclasses
+import gc
 import json
 import os
 import subprocess
@@ -979,7 +982,12 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
                 el = time.time() - t0
                 bar.set_postfix(success=f"{100 * n_succ / max(n_run, 1):.1f}%",
                                 eps_per_s=f"{(n_run - n_run0) / max(el, 1e-9):.2f}")
+            # free the env's device memory (MJX-warp buffers, the render context) before the next
+            # group builds its own: it sits in reference cycles (its jitted methods), and JAX's and
+            # Warp's pools reuse only what was freed (2026-12-23, H100: libero_goal's 500-world env
+            # ran out of memory after libero_spatial's in one process)
             del env
+            gc.collect()
             for t in tasks:
                 scenes.pop((suite, t, dist), None)
             unions.pop((suite, group_union(suite, tasks, gkey), dist), None)

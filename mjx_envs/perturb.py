@@ -64,6 +64,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import re
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -169,6 +170,13 @@ class Targets:
     data: Any = None  # its MjData after mj_forward at the default poses (scenes with distractor slots)
     arena_bodies: frozenset = frozenset()  # bodies that support objects (tables, floor: not objects, robot)
     init_state_len: int = 0  # length of the scene's LIBERO init-state rows
+    # the lights the scene's own (unperturbed) values light: all, or in a union scene of several
+    # arenas the task's arena's (a light perturbation of its own scene maps onto these, in order)
+    light_ids: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int32))
+    # an env of several tasks whose own values differ (a union scene of several arenas): {task id:
+    # {field: that task's unperturbed value}} for the camera and lights, and {task id: light_ids}
+    task_nominal: dict = dataclasses.field(default_factory=dict)
+    task_lights: dict = dataclasses.field(default_factory=dict)
 
     @classmethod
     def from_model(cls, m: mujoco.MjModel, info) -> "Targets":
@@ -178,10 +186,19 @@ class Targets:
         if m.cam_bodyid[cam] != 0:
             raise ValueError("the agentview camera must be fixed in the world for the camera axis")
         # background materials: the floor, the walls and the table top, by geom names of LIBERO's arenas
+        # (in a union scene of several arenas, those of the task's own: its names carry its prefix)
+        prefix = getattr(info, "arena_prefix", "")
+        other = re.compile(r"arena\d+_")
         roles: dict[str, int] = {}
         for g in range(m.ngeom):
             n, mid = _name(m, mujoco.mjtObj.mjOBJ_GEOM, g), int(m.geom_matid[g])
             if mid < 0 or m.geom_group[g] == 0:
+                continue
+            if prefix:
+                if not n.startswith(prefix):
+                    continue
+                n = n[len(prefix):]
+            elif other.match(n):
                 continue
             if n == "floor":
                 roles.setdefault("floor", mid)
@@ -200,11 +217,19 @@ class Targets:
             if n.startswith("bg_"):
                 bank[n[3:]] = t
         groups = _placement_groups(m, info)
+        # a union scene of several arenas: the task's agentview pose, and the other arenas' lights dark
+        view = np.asarray(getattr(info, "agentview", ()), float)
+        cam_pos, cam_quat = (view[:3], view[3:]) if len(view) else (m.cam_pos[cam].copy(), m.cam_quat[cam].copy())
+        dark = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_LIGHT, n) for n in getattr(info, "dark_lights", ())]
+        if min(dark, default=0) < 0:
+            raise ValueError(f"scene has no light {info.dark_lights[dark.index(-1)]!r} (SceneInfo.dark_lights)")
+        lit = np.ones(m.nlight, bool)
+        lit[dark] = False
         return cls(
-            camera=cam, cam_pos=m.cam_pos[cam].copy(), cam_quat=m.cam_quat[cam].copy(),
-            light_pos=m.light_pos.copy(), light_dir=m.light_dir.copy(), light_diffuse=m.light_diffuse.copy(),
-            light_ambient=m.light_ambient.copy(), light_specular=m.light_specular.copy(),
-            light_castshadow=m.light_castshadow.copy().astype(bool),
+            camera=cam, cam_pos=cam_pos, cam_quat=cam_quat,
+            light_pos=m.light_pos.copy(), light_dir=m.light_dir.copy(), light_diffuse=m.light_diffuse * lit[:, None],
+            light_ambient=m.light_ambient * lit[:, None], light_specular=m.light_specular * lit[:, None],
+            light_castshadow=m.light_castshadow.astype(bool) & lit, light_ids=np.nonzero(lit)[0].astype(np.int32),
             mats=mats, mat_roles=tuple(roles), mat_col=np.array(col, np.int32),
             mat_texid=np.array([m.mat_texid[mid, c] for mid, c in zip(mats, col)], np.int32),
             mat_rgba=m.mat_rgba[mats].copy(), bank=bank,
@@ -322,9 +347,10 @@ def _nominal_fields(t: Targets) -> dict[str, np.ndarray]:
             "distractor_pose": t.distractor_park, "distractor_on": np.zeros(len(t.distractor_park), bool)}
 
 
-def nominal(t: Targets, n: int, dtype=jnp.float32) -> Perturbation:
-    """The unperturbed parameters for n worlds (the scene's own values)."""
-    return stack([{}] * n, t, dtype)
+def nominal(t: Targets, n: int, dtype=jnp.float32, tasks: Sequence[int] | None = None) -> Perturbation:
+    """The unperturbed parameters for n worlds (the scene's own values; ``tasks`` [N]: each world's
+    task, for an env whose tasks' cameras and lights differ)."""
+    return stack([{}] * n, t, dtype, tasks=tasks)
 
 
 def stack(items: Sequence[dict], t: Targets, dtype=jnp.float32, tasks: Sequence[int] | None = None) -> Perturbation:
@@ -336,12 +362,29 @@ def stack(items: Sequence[dict], t: Targets, dtype=jnp.float32, tasks: Sequence[
     if tasks is not None and len(tasks) != n:
         raise ValueError(f"tasks has {len(tasks)} entries for {n} worlds")
     cols = {k: np.repeat(np.asarray(v)[None], n, axis=0) for k, v in _nominal_fields(t).items()}
+    if t.task_nominal:  # tasks of several arenas: each world starts from its task's camera and lights
+        if tasks is None:
+            raise ValueError("an env whose tasks' cameras and lights differ (a union scene of several arenas) "
+                             "needs stack(..., tasks=the worlds' tasks)")
+        for i, task in enumerate(tasks):
+            for k, v in t.task_nominal[int(task)].items():
+                cols[k][i] = v
     for i, it in enumerate(items):
         placed = it.get("values", {}).get("distractors")
         groups = it.get("values", {}).get("groups")
+        lights = t.task_lights.get(int(tasks[i])) if tasks is not None and t.task_lights else None
         for k, v in it.get("arrays", {}).items():
             if k not in cols:
                 raise KeyError(f"unknown perturbation field {k!r}")
+            if lights is not None and k.startswith("light_"):
+                # planned on the task's own scene: its lights are the union's lights of its arena
+                if len(v) != len(lights):
+                    raise ValueError(f"perturbation field {k!r} of world {i} has {len(v)} lights, expected "
+                                     f"{len(lights)} (task {int(tasks[i])}'s own scene)")
+                cols[k][i][lights] = v
+                continue
+            if k in ("mat_texid", "mat_rgba") and "textures" in it.get("values", {}):
+                continue  # by role and texture name below (a union scene holds more materials)
             if placed is not None and k in ("distractor_pose", "distractor_on"):
                 continue  # by category below
             if groups is not None and k == "shift":
@@ -547,9 +590,11 @@ def _resolve_background(cols: dict, i: int, values: dict, t: Targets) -> None:
         if stem not in t.bank:
             raise ValueError(f"scene has no background-bank texture {stem!r}; rebuild the scene with "
                              "PortSettings(background_bank=True)")
-        k = t.mat_roles.index(role)
-        cols["mat_texid"][i][k] = t.bank[stem]
-        cols["mat_rgba"][i][k] = [*values["tints"][role], 1.0]
+        # every material of the role (a union scene of several arenas holds one per arena: the
+        # others are parked out of sight in this world)
+        for k in (k for k, r in enumerate(t.mat_roles) if r == role):
+            cols["mat_texid"][i][k] = t.bank[stem]
+            cols["mat_rgba"][i][k] = [*values["tints"][role], 1.0]
 
 
 # ----------------------------------------------------------------------------------------------

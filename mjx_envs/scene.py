@@ -23,6 +23,9 @@ How a scene is made (names, body order and qpos layout follow robosuite/LIBERO's
    options, default fixture poses, optional pedestal-collision switch, robosuite's reset-time
    site hiding). ``home_qpos`` gives the post-``reset()`` robot pose.
 
+Union scenes (:func:`build_union_scene`) compose several tasks into one model: every task's
+objects, fixtures and arenas, each world standing its task's and parking the rest out of sight.
+
 Compare with the real LIBERO via ``reference_mismatch`` / ``reference_model_diff`` on the dumps of
 ``tools/libero_reference.py`` (``tests/fixtures/libero/<suite>/task<k>.json|npz``).
 """
@@ -174,6 +177,28 @@ def union_fixture_park(slot: int) -> tuple[float, ...]:
     return (x + _FIXTURE_PARK_DX * slot, y + _FIXTURE_PARK_DY, z, 1.0, 0.0, 0.0, 0.0)
 
 
+# A union scene of tasks of several arenas (libero_10's living room, kitchen and study) holds every
+# arena once. Each arena's geometry (floor, walls, table, decor) hangs from one body ``arena<k>``; a
+# world stands its task's arena at the origin and drops the k-th of the others ARENA_PARK_DZ * (k + 1)
+# (static geoms: they collide with nothing there, and the floor hides them from every camera). The
+# first arena keeps LIBERO's names, the others' names get the prefix ``arena<k>_``; the cameras are
+# the first arena's (a world's agentview pose is its task's, per world), the lights all arenas'
+# (a world lights only its task's). The robot carries RethinkMount when any task's does; a world of
+# an OnTheGroundPanda task drops the mount below its base.
+ARENA_PARK_DZ = -50.0
+MOUNT_PARK_DZ = -30.0
+
+
+def arena_body(k: int) -> str:
+    """The body that carries the ``k``-th arena of a cross-arena union scene."""
+    return f"arena{k}"
+
+
+def arena_prefix(k: int) -> str:
+    """The name prefix of the ``k``-th arena of a cross-arena union scene ('' for the first)."""
+    return "" if k == 0 else f"arena{k}_"
+
+
 # robosuite MUJOCO_NAMED_ATTRIBUTES: attributes that hold names and get the prefix.
 _NAMED_ATTRS = (
     "class", "childclass", "name", "objname", "material", "texture", "joint", "joint1", "joint2",
@@ -319,6 +344,12 @@ class SceneInfo:
     # state layout, parked at ``parked_pose`` [P, 7] (pos + quat wxyz) for the whole episode
     parked: tuple[ObjectInfo, ...] = ()
     parked_pose: tuple[tuple[float, ...], ...] = ()
+    # union scenes of several arenas: the name prefix of the task's arena in the model
+    # (:func:`arena_prefix`), its agentview pose (pos + quat wxyz; the model's camera is the first
+    # arena's) and the other arenas' lights (dark in its worlds); empty otherwise
+    arena_prefix: str = ""
+    agentview: tuple[float, ...] = ()
+    dark_lights: tuple[str, ...] = ()
 
     @property
     def init_state_len(self) -> int:
@@ -446,8 +477,27 @@ def _vec(s: str | None, n: int = 3) -> np.ndarray:
 # ==============================================================================================
 # Components
 # ==============================================================================================
-def _robot(arena: ArenaSpec) -> ET.Element:
-    """Panda arm with mount and gripper merged, prefixes applied, base placed (robosuite order)."""
+def _mount_xml(mounted: bool) -> ET.Element:
+    rs = sources.robosuite_root()
+    return _load_component(rs / ("mounts/rethink_mount.xml" if mounted else "mounts/null_mount.xml"))
+
+
+def _mount_top(mounted: bool) -> np.ndarray:
+    return np.array([0.0, 0.0, -0.01]) if mounted else np.zeros(3)
+
+
+def robot_base_pos(arena: ArenaSpec) -> np.ndarray:
+    """World position of ``robot0_base`` in ``arena``: LIBERO's base offset less the bottom offset of
+    its mount (RethinkMount or NullMount), as robosuite's ``set_base_xpos`` places it. [3]"""
+    mount_bottom = _vec(_mount_xml(arena.mounted).find("worldbody/body").get("pos"))
+    return np.asarray(arena.robot_base) - (mount_bottom - _mount_top(arena.mounted))
+
+
+def _robot(arena: ArenaSpec, mounted: bool | None = None) -> ET.Element:
+    """Panda arm with mount and gripper merged, prefixes applied, base placed (robosuite order).
+    ``mounted``: the mount to carry (default: the arena's; a union scene of several arenas carries
+    RethinkMount if any of them does), the base stands where ``arena``'s own mount puts it."""
+    mounted = arena.mounted if mounted is None else mounted
     rs = sources.robosuite_root()
     robot = _load_component(rs / "robots/panda/robot.xml")
     _name_model_geoms(robot)
@@ -462,14 +512,12 @@ def _robot(arena: ArenaSpec) -> ET.Element:
     base = robot.find("worldbody/body")  # robot0_base
 
     # Mount: RethinkMount (MountedPanda) or NullMount (OnTheGroundPanda), prefix mount0_.
-    mount = _load_component(rs / ("mounts/rethink_mount.xml" if arena.mounted else "mounts/null_mount.xml"))
+    mount = _mount_xml(mounted)
     _name_model_geoms(mount)
     _add_prefix(mount, "mount0_")
     _recolor_collision(mount.find("worldbody"), _MOUNT_COL)
     mount_root = mount.find("worldbody/body")
-    mount_bottom = _vec(mount_root.get("pos"))  # MujocoXMLModel.bottom_offset = root pos
-    mount_top = np.array([0.0, 0.0, -0.01]) if arena.mounted else np.zeros(3)
-    mount_root.set("pos", _fmt(_vec(base.get("pos")) - mount_top))
+    mount_root.set("pos", _fmt(_vec(base.get("pos")) - _mount_top(mounted)))
     _merge(robot, mount, base)
 
     gripper = _load_component(rs / "grippers/panda_gripper.xml")
@@ -478,12 +526,16 @@ def _robot(arena: ArenaSpec) -> ET.Element:
     _recolor_collision(gripper.find("worldbody"), _GRIPPER_COL)
     _merge(robot, gripper, _find_body(robot, "robot0_right_hand"))
 
-    bottom_offset = (mount_bottom - mount_top) + _vec("0 0 0")
-    base.set("pos", _fmt(np.asarray(arena.robot_base) - bottom_offset))
+    base.set("pos", _fmt(robot_base_pos(arena)))
     return robot
 
 
-def _arena(arena: ArenaSpec, problem: Problem) -> ET.Element:
+def _arena(arena: ArenaSpec, problem: Problem, k: int | None = None, zones: Sequence[str] | None = None
+           ) -> ET.Element:
+    """The arena MJCF with LIBERO's edits (styles, table size, cameras) and the problem's table zones
+    (``zones``: only these region names). ``k``: the arena's index in a union scene of several
+    arenas: its geometry hangs from body :func:`arena_body`, its names get :func:`arena_prefix`, and
+    only the first arena keeps its cameras."""
     root = _load_component(sources.asset_root() / arena.scene_xml)
     _recolor_collision(root.find("worldbody"), _ENV_COL, exclude=("floor",))
     asset = root.find("asset")
@@ -504,8 +556,8 @@ def _arena(arena: ArenaSpec, problem: Problem) -> ET.Element:
         col.set("friction", _fmt(arena.table_friction))
         table.find("./geom[@name='table_visual']").set("size", _fmt(half))
         table.find("./site[@name='table_top']").set("pos", _fmt([0, 0, half[2]]))
-        for k, (dx, dy) in enumerate(((0.1, 0.1), (-0.1, 0.1), (-0.1, -0.1), (0.1, -0.1))):
-            leg = table.find(f"./geom[@name='table_leg{k + 1}_visual']")
+        for i, (dx, dy) in enumerate(((0.1, 0.1), (-0.1, 0.1), (-0.1, -0.1), (0.1, -0.1))):
+            leg = table.find(f"./geom[@name='table_leg{i + 1}_visual']")
             x = math.copysign(1, dx) * half[0] - dx if half[0] > abs(dx * 2.0) else 0.0
             y = math.copysign(1, dy) * half[1] - dy if half[1] > abs(dy * 2.0) else 0.0
             z = (offset[2] - half[2]) / 2.0
@@ -517,10 +569,25 @@ def _arena(arena: ArenaSpec, problem: Problem) -> ET.Element:
             cam = ET.SubElement(wb, "camera", {"name": name})
         cam.set("pos", _fmt(pos))
         cam.set("quat", _fmt(quat))
+    prefix = ""
+    if k is not None:
+        prefix = arena_prefix(k)
+        for i, light in enumerate(wb.findall("light")):  # (named: a world darkens other arenas' lights)
+            light.attrib.setdefault("name", f"light{i}")
+        holder = ET.Element("body", {"pos": "0 0 0"})
+        for el in list(wb):
+            if el.tag == "light" or (el.tag == "camera" and k == 0):
+                continue
+            wb.remove(el)
+            if el.tag != "camera":
+                holder.append(el)
+        wb.insert(0, holder)
+        _add_prefix(root, prefix)  # (zone sites below keep their region names)
+        holder.set("name", arena_body(k))
     # Table zones: box sites on the workspace body (LIBERO TargetZone).
-    body = _find_body(root, arena.workspace_body)
+    body = _find_body(root, prefix + arena.workspace_body)
     for r in problem.regions:
-        if arena.workspace in r.name:
+        if arena.workspace in r.name and (zones is None or r.name in zones):
             x0, y0, x1, y1 = r.ranges[0]
             pos = np.array([(x1 + x0) / 2, (y1 + y0) / 2, 0.02]) + np.asarray(arena.zone_offset)
             ET.SubElement(body, "site", {
@@ -577,27 +644,66 @@ def _fixture_placements(problem: Problem, arena: ArenaSpec, objs: dict[str, _Obj
     return out
 
 
+def _point(name: str, xyz) -> FixturePlacement:
+    """A one-point 'sampler' of a body that no LIBERO region places (region ''): it stands at xyz,
+    unrotated (body_pos is its parent's frame)."""
+    x, y, z = (float(v) for v in xyz)
+    return FixturePlacement(name, name, "", ((x, y, x, y),), z, (0.0, 0.0))
+
+
+def _arena_placements(arenas: Sequence[ArenaSpec], own: int, mounted: bool) -> list[FixturePlacement]:
+    """The poses a world of a task of arena ``arenas[own]`` gives a cross-arena union scene's arena
+    bodies (its own at the origin, the others parked below), the robot's base (its arena's) and, if
+    the model carries RethinkMount (``mounted``), the mount (parked below the base for an
+    OnTheGroundPanda task)."""
+    out = [_point(arena_body(k), (0.0, 0.0, 0.0 if k == own else ARENA_PARK_DZ * (k + 1)))
+           for k in range(len(arenas))]
+    out.append(_point("robot0_base", robot_base_pos(arenas[own])))
+    if mounted:
+        out.append(_point("mount0_base", -_mount_top(True) if arenas[own].mounted else (0.0, 0.0, MOUNT_PARK_DZ)))
+    return out
+
+
 def compose_xml(problem: Problem, distractors: bool = False, parked: Sequence[str] = (),
                 slot_categories: Sequence[str] | None = None,
-                parked_fixtures: Sequence[str] = ()) -> tuple[str, dict]:
+                parked_fixtures: Sequence[str] = (),
+                arena_zones: dict[str, Sequence[str]] | None = None,
+                extent: float | None = None) -> tuple[str, dict]:
     """The full MJCF of a task (absolute asset paths, LIBERO's fixture XML-default poses) and
     composition facts (objects, fixtures, placements; ``distractors``: the parked distractor
     slots, appended last so that LIBERO's joints keep their qpos addresses; their categories are
     :func:`distractor_categories` unless ``slot_categories`` names them, as a union scene does).
     ``parked``: objects (of a union problem) whose bodies start at :func:`union_park` poses, in
-    this order; ``parked_fixtures``: fixtures that start at :func:`union_fixture_park` poses."""
+    this order; ``parked_fixtures``: fixtures that start at :func:`union_fixture_park` poses.
+    ``arena_zones``: a union scene of several arenas, {problem class: the region names whose table
+    zones its arena holds}, the problem's own class first (each arena then hangs from
+    :func:`arena_body`; the others start parked, :data:`ARENA_PARK_DZ`). ``extent``: the model's
+    ``stat.extent`` (a union scene takes its tasks' own, not the one its parked bodies span)."""
     arena = arena_for(problem.problem_name)
+    arenas = [arena] if arena_zones is None else [arena_for(n) for n in arena_zones]
+    if arenas[0] != arena:
+        raise ValueError(f"arena_zones must start with the problem's own class {problem.problem_name}")
     world = ET.fromstring(_BASE_XML)
-    arena_xml = _arena(arena, problem)
-    robot_xml = _robot(arena)
+    if extent is not None:
+        ET.SubElement(world, "statistic", {"extent": repr(float(extent))})
+    if arena_zones is None:
+        arena_xmls = [_arena(arena, problem)]
+    else:
+        arena_xmls = [_arena(a, problem, k, zones=tuple(z)) for k, (a, z) in enumerate(zip(arenas, arena_zones.values()))]
+        for k, x in enumerate(arena_xmls[1:], start=1):
+            x.find(f"worldbody/body[@name='{arena_body(k)}']").set("pos", _fmt([0, 0, ARENA_PARK_DZ * (k + 1)]))
+    mounted = any(a.mounted for a in arenas)
+    robot_xml = _robot(arena, mounted=mounted)
+    workspaces = {a.workspace for a in arenas}
     objs: dict[str, _Obj] = {}
     for name, cat in problem.objects:
         objs[name] = _object(name, cat, is_fixture=False)
     for name, cat in problem.fixtures:
-        if cat == arena.workspace or name == arena.workspace:
+        if cat in workspaces or name in workspaces:
             continue
         objs[name] = _object(name, cat, is_fixture=True)
-    _merge(world, arena_xml, world.find("worldbody"))
+    for x in arena_xmls:
+        _merge(world, x, world.find("worldbody"))
     _merge(world, robot_xml, world.find("worldbody"))
     ordered = [o for o in objs.values() if not o.is_fixture] + [o for o in objs.values() if o.is_fixture]
     parks = [(n, union_park(i)) for i, n in enumerate(parked)]
@@ -620,7 +726,10 @@ def compose_xml(problem: Problem, distractors: bool = False, parked: Sequence[st
             _merge_assets(world, o.xml)
             world.find("worldbody").append(o.body)
             extra.append(o)
-    facts = {"arena": arena, "objects": ordered, "placements": placements, "distractors": extra}
+    facts = {"arena": arena, "objects": ordered, "placements": placements, "distractors": extra,
+             "arenas": tuple(arenas), "mounted": mounted,
+             "arena_lights": tuple(tuple(li.get("name") for li in x.find("worldbody").findall("light"))
+                                   for x in arena_xmls)}
     return ET.tostring(world, encoding="unicode"), facts
 
 
@@ -988,7 +1097,7 @@ def task_scene(suite: str, task: int, bundle: str | Path | None = None, *, distr
 
 
 # ==============================================================================================
-# Union scenes: tasks of one arena and one set of fixtures whose objects differ share one model
+# Union scenes: tasks whose arenas, objects or fixtures differ share one model
 # ==============================================================================================
 def _fixture_regions(problem: Problem) -> dict[str, tuple]:
     """{fixture: (region ranges, yaw)} of the fixtures that LIBERO re-places at every reset."""
@@ -1000,7 +1109,8 @@ def _fixture_regions(problem: Problem) -> dict[str, tuple]:
 
 def union_incompatibility(problems: Sequence[Problem]) -> str | None:
     """Why these tasks' objects cannot share one union scene (:func:`build_union_scene`), or None.
-    They need one arena, one category per object or fixture name, free (parkable) objects wherever
+    They need one category per object or fixture name (their arenas may differ: each world stands
+    its task's arena and parks the others, :data:`ARENA_PARK_DZ`), free (parkable) objects wherever
     the object sets differ (no stove among them), and fixtures that LIBERO re-places at every reset
     wherever the fixture sets differ: each world stands its task's fixtures from the task's own
     regions (libero_10's stove in tasks 2 and 8) and parks the fixtures its task lacks
@@ -1008,17 +1118,16 @@ def union_incompatibility(problems: Sequence[Problem]) -> str | None:
     wine rack, or a microwave). A fixture that every task holds is re-placed in all of them or in
     none. (A goal zone whose name another task's zone of other geometry holds is renamed for its
     task: :func:`union_problem`.)"""
-    p0 = problems[0]
-    for p in problems[1:]:
-        if p.problem_name != p0.problem_name:
-            return f"arenas differ ({p0.problem_name} vs {p.problem_name})"
+    workspaces = {arena_for(p.problem_name).workspace for p in problems}
     cats: dict[str, tuple[str, str]] = {}
     for p in problems:
         for kind, items in (("object", p.objects), ("fixture", p.fixtures)):
             for n, c in items:
+                if n in workspaces or c in workspaces:
+                    continue  # an arena's table (each arena holds its own)
                 if cats.setdefault(n, (kind, c)) != (kind, c):
                     return f"{n} is the {cats[n][0]} {cats[n][1]} in one task and the {kind} {c} in another"
-    fixture_sets = [{n for n, _ in p.fixtures} for p in problems]
+    fixture_sets = [{n for n, c in p.fixtures if n not in workspaces and c not in workspaces} for p in problems]
     placed = [set(_fixture_regions(p)) for p in problems]
     every = set.intersection(*fixture_sets)
     for n in sorted(set.union(*fixture_sets)):
@@ -1075,18 +1184,33 @@ def union_problem(problems: Sequence[Problem]) -> tuple[Problem, tuple[str, ...]
     return up, parked, tuple(held)
 
 
+def union_extent(problems: Sequence[Problem]) -> float:
+    """The ``stat.extent`` of a union scene: the largest of its arenas' own scenes' (each composed
+    for its first task; the floor and walls bound a scene). MuJoCo's own would span the parked
+    bodies (tens of metres), and the renderer derives its near plane from it: with the tasks' own,
+    a world's rays (and images) are the ones of its task's own scene."""
+    out = 0.0
+    for c in dict.fromkeys(p.problem_name for p in problems):
+        xml, _ = compose_xml(next(p for p in problems if p.problem_name == c))
+        out = max(out, float(mujoco.MjModel.from_xml_string(xml).stat.extent))
+    return out
+
+
 def union_parked_fixtures(up: Problem, problems: Sequence[Problem]) -> tuple[str, ...]:
     """The fixtures of the union problem ``up`` (:func:`union_problem`) that some of its tasks lack
     (parked in those tasks' worlds), in its fixture order."""
-    return tuple(n for n, c in up.fixtures if any((n, c) not in p.fixtures for p in problems))
+    workspaces = {arena_for(p.problem_name).workspace for p in problems}
+    return tuple(n for n, c in up.fixtures if n not in workspaces and c not in workspaces
+                 and any((n, c) not in p.fixtures for p in problems))
 
 
-def _union_fixture_placements(problems: Sequence[Problem], arena: ArenaSpec, objs: dict[str, _Obj],
+def _union_fixture_placements(problems: Sequence[Problem], arenas: Sequence[ArenaSpec], objs: dict[str, _Obj],
                               parked_fixtures: Sequence[str]) -> list[list[FixturePlacement]]:
-    """Per task, the samplers of every fixture that some task re-places or lacks, in one order (the
-    env stacks them per task): the task's own (LIBERO's regions), or a one-point sampler at the
-    fixture's :func:`union_fixture_park` pose where the task lacks it (region "")."""
-    own = [{fp.fixture: fp for fp in _fixture_placements(p, arena, objs)} for p in problems]
+    """Per task (of arena ``arenas[k]``), the samplers of every fixture that some task re-places or
+    lacks, in one order (the env stacks them per task): the task's own (LIBERO's regions), or a
+    one-point sampler at the fixture's :func:`union_fixture_park` pose where the task lacks it
+    (region "")."""
+    own = [{fp.fixture: fp for fp in _fixture_placements(p, a, objs)} for p, a in zip(problems, arenas)]
     order = list(dict.fromkeys([n for o in own for n in o] + list(parked_fixtures)))
     out = []
     for o in own:
@@ -1102,10 +1226,10 @@ def _union_fixture_placements(problems: Sequence[Problem], arena: ArenaSpec, obj
 
 
 def union_groups(suite: str, bundle: str | Path | None = None) -> tuple[tuple[int, ...], ...]:
-    """The task groups of ``suite`` (two or more tasks each) that share a union scene: tasks of one
-    arena whose objects or fixtures differ (:func:`union_incompatibility`; all of libero_object;
-    libero_10's living-room tasks 0, 1, 4, 6, 7 and kitchen tasks 2, 3, 8, 9, whose fixtures are a
-    stove, a cabinet and a wine rack, or a microwave; greedily, in task order). Suites
+    """The task groups of ``suite`` (two or more tasks each) that share a union scene: tasks whose
+    arenas, objects or fixtures differ (:func:`union_incompatibility`; all of libero_object; all of
+    libero_10, whose living room, kitchen (a stove, a cabinet and a wine rack, or a microwave) and
+    study stand in one model; greedily, in task order). Suites
     whose tasks all have one scene (libero_spatial, libero_goal) have none: their tasks share the
     scene itself. ``bundle``: the union scenes the bundle holds (:func:`export_bundle_union`), for
     a machine without the LIBERO sources."""
@@ -1117,12 +1241,8 @@ def union_groups(suite: str, bundle: str | Path | None = None) -> tuple[tuple[in
                      for d in sorted(Path(bundle).glob(pre + "*")) if (d / "scene").is_dir())
     ids = [t.task_id for t in get_suite(suite)]
     problems = {t: get_task(suite, t).problem() for t in ids}
-    groups: dict[tuple, list[int]] = {}
-    for t in ids:
-        p = problems[t]
-        groups.setdefault(p.problem_name, []).append(t)
     out = []
-    for g in groups.values():
+    for g in (ids,):
         subs: list[list[int]] = []  # greedy: each task joins the first subgroup it is compatible with
         for t in g:
             for sub in subs:
@@ -1132,8 +1252,8 @@ def union_groups(suite: str, bundle: str | Path | None = None) -> tuple[tuple[in
             else:
                 subs.append([t])
         for sub in subs:  # tasks whose scenes differ (tasks of one scene share the scene itself)
-            if len(sub) > 1 and len({(tuple(sorted(problems[t].objects)), tuple(sorted(problems[t].fixtures)))
-                                     for t in sub}) > 1:
+            if len(sub) > 1 and len({(problems[t].problem_name, tuple(sorted(problems[t].objects)),
+                                      tuple(sorted(problems[t].fixtures))) for t in sub}) > 1:
                 out.append(tuple(sub))
     return tuple(out)
 
@@ -1148,7 +1268,8 @@ def union_slot_categories(problems: Sequence[Problem]) -> tuple[str, ...]:
 
 def _union_key(suite: str, task_ids: Sequence[int], settings: PortSettings) -> str:
     blob = json.dumps({
-        "port": PORT_VERSION, "union": True, "suite": suite, "tasks": list(task_ids),
+        # union 2: the tasks' own extent, arenas of several problem classes (2026-12-23)
+        "port": PORT_VERSION, "union": 2, "suite": suite, "tasks": list(task_ids),
         "bddl": [hashlib.sha256(get_task(suite, t).bddl_path().read_text().encode()).hexdigest() for t in task_ids],
         "sources": sources.source_fingerprint(), "settings": settings.cache_fields(), "mujoco": mujoco.__version__,
     }, sort_keys=True)
@@ -1180,8 +1301,13 @@ def build_union_scene(suite: str, task_ids: Sequence[int], *, settings: PortSett
     slot_cats = union_slot_categories(problems) if settings.distractors else None
     up, parked, problems = union_problem(problems)
     parked_fixtures = union_parked_fixtures(up, problems)
+    # tasks of several arenas: every arena once (the first task's first), each with its tasks' zones
+    classes = list(dict.fromkeys(p.problem_name for p in problems))
+    arena_zones = None if len(classes) == 1 else {
+        c: tuple(dict.fromkeys(r.name for p in problems if p.problem_name == c for r in p.regions)) for c in classes}
     xml, facts = compose_xml(up, distractors=settings.distractors, parked=parked, slot_categories=slot_cats,
-                             parked_fixtures=parked_fixtures)
+                             parked_fixtures=parked_fixtures, arena_zones=arena_zones,
+                             extent=union_extent(problems))
     if settings.background_bank:
         xml = _add_background_bank(xml)
     stats = _port_cached(xml, out_dir, settings, f"{suite} tasks {list(task_ids)} (union)")
@@ -1189,9 +1315,16 @@ def build_union_scene(suite: str, task_ids: Sequence[int], *, settings: PortSett
     objs = {o.name: o for o in facts["objects"]}
     prefixes = tuple(f"{n}_" for n in objs) + tuple(f"{o.name}_" for o in facts["distractors"])
     candidates = tuple(site for o in facts["objects"] if (site := _state_site(o)))
-    model, xml_frames = _load_model(scene_xml, facts["placements"], facts["arena"].mounted, prefixes, True,
+    arenas = facts["arenas"]
+    task_arenas = [arena_for(p.problem_name) for p in problems]
+    placements = _union_fixture_placements(problems, task_arenas, objs, parked_fixtures)
+    if arena_zones is not None:  # the arena bodies, the robot's base and its mount per task
+        placements = [row + _arena_placements(arenas, classes.index(p.problem_name), facts["mounted"])
+                      for row, p in zip(placements, problems)]
+    # the model's own poses: the first task's (its arena at the origin, the others parked)
+    defaults = facts["placements"] + ([] if arena_zones is None else _arena_placements(arenas, 0, facts["mounted"]))
+    model, xml_frames = _load_model(scene_xml, defaults, facts["mounted"], prefixes, True,
                                     state_sites=tuple(name for _, _, name in candidates))
-    placements = _union_fixture_placements(problems, facts["arena"], objs, parked_fixtures)
     infos = []
     for k, (task, prob) in enumerate(zip(tasks, problems)):
         own = [objs[n] for n, _ in prob.objects] + [objs[n] for n, _ in prob.fixtures if n in objs]
@@ -1202,11 +1335,18 @@ def build_union_scene(suite: str, task_ids: Sequence[int], *, settings: PortSett
         slots = [slot_cats.index(c) for c in own_slots[k]] if settings.distractors else []
         # the task's own fixture regions, and park poses for the fixtures it lacks (the model's
         # default poses are the first task's)
-        tf = {"arena": facts["arena"], "objects": own, "placements": placements[k],
+        tf = {"arena": task_arenas[k], "objects": own, "placements": placements[k],
               "distractors": [facts["distractors"][i] for i in slots], "distractor_slots": slots,
               "all_distractors": facts["distractors"]}
-        infos.append(_scene_info(task, prob, model, tf, str(scene_xml), key, stats, parked=off,
-                                 parked_fixtures=off_fixtures, model_regions={r.name: r for r in up.regions}))
+        info = _scene_info(task, prob, model, tf, str(scene_xml), key, stats, parked=off,
+                           parked_fixtures=off_fixtures, model_regions={r.name: r for r in up.regions})
+        if arena_zones is not None:
+            a = classes.index(prob.problem_name)
+            dark = tuple(n for b, names in enumerate(facts["arena_lights"]) if b != a for n in names)
+            view = next(tuple(pos) + tuple(quat) for name, pos, quat in task_arenas[k].cameras if name == "agentview")
+            info = dataclasses.replace(info, arena_prefix=arena_prefix(a), agentview=tuple(float(x) for x in view),
+                                       dark_lights=dark)
+        infos.append(info)
     (out_dir / "scene_info.json").write_text(json.dumps(_info_to_dict(infos[0], xml_frames), indent=1))
     tmp = out_dir / f"union_info.json.tmp{os.getpid()}"
     tmp.write_text(json.dumps({"suite": suite, "tasks": list(task_ids),
@@ -1325,8 +1465,8 @@ def _load_spec(scene_xml: Path, placements, mounted: bool, object_prefixes: tupl
         b.quat = quat
     if xml_frames is not None:
         frames = xml_frames
-    if mounted and not pedestal_collision:
-        g = spec.geom("mount0_pedestal_col")
+    g = spec.geom("mount0_pedestal_col") if not pedestal_collision else None
+    if g is not None:  # (a union scene of several arenas carries the mount when any task does)
         g.contype = 0
         g.conaffinity = 0
     _hide_sites(spec, object_prefixes)
@@ -1395,7 +1535,8 @@ def _info_from_dict(d: dict, scene_xml: str) -> SceneInfo:
              "distractors": ObjectInfo, "parked": ObjectInfo}
     kw = {}
     for f in SceneInfo.__dataclass_fields__:
-        if f not in d and f in ("distractors", "distractor_park", "parked", "parked_pose"):
+        if f not in d and f in ("distractors", "distractor_park", "parked", "parked_pose", "arena_prefix",
+                                "agentview", "dark_lights"):
             continue  # scenes ported before distractor slots (or union scenes) existed have none
         v = d[f]
         if f in kinds:

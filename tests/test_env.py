@@ -553,7 +553,7 @@ def test_union_of_tasks_whose_fixtures_differ():
     randomization it stands them where its task's own scene does, and runs and looks as there."""
     from mjx_envs.scene import build_scene, union_groups, union_scene
 
-    assert (2, 3, 8, 9) in union_groups("libero_10") and (0, 1, 4, 6, 7) in union_groups("libero_10")
+    assert union_groups("libero_10") == (tuple(range(10)),)  # (with the living room and the study)
     tasks = (2, 3, 8, 9)
     (m, infos), rows = union_scene("libero_10", tasks)
     bodies = [p.body for p in infos[0].fixture_placements]
@@ -609,6 +609,81 @@ def test_union_of_tasks_whose_fixtures_differ():
                 sw, ow = fixed.step(sw, np.repeat(act[k], 4, axis=0))
                 so, oo = own.step(so, act[k])
     jax.block_until_ready(so)
+
+
+def _close_images(a: np.ndarray, b: np.ndarray) -> bool:
+    """Two renders of one scene: at most 1% of the pixels (ray-traced edges that a 1e-7 shift of a
+    static geom flips) differ by more than 2 grey levels."""
+    return float(np.mean(np.abs(a.astype(int) - b.astype(int)).max(-1) > 2)) <= 0.01
+
+
+@needs_sources
+def test_union_of_tasks_of_several_arenas():
+    """libero_10's living room (task 0, OnTheGroundPanda), study (5) and kitchen (9, both
+    MountedPanda) in its one union scene: a world stands its task's arena at the origin and the
+    others below the floor, its robot's base where its arena puts it (the mount below the base for
+    task 0), looks through its task's agentview pose under its arena's lights, and runs and looks
+    as in its own scene; a camera, light and background perturbation planned on a task's own scene
+    means the same in the union."""
+    from mjx_envs import perturb as P
+    from mjx_envs.scene import ARENA_PARK_DZ, arena_body, union_scene
+
+    (m, infos), rows = union_scene("libero_10", range(10))
+    tasks = (0, 5, 9)
+    assert [infos[t].robot for t in tasks] == ["OnTheGroundPanda", "MountedPanda", "MountedPanda"]
+    arenas = [int(infos[t].arena_prefix[5:-1] or 0) for t in tasks]  # 'arena<k>_' (the first: '')
+    assert arenas == [0, 2, 1]
+    kw = dict(image_size=32, scene=[(m, infos[t]) for t in tasks], init_states=[rows[t] for t in tasks])
+    ue = mjx_envs.make("libero_10", task=list(tasks), num_worlds=3, randomize_fixtures=False, **kw)
+    su, ou = ue.reset(0, [1, 1, 1])
+
+    def z(st, w, body):
+        return float(st.body_pos[w, m.body(body).id, 2])
+
+    for w, t in enumerate(tasks):
+        for k in range(3):
+            assert (z(su, w, arena_body(k)) == 0.0) == (k == arenas[w])
+            assert k == arenas[w] or z(su, w, arena_body(k)) <= ARENA_PARK_DZ
+        assert (z(su, w, "mount0_base") < -10) == (t == 0)
+    act = np.random.default_rng(1).uniform(-1, 1, (2, 1, 7)).astype(np.float32)
+    owns = {}
+    for w, t in enumerate(tasks):
+        own = owns[t] = mjx_envs.make("libero_10", task=t, num_worlds=1, image_size=32, randomize_fixtures=False)
+        so, oo = own.reset(0, [1])
+        np.testing.assert_allclose(np.asarray(su.perturb.cam_pos[w]), own.targets.cam_pos, atol=1e-6)
+        names = [x.body for x in own.info.objects + own.info.fixtures] + ["robot0_base", "gripper0_right_gripper"]
+        bid = [m.body(n).id for n in names]
+        oid = [own.mj_model.body(n).id for n in names]
+        sw, ow = su, ou
+        for k in range(len(act) + 1):
+            for cam in ("agentview_image", "robot0_eye_in_hand_image"):
+                assert _close_images(ow[cam][w], oo[cam][0]), (t, k, cam)
+            # (worlds of a union scene follow their own scene's to ~1e-5 m over a few steps: more
+            # bodies, other contact order; the living room's earlier union did so as well)
+            np.testing.assert_allclose(np.asarray(sw.data.xpos[w])[bid], np.asarray(so.data.xpos[0])[oid], atol=1e-4)
+            assert bool(sw.goal[w]) == bool(so.goal[0])
+            if k < len(act):
+                sw, ow = ue.step(sw, np.repeat(act[k], 3, axis=0))
+                so, oo = own.step(so, act[k])
+    # perturbations planned on the study task's own scene (its 2 lights; the union holds 7)
+    own = owns[5]
+    rng = np.random.default_rng(3)
+    cam_pos, cam_quat = P.camera_pose(own.targets.cam_pos, own.targets.cam_quat, azimuth_deg=15.0,
+                                      elevation_deg=-5.0, distance_scale=1.1)
+    values = {"background_seed": 7}
+    arrays = {"cam_pos": cam_pos, "cam_quat": cam_quat, **P.light_params(own.targets, 3, rng),
+              **P.background_params(own.targets, values, 3, rng)}
+    item = {"arrays": arrays, "values": values}
+    assert len(own.targets.light_pos) == 2 and len(ue.targets.light_pos) == 7
+    dt = own.params.mx.body_pos.dtype
+    pu = P.stack([{}, item, {}], ue.targets, dt, tasks=list(tasks))
+    po = P.stack([item], own.targets, dt)
+    _, ou = ue.reset(0, [1, 1, 1], perturb=pu)
+    _, oo = own.reset(0, [1], perturb=po)
+    assert _close_images(ou["agentview_image"][1], oo["agentview_image"][0])
+    assert not _close_images(oo["agentview_image"][0], owns[5].reset(0, [1])[1]["agentview_image"][0])
+    with pytest.raises(ValueError, match="needs stack"):
+        P.stack([{}, item, {}], ue.targets, dt)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -764,19 +839,17 @@ def test_layout_shifts_of_tasks_whose_placement_groups_differ_share_an_env():
 
 
 @needs_sources
-def test_union_scene_refuses_incompatible_tasks():
+def test_union_scene_refuses_incompatible_tasks(monkeypatch):
     from mjx_envs.scene import build_union_scene, union_groups, union_incompatibility
     from mjx_envs.tasks import get_task
 
-    with pytest.raises(ValueError, match="arenas differ"):
-        build_union_scene("libero_10", [2, 5])
     with pytest.raises(ValueError, match="two or more distinct"):
         build_union_scene("libero_object", [3, 3])
-    # libero_10's living-room tasks, and its kitchen tasks (a stove in other regions, a cabinet and
-    # a wine rack, a microwave: each parked where a task lacks it); the study's task 5 alone
-    assert union_groups("libero_10") == ((0, 1, 4, 6, 7), (2, 3, 8, 9))
-    p2, p9 = (get_task("libero_10", t).problem() for t in (2, 9))
-    assert union_incompatibility([p2, p9]) is None
+    # all of libero_10: its living room, its kitchen (a stove in other regions, a cabinet and a wine
+    # rack, a microwave: each parked where a task lacks it) and its study in one model
+    assert union_groups("libero_10") == (tuple(range(10)),)
+    p2, p5, p9 = (get_task("libero_10", t).problem() for t in (2, 5, 9))
+    assert union_incompatibility([p2, p9]) is None and union_incompatibility([p2, p5]) is None
     # a fixture some task lacks must be re-placed at reset by the tasks that hold it (its pose per world)
     fixed_mw = dataclasses.replace(p9, init=tuple(a for a in p9.init if a[:2] != ("on", "microwave_1")))
     assert "fixture microwave_1 is missing from some tasks and is not re-placed" in union_incompatibility([p2, fixed_mw])
@@ -784,8 +857,12 @@ def test_union_scene_refuses_incompatible_tasks():
     clash = dataclasses.replace(p9, fixtures=p9.fixtures + (("moka_pot_1", "flat_stove"),))
     assert union_incompatibility([p2, clash]) == ("moka_pot_1 is the object moka_pot in one task and the fixture "
                                                   "flat_stove in another")
-    with pytest.raises(ValueError, match="arenas differ"):
-        build_union_scene("libero_10", [3, 5])
+    from mjx_envs.tasks import Task
+
+    real = Task.problem
+    monkeypatch.setattr(Task, "problem", lambda t: clash if (t.suite, t.task_id) == ("libero_10", 9) else real(t))
+    with pytest.raises(ValueError, match=r"tasks \[2, 9\] cannot share a union scene: moka_pot_1 is the object"):
+        build_union_scene("libero_10", [2, 9])
 
 
 @needs_sources

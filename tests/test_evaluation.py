@@ -235,9 +235,11 @@ def test_too_few_ccd_slots_are_recorded_as_failed_episodes(tmp_path):
 
 
 @needs_sources
-def test_tasks_of_one_scene_run_in_one_env(tmp_path):
+def test_tasks_of_one_scene_run_in_one_env(tmp_path, monkeypatch):
     """libero_goal's tasks share one scene: one env for both tasks (a batch mixes them, each world
-    with its own task, instruction and init state); --no-merge-tasks builds one env per task."""
+    with its own task, instruction and init state); --no-merge-tasks builds one env per task, each
+    after the one before is freed (its device memory, for the next)."""
+    import weakref
     from mjx_envs.tasks import get_task
 
     args = ["--suite", "libero_goal", "--tasks", "0", "7", "--episodes-per-task", "2", "--num-worlds", "3",
@@ -252,9 +254,18 @@ def test_tasks_of_one_scene_run_in_one_env(tmp_path):
         t = get_task("libero_goal", e["task"])
         assert e["task_name"] == t.name and e["instruction"] == t.language
         assert e["steps"] == 2 and not e["success"] and not e["failed"]
+    made, real_make = [], E._make_env
+
+    def make(*a, **k):
+        assert all(r() is None for r in made), "the previous group's env is still alive"
+        env = real_make(*a, **k)
+        made.append(weakref.ref(env))
+        return env
+
+    monkeypatch.setattr(E, "_make_env", make)
     assert main(args + ["--out", str(tmp_path / "s"), "--no-merge-tasks"]) == 0
     tim = json.loads((tmp_path / "s" / "results.json").read_text())["summary"]["timings"]
-    assert [(t["tasks"], t["worlds"]) for t in tim] == [([0], 2), ([7], 2)]
+    assert [(t["tasks"], t["worlds"]) for t in tim] == [([0], 2), ([7], 2)] and len(made) == 2
 
 
 @needs_sources
