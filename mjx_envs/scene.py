@@ -1024,15 +1024,18 @@ def _port_cached(xml: str, out_dir: Path, settings: PortSettings, label: str) ->
     return json.loads(stats_file.read_text())
 
 
-def _scene_folder_spec(scene_dir: str | Path, pedestal_collision: bool):
-    """(spec with the load-time edits, fixture XML frames, SceneInfo) of a ported scene folder."""
+def _scene_folder_spec(scene_dir: str | Path, pedestal_collision: bool, others: Sequence[SceneInfo] = ()):
+    """(spec with the load-time edits, fixture XML frames, SceneInfo) of a ported scene folder.
+    ``others``: a union scene's other tasks' infos (their objects' sites are hidden and their state
+    sites get render twins too: a stove that the first task lacks)."""
     scene_dir = Path(scene_dir)
     d = json.loads((scene_dir / "scene_info.json").read_text())
     info = _info_from_dict(d, str(scene_dir / "scene.xml"))
-    prefixes = tuple(f"{o.name}_" for o in info.objects + info.fixtures + info.distractors + info.parked)
+    every = (info,) + tuple(others)
+    prefixes = tuple(dict.fromkeys(f"{o.name}_" for i in every for o in i.objects + i.fixtures + i.distractors + i.parked))
     spec, frames = _load_spec(scene_dir / "scene.xml", info.fixture_placements, info.robot == "MountedPanda",
                               prefixes, pedestal_collision, xml_frames=d["xml_frames"],
-                              state_sites=tuple(site for _, _, site in info.state_sites))
+                              state_sites=tuple(dict.fromkeys(site for i in every for _, _, site in i.state_sites)))
     return spec, frames, info
 
 
@@ -1364,9 +1367,10 @@ def load_union_scene(scene_dir: str | Path, *, pedestal_collision: bool = True
     f = scene_dir / "union_info.json"
     if not f.exists():
         raise ValueError(f"{scene_dir}: no union_info.json (not a union scene; build it with build_union_scene)")
-    model, _ = load_scene(scene_dir, pedestal_collision=pedestal_collision)
     d = json.loads(f.read_text())
-    return model, tuple(_info_from_dict(i, str(scene_dir / "scene.xml")) for i in d["infos"])
+    infos = tuple(_info_from_dict(i, str(scene_dir / "scene.xml")) for i in d["infos"])
+    spec, frames, _ = _scene_folder_spec(scene_dir, pedestal_collision, others=infos)
+    return _compile(spec, frames), infos
 
 
 def union_dir(bundle: str | Path, suite: str, task_ids: Sequence[int]) -> Path:

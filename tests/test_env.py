@@ -629,6 +629,9 @@ def test_union_of_tasks_of_several_arenas():
     from mjx_envs.scene import ARENA_PARK_DZ, arena_body, union_scene
 
     (m, infos), rows = union_scene("libero_10", range(10))
+    # (loaded from the cache: every task's state site has its render twin, the stove that task 0 lacks too)
+    assert {site for i in infos for _, _, site in i.state_sites} == {"flat_stove_1_burner"}
+    assert m.geom("flat_stove_1_burner_vis").id >= 0
     tasks = (0, 5, 9)
     assert [infos[t].robot for t in tasks] == ["OnTheGroundPanda", "MountedPanda", "MountedPanda"]
     arenas = [int(infos[t].arena_prefix[5:-1] or 0) for t in tasks]  # 'arena<k>_' (the first: '')
