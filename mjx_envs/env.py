@@ -430,9 +430,9 @@ class LiberoEnv:
     every task's objects and fixtures, e.g. all of libero_object's, or all of libero_10's: its living
     room, its kitchen with a stove, a cabinet, a wine rack and a microwave, and its study; a world
     parks the arenas, objects and fixtures its task lacks, out of sight, for the whole episode, and
-    stands its robot and looks and lights as its task's own scene does). The worlds then share one MJX model, one compilation and
-    one render context, and each world runs its own task: its init states, its goal predicates, its
-    instruction (:meth:`instructions`). ``reset(..., tasks=)`` assigns tasks to worlds (default:
+    stands its robot and looks and lights as its task's own scene does). The worlds then share one
+    MJX model, one compilation and one render context, and each world runs its own task: its init
+    states, its goal predicates, its instruction (:meth:`instructions`). ``reset(..., tasks=)`` assigns tasks to worlds (default:
     contiguous blocks, :attr:`world_tasks`). ``scene`` / ``init_states`` are then sequences with one
     entry per task.
     """

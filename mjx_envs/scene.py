@@ -689,7 +689,8 @@ def compose_xml(problem: Problem, distractors: bool = False, parked: Sequence[st
     if arena_zones is None:
         arena_xmls = [_arena(arena, problem)]
     else:
-        arena_xmls = [_arena(a, problem, k, zones=tuple(z)) for k, (a, z) in enumerate(zip(arenas, arena_zones.values()))]
+        arena_xmls = [_arena(a, problem, k, zones=tuple(z))
+                      for k, (a, z) in enumerate(zip(arenas, arena_zones.values()))]
         for k, x in enumerate(arena_xmls[1:], start=1):
             x.find(f"worldbody/body[@name='{arena_body(k)}']").set("pos", _fmt([0, 0, ARENA_PARK_DZ * (k + 1)]))
     mounted = any(a.mounted for a in arenas)
@@ -1032,7 +1033,8 @@ def _scene_folder_spec(scene_dir: str | Path, pedestal_collision: bool, others: 
     d = json.loads((scene_dir / "scene_info.json").read_text())
     info = _info_from_dict(d, str(scene_dir / "scene.xml"))
     every = (info,) + tuple(others)
-    prefixes = tuple(dict.fromkeys(f"{o.name}_" for i in every for o in i.objects + i.fixtures + i.distractors + i.parked))
+    prefixes = tuple(dict.fromkeys(f"{o.name}_" for i in every
+                                   for o in i.objects + i.fixtures + i.distractors + i.parked))
     spec, frames = _load_spec(scene_dir / "scene.xml", info.fixture_placements, info.robot == "MountedPanda",
                               prefixes, pedestal_collision, xml_frames=d["xml_frames"],
                               state_sites=tuple(dict.fromkeys(site for i in every for _, _, site in i.state_sites)))

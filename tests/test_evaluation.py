@@ -498,14 +498,12 @@ def test_jobs_run_tasks_of_one_scene_in_one_worker(tmp_path, monkeypatch, capsys
     args = ["--suite", "all", "--tasks", "0", "1", "3", "--episodes-per-task", "2", "--no-progress", "--jobs", "3"]
     assert main(args + ["--out", str(out)]) == 0
     # libero_spatial's and libero_goal's tasks share their scene; libero_object's, and libero_10's
-    # 0 and 1, a union scene; libero_10's task 3 (KITCHEN_SCENE4) has its own
+    # (the living room's 0 and 1 and the kitchen's 3), a union scene: one worker per suite, the first alone
     lines = started.read_text().splitlines()
-    assert lines[0] == "3"  # libero_10 task 3, alone
-    assert sorted(lines[1:]) == sorted(["libero_spatial:[0, 1, 3]", "libero_goal:[0, 1, 3]",
-                                        "libero_object:[0, 1, 3]", "libero_10:[0, 1]"])
+    assert lines[0] == "libero_spatial:[0, 1, 3]"
+    assert sorted(lines[1:]) == sorted(["libero_goal:[0, 1, 3]", "libero_object:[0, 1, 3]", "libero_10:[0, 1, 3]"])
     assert sorted(p.name for p in (out / "jobs").iterdir()) == [
-        "libero_10_task3", "libero_10_tasks0-1", "libero_goal_tasks0-1-3", "libero_object_tasks0-1-3",
-        "libero_spatial_tasks0-1-3"]
+        "libero_10_tasks0-1-3", "libero_goal_tasks0-1-3", "libero_object_tasks0-1-3", "libero_spatial_tasks0-1-3"]
     keys = [json.loads(line)["key"] for line in (out / "episodes.jsonl").read_text().splitlines()]
     assert len(keys) == len(set(keys)) == 4 * 3 * 2
 

@@ -9,15 +9,15 @@
 #            (ENV_SUITES); contact and constraint buffers from LIBERO's peaks (NACON, NJMAX; mjx_envs/env.py), CCD
 #            slots NACCD (96) per world: at the default (as many as contacts) 2,048 worlds ran out of memory
 #   eval   : bench/eval_throughput.py on the full LIBERO (EVAL_SUITE: all, 2,000 episodes) in one run with
-#            --jobs EVAL_JOBS (4) workers, one per merged env (6; 8 before the sixteenth session, 2026-12-22), EVAL_WORLDS (500) worlds per batch: what
+#            --jobs EVAL_JOBS (4) workers, one per merged env (4, one per suite; 6 before the seventeenth session, 2026-12-23), EVAL_WORLDS (500) worlds per batch: what
 #            `evaluate.py --suite all --jobs 4 --num-worlds 500` costs (its row is written when it ends: keep it to one call);
 #            EVAL_RENDER (always; replan: the cameras only on the steps a policy replanning every 5 reads);
 #            EVAL_NACCD: CCD slots per world (set 96-128 with EVAL_WORLDS of ~2,000 and more); EVAL_CHECK: the
 #            host reads the done flags every K steps (--check-done-every; default every --replan-steps, 5).
 #            A run stopped by the limit still writes its row, with the episodes done and the finished workers
 #   evalm  : bench/eval_throughput.py on all 10 tasks of EVALM_SUITES (libero_object, libero_goal, libero_spatial,
-#            libero_10), tasks of one scene or one union scene merged (one env for each of the first three
-#            suites, three for libero_10: five before the sixteenth session), EVALM_WORLDS (500) worlds per batch, one process per suite;
+#            libero_10), tasks of one scene or one union scene merged (one env per suite; libero_10 three
+#            before the seventeenth session, five before the sixteenth), EVALM_WORLDS (500) worlds per batch, one process per suite;
 #            EVALM_CHECK="1 5": one row per done-check interval (1: the host waits for every step, as before)
 #   plus   : bench/eval_throughput.py --suites libero_plus on the LIBERO-Plus tasks of PLUS_SUITES (libero_spatial)
 #            whose base task is in PLUS_TASKS (0 1 2: 696 of its 2,402, one call's worth), all categories,
