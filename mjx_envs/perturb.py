@@ -125,6 +125,9 @@ class Perturbation:
 # ----------------------------------------------------------------------------------------------
 # what a scene offers to perturb
 # ----------------------------------------------------------------------------------------------
+_LATER_ARENA = re.compile(r"arena\d+_")  # the names of a cross-arena union scene's later arenas
+
+
 def _name(m, kind, i) -> str:
     return mujoco.mj_id2name(m, kind, i) or ""
 
@@ -188,7 +191,6 @@ class Targets:
         # background materials: the floor, the walls and the table top, by geom names of LIBERO's arenas
         # (in a union scene of several arenas, those of the task's own: its names carry its prefix)
         prefix = getattr(info, "arena_prefix", "")
-        other = re.compile(r"arena\d+_")
         roles: dict[str, int] = {}
         for g in range(m.ngeom):
             n, mid = _name(m, mujoco.mjtObj.mjOBJ_GEOM, g), int(m.geom_matid[g])
@@ -198,7 +200,7 @@ class Targets:
                 if not n.startswith(prefix):
                     continue
                 n = n[len(prefix):]
-            elif other.match(n):
+            elif _LATER_ARENA.match(n):
                 continue
             if n == "floor":
                 roles.setdefault("floor", mid)

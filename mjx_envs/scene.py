@@ -194,6 +194,11 @@ def arena_body(k: int) -> str:
     return f"arena{k}"
 
 
+def _arena_park_z(k: int) -> float:
+    """Where the ``k``-th arena of a cross-arena union scene stands when a world parks it."""
+    return ARENA_PARK_DZ * (k + 1)
+
+
 def arena_prefix(k: int) -> str:
     """The name prefix of the ``k``-th arena of a cross-arena union scene ('' for the first)."""
     return "" if k == 0 else f"arena{k}_"
@@ -656,7 +661,7 @@ def _arena_placements(arenas: Sequence[ArenaSpec], own: int, mounted: bool) -> l
     bodies (its own at the origin, the others parked below), the robot's base (its arena's) and, if
     the model carries RethinkMount (``mounted``), the mount (parked below the base for an
     OnTheGroundPanda task)."""
-    out = [_point(arena_body(k), (0.0, 0.0, 0.0 if k == own else ARENA_PARK_DZ * (k + 1)))
+    out = [_point(arena_body(k), (0.0, 0.0, 0.0 if k == own else _arena_park_z(k)))
            for k in range(len(arenas))]
     out.append(_point("robot0_base", robot_base_pos(arenas[own])))
     if mounted:
@@ -692,7 +697,7 @@ def compose_xml(problem: Problem, distractors: bool = False, parked: Sequence[st
         arena_xmls = [_arena(a, problem, k, zones=tuple(z))
                       for k, (a, z) in enumerate(zip(arenas, arena_zones.values()))]
         for k, x in enumerate(arena_xmls[1:], start=1):
-            x.find(f"worldbody/body[@name='{arena_body(k)}']").set("pos", _fmt([0, 0, ARENA_PARK_DZ * (k + 1)]))
+            x.find(f"worldbody/body[@name='{arena_body(k)}']").set("pos", _fmt([0, 0, _arena_park_z(k)]))
     mounted = any(a.mounted for a in arenas)
     robot_xml = _robot(arena, mounted=mounted)
     workspaces = {a.workspace for a in arenas}
@@ -999,7 +1004,7 @@ def build_scene(suite: str, task_id: int, *, settings: PortSettings | None = Non
     stats = _port_cached(xml, out_dir, settings, f"{suite} task {task_id}")
     prefixes = tuple(f"{o.name}_" for o in facts["objects"] + facts["distractors"])
     candidates = tuple(site for o in facts["objects"] if (site := _state_site(o)))
-    model, xml_frames = _load_model(scene_xml, facts["placements"], facts["arena"].mounted, prefixes, True,
+    model, xml_frames = _load_model(scene_xml, facts["placements"], prefixes, True,
                                     state_sites=tuple(name for _, _, name in candidates))
     info = _scene_info(task, problem, model, facts, str(scene_xml), key, stats)
     info_file.write_text(json.dumps(_info_to_dict(info, xml_frames), indent=1))
@@ -1035,8 +1040,8 @@ def _scene_folder_spec(scene_dir: str | Path, pedestal_collision: bool, others: 
     every = (info,) + tuple(others)
     prefixes = tuple(dict.fromkeys(f"{o.name}_" for i in every
                                    for o in i.objects + i.fixtures + i.distractors + i.parked))
-    spec, frames = _load_spec(scene_dir / "scene.xml", info.fixture_placements, info.robot == "MountedPanda",
-                              prefixes, pedestal_collision, xml_frames=d["xml_frames"],
+    spec, frames = _load_spec(scene_dir / "scene.xml", info.fixture_placements, prefixes, pedestal_collision,
+                              xml_frames=d["xml_frames"],
                               state_sites=tuple(dict.fromkeys(site for i in every for _, _, site in i.state_sites)))
     return spec, frames, info
 
@@ -1112,6 +1117,11 @@ def _fixture_regions(problem: Problem) -> dict[str, tuple]:
             if p[0] == "on" and len(p) == 3 and p[1] in fixtures and p[2] in regions}
 
 
+def _workspaces(problems: Sequence[Problem]) -> set[str]:
+    """The workspace fixtures (tables, floor) of the problems' arenas: each arena holds its own."""
+    return {arena_for(p.problem_name).workspace for p in problems}
+
+
 def union_incompatibility(problems: Sequence[Problem]) -> str | None:
     """Why these tasks' objects cannot share one union scene (:func:`build_union_scene`), or None.
     They need one category per object or fixture name (their arenas may differ: each world stands
@@ -1123,7 +1133,7 @@ def union_incompatibility(problems: Sequence[Problem]) -> str | None:
     wine rack, or a microwave). A fixture that every task holds is re-placed in all of them or in
     none. (A goal zone whose name another task's zone of other geometry holds is renamed for its
     task: :func:`union_problem`.)"""
-    workspaces = {arena_for(p.problem_name).workspace for p in problems}
+    workspaces = _workspaces(problems)
     cats: dict[str, tuple[str, str]] = {}
     for p in problems:
         for kind, items in (("object", p.objects), ("fixture", p.fixtures)):
@@ -1204,7 +1214,7 @@ def union_extent(problems: Sequence[Problem]) -> float:
 def union_parked_fixtures(up: Problem, problems: Sequence[Problem]) -> tuple[str, ...]:
     """The fixtures of the union problem ``up`` (:func:`union_problem`) that some of its tasks lack
     (parked in those tasks' worlds), in its fixture order."""
-    workspaces = {arena_for(p.problem_name).workspace for p in problems}
+    workspaces = _workspaces(problems)
     return tuple(n for n, c in up.fixtures if n not in workspaces and c not in workspaces
                  and any((n, c) not in p.fixtures for p in problems))
 
@@ -1246,21 +1256,18 @@ def union_groups(suite: str, bundle: str | Path | None = None) -> tuple[tuple[in
                      for d in sorted(Path(bundle).glob(pre + "*")) if (d / "scene").is_dir())
     ids = [t.task_id for t in get_suite(suite)]
     problems = {t: get_task(suite, t).problem() for t in ids}
-    out = []
-    for g in (ids,):
-        subs: list[list[int]] = []  # greedy: each task joins the first subgroup it is compatible with
-        for t in g:
-            for sub in subs:
-                if union_incompatibility([problems[u] for u in sub + [t]]) is None:
-                    sub.append(t)
-                    break
-            else:
-                subs.append([t])
-        for sub in subs:  # tasks whose scenes differ (tasks of one scene share the scene itself)
-            if len(sub) > 1 and len({(problems[t].problem_name, tuple(sorted(problems[t].objects)),
-                                      tuple(sorted(problems[t].fixtures))) for t in sub}) > 1:
-                out.append(tuple(sub))
-    return tuple(out)
+    subs: list[list[int]] = []  # greedy: each task joins the first subgroup it is compatible with
+    for t in ids:
+        for sub in subs:
+            if union_incompatibility([problems[u] for u in sub + [t]]) is None:
+                sub.append(t)
+                break
+        else:
+            subs.append([t])
+    # tasks whose scenes differ (tasks of one scene share the scene itself)
+    return tuple(tuple(sub) for sub in subs
+                 if len(sub) > 1 and len({(problems[t].problem_name, tuple(sorted(problems[t].objects)),
+                                           tuple(sorted(problems[t].fixtures))) for t in sub}) > 1)
 
 
 def union_slot_categories(problems: Sequence[Problem]) -> tuple[str, ...]:
@@ -1328,7 +1335,7 @@ def build_union_scene(suite: str, task_ids: Sequence[int], *, settings: PortSett
                       for row, p in zip(placements, problems)]
     # the model's own poses: the first task's (its arena at the origin, the others parked)
     defaults = facts["placements"] + ([] if arena_zones is None else _arena_placements(arenas, 0, facts["mounted"]))
-    model, xml_frames = _load_model(scene_xml, defaults, facts["mounted"], prefixes, True,
+    model, xml_frames = _load_model(scene_xml, defaults, prefixes, True,
                                     state_sites=tuple(name for _, _, name in candidates))
     infos = []
     for k, (task, prob) in enumerate(zip(tasks, problems)):
@@ -1447,15 +1454,14 @@ def apply_libero_options(opt) -> None:
     opt.gravity = [0.0, 0.0, -9.81]
 
 
-def _load_model(scene_xml: Path, placements, mounted: bool, object_prefixes: tuple[str, ...],
+def _load_model(scene_xml: Path, placements, object_prefixes: tuple[str, ...],
                 pedestal_collision: bool, xml_frames: dict | None = None, state_sites: tuple[str, ...] = ()):
     """Load and compile with the edits of :func:`_load_spec`. Returns (model, fixture XML frames)."""
-    spec, frames = _load_spec(scene_xml, placements, mounted, object_prefixes, pedestal_collision, xml_frames,
-                              state_sites)
+    spec, frames = _load_spec(scene_xml, placements, object_prefixes, pedestal_collision, xml_frames, state_sites)
     return _compile(spec, frames), frames
 
 
-def _load_spec(scene_xml: Path, placements, mounted: bool, object_prefixes: tuple[str, ...],
+def _load_spec(scene_xml: Path, placements, object_prefixes: tuple[str, ...],
                pedestal_collision: bool, xml_frames: dict | None = None, state_sites: tuple[str, ...] = ()):
     """MjSpec edits applied at every load: LIBERO's options, default fixture poses, robosuite's
     reset-time site hiding, optional pedestal switch, the render twins of ``state_sites``
