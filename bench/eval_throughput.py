@@ -114,6 +114,7 @@ def main(argv=None) -> int:
                          "reads (every --replan-steps; evaluate.py's default for vision policies), or none")
     ap.add_argument("--replan-steps", type=int, default=5, help="evaluate.py --replan-steps (for --render replan)")
     ap.add_argument("--naccdmax-per-world", type=int, default=None, help="evaluate.py --naccdmax-per-world")
+    ap.add_argument("--substep-unroll", type=int, default=1, help="evaluate.py --substep-unroll")
     ap.add_argument("--jobs", type=int, nargs="+", default=[1],
                     help="worker processes (evaluate.py --jobs): rows for each value, same tasks")
     ap.add_argument("--merge", nargs="+", default=["on"], choices=["on", "off"],
@@ -145,7 +146,7 @@ def main(argv=None) -> int:
                          num_worlds=n, policy=args.policy, perturb=args.perturb, image_size=args.image_size,
                          max_steps=args.max_steps, out=out, bundle=args.bundle, render=render, progress=False,
                          replan_steps=args.replan_steps, naccdmax_per_world=args.naccdmax_per_world, jobs=jobs, merge_tasks=merge == "on",
-                         check_done_every=check or None,
+                         check_done_every=check or None, substep_unroll=args.substep_unroll,
                          plus_suites=tuple(args.plus_suites) if plus and args.plus_suites else None,
                          plus_categories=tuple(args.plus_categories) if plus and args.plus_categories else None)
         t0 = time.time()

@@ -2,6 +2,8 @@
 
     python bench/step_profile.py --bundle /tmp/bundle --suite libero_object --worlds 500      # GPU
     python bench/step_profile.py --suite libero_goal --worlds 1 --steps 1 --no-render         # CPU smoke run
+    python bench/step_profile.py --bundle /tmp/bundle --suite libero_spatial --worlds 500 --modes WARP \
+        --substep-unroll 1 5 --harness --trace 3                                             # GPU, the gap
 
 The environment benchmark found a control step's time nearly flat in the number of worlds (97 ms at
 1,024 worlds, 114 ms at 1,536; BENCHMARKS.md). Is the step bound by the sequence of small kernels
@@ -16,6 +18,19 @@ wait action) three ways, each in its own env:
 
 If the kernels' summed time is far below the step's wall time, the step waits on launches and on
 the gaps between dependent kernels; if it is close, the heaviest kernels are where the time goes.
+
+Three more questions, each optional:
+
+- ``--substep-unroll 1 5 25``: each timing again with the control step's 25 substeps unrolled by
+  that factor in its ``lax.scan`` (``OSCConfig.substep_unroll``; 1 is the rolled loop). A rolled loop
+  on the GPU runs as a while loop whose condition the host reads between iterations, each iteration
+  a few FFI calls: unrolling trades compile time for those waits.
+- ``--harness``: the evaluation's own loop (``run_episode``'s body: ``env.step`` with the cameras
+  only on one step in ``--replan`` as a policy replanning that often needs, the on-device tallies,
+  the host reading the done flags once per replan), per control step, against the jitted step alone.
+- ``--trace N``: N steps under ``jax.profiler`` (WARP mode), the trace summarized on the spot: per
+  GPU stream the time busy per control step, and the heaviest ops by name (Warp's kernels and XLA's
+  fusions alike), so that what fills the gap between the kernels' time and the step's wall is named.
 On the CPU (no CUDA graphs, no CUDA activity to time) it times one env in MJX's default mode there
 and prints no kernel table. Prints tables and writes JSON (``--out``) with the device.
 """
@@ -56,12 +71,131 @@ def kernel_table(results, steps: int) -> list[dict]:
     return sorted(rows, key=lambda r: -r["ms_per_step"])
 
 
-def _env(args, graph_mode):
+def _env(args, graph_mode, unroll: int = 1):
     import mjx_envs
+    from mjx_envs.control import OSCConfig
 
     kw = {} if args.naccdmax_per_world is None else {"naccdmax_per_world": args.naccdmax_per_world}
     return mjx_envs.make(args.suite, args.task, num_worlds=args.worlds, image_size=args.image_size,
-                         render=not args.no_render, bundle=args.bundle, warp_graph_mode=graph_mode, **kw)
+                         render=not args.no_render, bundle=args.bundle, warp_graph_mode=graph_mode,
+                         osc_config=OSCConfig(substep_unroll=unroll), **kw)
+
+
+def busy_ms(intervals) -> float:
+    """Total length of the union of ``intervals`` [(start, end), ...] (any unit): the time a stream
+    was busy, overlapping ops counted once."""
+    total, end = 0.0, None
+    for a, b in sorted(intervals):
+        if end is None or a > end:
+            total += b - a
+            end = b
+        elif b > end:
+            total += b - end
+            end = b
+    return total
+
+
+def summarize_trace(events: list[dict], steps: int, top: int = 30) -> dict:
+    """Chrome/perfetto trace events (``ph`` "X" with ``pid``, ``tid``, ``ts``, ``dur`` in us; "M"
+    metadata naming processes and threads) over ``steps`` control steps -> per stream (process /
+    thread) the ms busy per step and op count per step, and the ``top`` heaviest op names overall
+    (ms per step, count per step, the stream they ran on)."""
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    pname, tname = {}, {}
+    for e in events:
+        if e.get("ph") == "M" and e.get("name") in ("process_name", "thread_name"):
+            key = e["pid"] if e["name"] == "process_name" else (e["pid"], e.get("tid"))
+            (pname if e["name"] == "process_name" else tname)[key] = e.get("args", {}).get("name", "")
+    per_stream = collections.defaultdict(list)
+    per_op = collections.defaultdict(lambda: [0.0, 0, ""])
+    for e in events:
+        if e.get("ph") != "X" or "dur" not in e:
+            continue
+        stream = f"{pname.get(e['pid'], e['pid'])} / {tname.get((e['pid'], e.get('tid')), e.get('tid'))}"
+        ts, dur = float(e["ts"]), float(e["dur"])
+        per_stream[stream].append((ts, ts + dur))
+        op = per_op[e.get("name", "?")]
+        op[0] += dur
+        op[1] += 1
+        op[2] = stream
+    streams = sorted(({"stream": k, "busy_ms_per_step": busy_ms(v) / 1e3 / steps, "ops_per_step": len(v) / steps,
+                       "span_ms_per_step": (max(b for _, b in v) - min(a for a, _ in v)) / 1e3 / steps}
+                      for k, v in per_stream.items()), key=lambda r: -r["busy_ms_per_step"])
+    ops = sorted(({"op": k, "ms_per_step": v[0] / 1e3 / steps, "count_per_step": v[1] / steps, "stream": v[2]}
+                  for k, v in per_op.items()), key=lambda r: -r["ms_per_step"])
+    return {"streams": streams, "ops": ops[:top]}
+
+
+def trace_steps(env, steps: int, trace_dir: Path, top: int) -> dict:
+    """``steps`` jitted env steps (after a warm-up) under ``jax.profiler.trace`` with a perfetto
+    trace, summarized by :func:`summarize_trace` (the raw trace stays in ``trace_dir``)."""
+    import glob
+    import gzip
+    import json
+
+    import jax
+
+    from mjx_envs.env import WAIT_ACTION
+
+    n = env.num_worlds
+    state, _ = env.reset(jax.random.PRNGKey(0), np.arange(n) % env.n_init)
+    step = jax.jit(env.step_fn)
+    act = np.tile(np.asarray(WAIT_ACTION, np.float32), (n, 1))
+    state, obs = step(env.params, state, act)
+    jax.block_until_ready(obs)
+    trace_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    with jax.profiler.trace(str(trace_dir), create_perfetto_trace=True):
+        for _ in range(steps):
+            state, obs = step(env.params, state, act)
+        jax.block_until_ready(obs)
+    wall = (time.perf_counter() - t0) / steps
+    files = sorted(glob.glob(str(trace_dir / "**" / "*.trace.json.gz"), recursive=True), key=os.path.getmtime)
+    if not files:
+        return {"wall_s_per_step": wall, "error": f"no perfetto trace under {trace_dir}"}
+    with gzip.open(files[-1], "rt") as f:
+        doc = json.load(f)
+    events = doc["traceEvents"] if isinstance(doc, dict) else doc
+    return {"wall_s_per_step": wall, "trace": files[-1], **summarize_trace(events, steps, top)}
+
+
+def time_harness(env, steps: int, replan: int) -> dict:
+    """The evaluation loop's body per control step (``run_episode``: ``env.step`` rendering only the
+    step before each replan, ``_tally``, the done flags read by the host once per ``replan`` steps),
+    median over ``steps`` steps rounded up to whole replans, after one warm-up replan (both step
+    variants compiled)."""
+    import jax
+
+    from mjx_envs.env import WAIT_ACTION, _tally
+
+    n = env.num_worlds
+    state, obs = env.reset(jax.random.PRNGKey(0), np.arange(n) % env.n_init)
+    act = np.tile(np.asarray(WAIT_ACTION, np.float32), (n, 1))
+    success = jax.numpy.zeros(n, bool)
+    count = jax.numpy.zeros(n, jax.numpy.int32)
+
+    def replan_block():
+        nonlocal state, obs, success, count
+        for j in range(replan):
+            if j == 0:
+                bool(np.asarray(state.done).all())  # the host's done check, once per replan
+            done_before = state.done
+            state, obs = env.step(state, act, render=env.render_images and j == replan - 1)
+            count, success = _tally(done_before, state.goal, count, success)
+
+    t0 = time.perf_counter()
+    replan_block()
+    jax.block_until_ready(count)
+    first = time.perf_counter() - t0
+    walls = []
+    for _ in range(max(1, -(-steps // replan))):
+        t0 = time.perf_counter()
+        replan_block()
+        jax.block_until_ready((count, obs))
+        walls.append((time.perf_counter() - t0) / replan)
+    return {"first_replan_s": first, "step_s": statistics.median(walls), "replan": replan,
+            "failed_worlds": int(np.asarray(state.failed).sum())}
 
 
 def time_step(env, steps: int, timing: bool = False) -> dict:
@@ -120,10 +254,21 @@ def main(argv=None) -> int:
     ap.add_argument("--top", type=int, default=25, help="kernels shown in the table (the JSON has all)")
     ap.add_argument("--modes", nargs="+", default=["WARP", "NONE", "NONE+timing"],
                     choices=["WARP", "NONE", "NONE+timing"], help="GPU: which of the three timings to run")
+    ap.add_argument("--substep-unroll", type=int, nargs="+", default=[1],
+                    help="each timing once per value: the substeps' scan unrolled this many (1: rolled)")
+    ap.add_argument("--harness", action="store_true",
+                    help="also time the evaluation loop's body (env.step, tallies, done checks) per step")
+    ap.add_argument("--replan", type=int, default=5, help="--harness: cameras and done check once per this many steps")
+    ap.add_argument("--trace", type=int, default=0, metavar="N",
+                    help="also N steps under jax.profiler (WARP mode on a GPU), summarized per stream and op")
+    ap.add_argument("--trace-dir", type=Path, default=Path("/tmp/step_profile_trace"))
     ap.add_argument("--out", default="bench/results/step_profile.json")
     args = ap.parse_args(argv)
     if args.worlds < 1 or args.steps < 1:
         ap.error(f"--worlds and --steps must be >= 1, got {args.worlds} and {args.steps}")
+    if min(args.substep_unroll) < 1 or args.replan < 1 or args.trace < 0:
+        ap.error(f"--substep-unroll and --replan must be >= 1 and --trace >= 0, got {args.substep_unroll}, "
+                 f"{args.replan} and {args.trace}")
 
     import jax
 
@@ -136,26 +281,53 @@ def main(argv=None) -> int:
                                                                   for k, v in vars(args).items()}, "modes": {}}
     # on the CPU MJX-warp has no graphs (its default there is JAX's capture): one plain row
     plan = ([(m.split("+")[0], m.endswith("+timing")) for m in args.modes] if gpu else [(None, False)])
-    for mode, timing in plan:
-        env = _env(args, mode)
-        r = time_step(env, args.steps, timing=timing)
-        key = (mode or "default") + (" + kernel timing" if timing else "")
-        report["modes"][key] = r
-        queued = (f"   queued: dispatch {1e3 * r['dispatch_s_per_step']:8.2f} ms, done {1e3 * r['queued_s_per_step']:8.2f} ms"
-                  " a step" if "dispatch_s_per_step" in r else "")
-        print(f"{key:<22} step {1e3 * r['step_s']:9.2f} ms   first (compile) {r['first_step_s']:7.1f} s   "
-              f"failed worlds {r['failed_worlds']}{queued}", flush=True)
+    for unroll in args.substep_unroll:
+        tag = "" if args.substep_unroll == [1] else f" u={unroll}"
+        for mode, timing in plan:
+            env = _env(args, mode, unroll)
+            r = time_step(env, args.steps, timing=timing)
+            key = (mode or "default") + (" + kernel timing" if timing else "") + tag
+            report["modes"][key] = r
+            queued = (f"   queued: dispatch {1e3 * r['dispatch_s_per_step']:8.2f} ms, done {1e3 * r['queued_s_per_step']:8.2f} ms"
+                      " a step" if "dispatch_s_per_step" in r else "")
+            print(f"{key:<28} step {1e3 * r['step_s']:9.2f} ms   first (compile) {r['first_step_s']:7.1f} s   "
+                  f"failed worlds {r['failed_worlds']}{queued}", flush=True)
+            if args.harness and not timing:
+                h = time_harness(env, args.steps, args.replan)
+                report["modes"][f"harness {key}"] = h
+                print(f"{'harness ' + key:<28} step {1e3 * h['step_s']:9.2f} ms   (cameras and done check once per "
+                      f"{args.replan} steps; first replan {h['first_replan_s']:.1f} s)", flush=True)
+            del env
+            save_json(args.out, report)
+    # the traces last: profiling (CUPTI beside Warp's graphs) is the likeliest to fail, after the rows
+    for unroll in args.substep_unroll if args.trace else []:
+        tag = "" if args.substep_unroll == [1] else f" u={unroll}"
+        env = _env(args, "WARP" if gpu else None, unroll)
+        try:
+            t = trace_steps(env, args.trace, args.trace_dir / f"u{unroll}", args.top)
+        except Exception as e:  # noqa: BLE001 - a profiler that cannot run here: keep the rows, say why
+            t = {"wall_s_per_step": float("nan"), "error": f"{type(e).__name__}: {e}"}
+        report[f"trace{tag}"] = t
         del env
+        print(f"\ntrace{tag}: {1e3 * t['wall_s_per_step']:.2f} ms a step under the profiler; "
+              + t.get("error", f"{t['trace']}"))
+        for r in t.get("streams", [])[:12]:
+            print(f"  {r['stream'][:70]:<70} busy {r['busy_ms_per_step']:8.2f} ms  span {r['span_ms_per_step']:8.2f} ms"
+                  f"  {r['ops_per_step']:7.0f} ops a step")
+        for r in t.get("ops", [])[:args.top]:
+            print(f"  {r['op'][:60]:<60} {r['ms_per_step']:8.3f} ms {r['count_per_step']:6.0f}x  {r['stream'][:30]}")
         save_json(args.out, report)
-    timed = report["modes"].get("NONE + kernel timing")
+    # the kernel table: of the first unroll value's timed row
+    tag0 = "" if args.substep_unroll == [1] else f" u={args.substep_unroll[0]}"
+    timed = report["modes"].get("NONE + kernel timing" + tag0)
     if timed is not None:
         ks = timed["kernels"]
         total = sum(k["ms_per_step"] for k in ks)
         report["kernel_ms_per_step"] = total
         print(f"\n{len(ks)} kernels, {sum(k['launches_per_step'] for k in ks):.0f} launches and {total:.2f} ms of "
-              f"kernel time per control step; step wall {1e3 * timed['step_s']:.2f} ms timed"
-              + "".join(f", {1e3 * report['modes'][m]['step_s']:.2f} ms {what}"
-                        for m, what in (("NONE", "untimed"), ("WARP", "with graphs")) if m in report["modes"]))
+              f"kernel time per control step{tag0}; step wall {1e3 * timed['step_s']:.2f} ms timed"
+              + "".join(f", {1e3 * report['modes'][m + tag0]['step_s']:.2f} ms {what}"
+                        for m, what in (("NONE", "untimed"), ("WARP", "with graphs")) if m + tag0 in report["modes"]))
         print(f"{'kernel':<72} {'launches':>9} {'ms/step':>9} {'us/launch':>10} {'share':>7}")
         for k in ks[:args.top]:
             print(f"{k['kernel'][:72]:<72} {k['launches_per_step']:9.0f} {k['ms_per_step']:9.3f} "

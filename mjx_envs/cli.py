@@ -67,6 +67,9 @@ def parser() -> argparse.ArgumentParser:
                     help="CCD slots per world (default: as many as contacts, 512). MJX-warp's convex-collision "
                          "scratch memory scales with num-worlds x this: batches of ~2,000 worlds and more need "
                          "96-128 to fit an 80 GB GPU; a world that needs more slots is recorded as failed")
+    ap.add_argument("--substep-unroll", type=int, default=1,
+                    help="the control step's 25 physics substeps per iteration of their loop (1: a rolled loop; "
+                         "25: none). Speed only, results are the same; more compiles longer")
     ap.add_argument("--no-progress", action="store_true")
     return ap
 
@@ -83,7 +86,7 @@ def main(argv=None) -> int:
         text_cache=args.text_cache, render=args.render, robot_init=args.robot_init, layout=args.layout,
         progress=not args.no_progress, policy_dtype=args.policy_dtype, attention=args.attention,
         layer_unroll=args.layer_unroll, jobs=args.jobs, merge_tasks=not args.no_merge_tasks,
-        naccdmax_per_world=args.naccdmax_per_world)
+        naccdmax_per_world=args.naccdmax_per_world, substep_unroll=args.substep_unroll)
     try:
         E.run_evaluation(cfg)
     except ValueError as e:

@@ -69,6 +69,9 @@ class OSCConfig:
     clip_torques: bool = True
     # Reproduce robosuite's stale first substep after reset (see ``OSCController.libero_reset``).
     first_step_quirk: bool = True
+    # Substeps per iteration of the scan over them (1: a rolled loop). Speed only, the result is
+    # the same: a rolled loop on the GPU may wait on the host between iterations.
+    substep_unroll: int = 1
 
     @property
     def kd(self) -> float:
@@ -373,6 +376,9 @@ class OSCController:
         n, k = self.config.substeps, self.config.obs_substep
         if not 1 <= k <= n:
             raise ValueError("obs_substep must be in 1..substeps")
+        u = self.config.substep_unroll
+        if not isinstance(u, int) or u < 1:
+            raise ValueError(f"substep_unroll must be a positive int, got {u!r}")
         action = jnp.asarray(action)
         # goal from the eef pose at the start of the step (or robosuite's cached reset pose)
         prev = cstate
@@ -390,10 +396,10 @@ class OSCController:
             d, s = carry
             return self._substep(model, d, s, action, tau0, stale & (i == 0)), None
 
-        (data, cstate), _ = jax.lax.scan(body, (data, cstate), jnp.arange(k))
+        (data, cstate), _ = jax.lax.scan(body, (data, cstate), jnp.arange(k), unroll=min(u, k))
         obs_data = data
         if n > k:
-            (data, cstate), _ = jax.lax.scan(body, (data, cstate), jnp.arange(k, n))
+            (data, cstate), _ = jax.lax.scan(body, (data, cstate), jnp.arange(k, n), unroll=min(u, n - k))
         return data, cstate, obs_data
 
 

@@ -134,6 +134,9 @@ class EvalConfig:
     # replan_steps, when the policy call reads its chunk back anyway); the records are the same for any
     # value, 1 makes the host wait for every step before queueing the next
     check_done_every: int | None = None
+    # the control step's substeps per iteration of their scan (OSCConfig.substep_unroll): speed only,
+    # the records are the same for any value (bench/step_profile.py --substep-unroll measures it)
+    substep_unroll: int = 1
 
     def policy_execution(self) -> dict:
         """The set forewam execution overrides, as CheckpointPolicy's keyword arguments."""
@@ -162,6 +165,8 @@ class EvalConfig:
             raise ValueError(f"check_done_every must be >= 1, got {self.check_done_every}")
         if self.naccdmax_per_world is not None and self.naccdmax_per_world < 1:
             raise ValueError(f"--naccdmax-per-world must be >= 1, got {self.naccdmax_per_world}")
+        if not isinstance(self.substep_unroll, int) or self.substep_unroll < 1:
+            raise ValueError(f"--substep-unroll must be an int >= 1, got {self.substep_unroll!r}")
         if self.render not in RENDER_CHOICES:
             raise ValueError(f"--render must be one of {', '.join(RENDER_CHOICES)}, got {self.render!r}")
         if self.render == "never" and self.video:
@@ -416,10 +421,11 @@ def _make_env(cfg: EvalConfig, task_scenes: list[tuple], suite: str, tasks: list
     ``mjx_envs.scene.task_scene(...)`` of ``tasks[k]`` (loaded once per task). ``extra_rows``:
     {task: init rows appended to that task's} (LIBERO-Plus layout tasks' own states)."""
     import mjx_envs
+    from mjx_envs.control import OSCConfig
 
     horizon = (cfg.max_steps or MAX_STEPS[suite]) + cfg.num_wait
     kw = dict(num_worlds=n, image_size=image_size, render=render, horizon=horizon,
-              robot_init_joints=cfg.robot_init == "joints")
+              robot_init_joints=cfg.robot_init == "joints", osc_config=OSCConfig(substep_unroll=cfg.substep_unroll))
     if cfg.naccdmax_per_world is not None:
         kw["naccdmax_per_world"] = cfg.naccdmax_per_world
     rows = [np.concatenate([r, np.stack(extra_rows[t])], axis=0) if extra_rows.get(t) else r

@@ -32,6 +32,34 @@ def test_kernel_table_sums_each_kernel_per_step_heaviest_first():
         sp.kernel_table(res, steps=0)
 
 
+def test_busy_time_counts_overlaps_once():
+    assert sp.busy_ms([]) == 0
+    assert sp.busy_ms([(0, 2), (1, 3), (5, 6), (5.5, 5.8)]) == pytest.approx(4.0)  # [0, 3] and [5, 6]
+    assert sp.busy_ms([(4, 5), (0, 1)]) == pytest.approx(2.0)  # any order
+
+
+def test_trace_summary_per_stream_and_op():
+    """Two steps on two streams named by metadata: busy time per stream (overlap once), op totals."""
+    ev = [{"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/device:GPU:0"}},
+          {"ph": "M", "name": "thread_name", "pid": 1, "tid": 7, "args": {"name": "Stream #7"}},
+          {"ph": "X", "pid": 1, "tid": 7, "name": "fusion_1", "ts": 0, "dur": 1000},
+          {"ph": "X", "pid": 1, "tid": 7, "name": "fusion_1", "ts": 500, "dur": 1000},  # overlaps the first
+          {"ph": "X", "pid": 1, "tid": 7, "name": "warp_kernel", "ts": 4000, "dur": 2000},
+          {"ph": "X", "pid": 2, "tid": 1, "name": "host_op", "ts": 0, "dur": 6000},
+          {"ph": "i", "pid": 1, "tid": 7, "name": "marker", "ts": 10}]
+    t = sp.summarize_trace(ev, steps=2)
+    gpu = next(r for r in t["streams"] if r["stream"] == "/device:GPU:0 / Stream #7")
+    assert gpu["busy_ms_per_step"] == pytest.approx(1.75) and gpu["ops_per_step"] == 1.5
+    assert gpu["span_ms_per_step"] == pytest.approx(3.0)
+    assert t["streams"][0]["stream"] == "2 / 1" and t["streams"][0]["busy_ms_per_step"] == pytest.approx(3.0)
+    ops = {o["op"]: o for o in t["ops"]}
+    assert ops["fusion_1"]["ms_per_step"] == pytest.approx(1.0) and ops["fusion_1"]["count_per_step"] == 1
+    assert ops["warp_kernel"]["stream"] == "/device:GPU:0 / Stream #7" and "marker" not in ops
+    assert [o["op"] for o in sp.summarize_trace(ev, steps=1, top=1)["ops"]] == ["host_op"]
+    with pytest.raises(ValueError, match="steps must be >= 1"):
+        sp.summarize_trace(ev, steps=0)
+
+
 def test_env_refuses_an_unknown_graph_mode():
     with pytest.raises(ValueError, match="warp_graph_mode must be one of WARP, NONE"):
         mjx_envs.make("libero_goal", 0, num_worlds=1, render=False, warp_graph_mode="CUDA")
@@ -49,3 +77,24 @@ def test_step_profile_runs_on_the_cpu(tmp_path):
     assert 0 < row["dispatch_s_per_step"] <= row["queued_s_per_step"]
     with pytest.raises(SystemExit):
         sp.main(["--worlds", "0", "--out", str(out)])
+    with pytest.raises(SystemExit):
+        sp.main(["--substep-unroll", "0", "--out", str(out)])
+
+
+@needs_sources
+def test_step_profile_unroll_harness_and_trace_rows(tmp_path):
+    """--substep-unroll 1 2: one row per factor; --harness: the evaluation loop's body per step;
+    --trace: a profiler trace of the steps, summarized (on the CPU: the host's threads)."""
+    out = tmp_path / "p.json"
+    assert sp.main(["--suite", "libero_goal", "--worlds", "1", "--steps", "2", "--no-render", "--substep-unroll",
+                    "1", "2", "--harness", "--replan", "2", "--trace", "1", "--trace-dir", str(tmp_path / "tr"),
+                    "--out", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    assert set(rep["modes"]) == {"default u=1", "default u=2", "harness default u=1", "harness default u=2"}
+    for k, r in rep["modes"].items():
+        assert r["step_s"] > 0 and r["failed_worlds"] == 0, k
+    assert rep["modes"]["harness default u=2"]["replan"] == 2
+    for tag in ("trace u=1", "trace u=2"):
+        t = rep[tag]
+        assert t["wall_s_per_step"] > 0 and "error" not in t, t
+        assert t["streams"] and t["ops"] and all(r["busy_ms_per_step"] >= 0 for r in t["streams"])

@@ -993,6 +993,31 @@ def test_overflow_flag_fails_world(env, rollout):
 
 
 @needs_sources
+def test_unrolled_substeps_step_as_the_rolled_loop(rollout):
+    """OSCConfig.substep_unroll changes only how the 25 substeps are looped (5: the 24 before the
+    observation in iterations of 5 with a remainder, then 1): the state and obs after a step are
+    those of the rolled loop (the rollout fixture's first step, the same action) to float rounding.
+    A bad factor is refused when the step is traced."""
+    from mjx_envs.control import OSCConfig
+
+    env5 = mjx_envs.make("libero_goal", task=0, num_worlds=N, image_size=64, render=False,
+                         osc_config=OSCConfig(substep_unroll=5))
+    s0, _ = env5.reset(jax.random.PRNGKey(0), [0, 3])
+    s, o = env5.step(s0, rollout["act"])
+    sa, oa = rollout["sa"], rollout["oa"]
+    np.testing.assert_allclose(np.asarray(s.data.qpos), np.asarray(sa.data.qpos), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(s.data.qvel), np.asarray(sa.data.qvel), atol=1e-4)
+    for k in ("robot0_eef_pos", "robot0_joint_pos", "robot0_gripper_qpos"):
+        np.testing.assert_allclose(np.asarray(o[k]), np.asarray(oa[k]), atol=1e-6, err_msg=k)
+    for bad in (0, 2.0):
+        env_bad = mjx_envs.make("libero_goal", task=0, num_worlds=N, image_size=64, render=False,
+                                osc_config=OSCConfig(substep_unroll=bad))
+        sb, _ = env_bad.reset(jax.random.PRNGKey(0), [0, 3])
+        with pytest.raises(ValueError, match="substep_unroll must be a positive int"):
+            env_bad.step(sb, rollout["act"])
+
+
+@needs_sources
 def test_too_few_ccd_slots_fail_the_worlds(env, rollout):
     """naccdmax_per_world reaches MJX-warp: with one CCD slot per world the convex narrowphase
     overflows (libero_goal's scene has tens of convex candidate pairs per world) and every world is

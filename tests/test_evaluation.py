@@ -83,6 +83,7 @@ def test_evaluate_layout_axis_adds_objects(tmp_path, capsys):
     (["--layer-unroll", "30"], "--layer-unroll apply to forewam:CKPT policies only"),
     (["--policy-dtype", "float16"], "invalid choice"),
     (["--naccdmax-per-world", "0"], "--naccdmax-per-world must be >= 1"),
+    (["--substep-unroll", "0"], "--substep-unroll must be an int >= 1"),
     (["--render", "sometimes"], "invalid choice"),
     (["--policy", "forewam:/nonexistent", "--layer-unroll", "0"], "--layer-unroll must be >= 1"),
 ])
