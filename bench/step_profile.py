@@ -140,7 +140,7 @@ def trace_steps(env, steps: int, trace_dir: Path, top: int) -> dict:
 
     n = env.num_worlds
     state, _ = env.reset(jax.random.PRNGKey(0), np.arange(n) % env.n_init)
-    step = jax.jit(env.step_fn)
+    step = _jit_step(env)
     act = np.tile(np.asarray(WAIT_ACTION, np.float32), (n, 1))
     state, obs = step(env.params, state, act)
     jax.block_until_ready(obs)
@@ -198,6 +198,15 @@ def time_harness(env, steps: int, replan: int) -> dict:
             "failed_worlds": int(np.asarray(state.failed).sum())}
 
 
+def _jit_step(env):
+    """One jitted ``env.step_fn`` per env, so that the timings and the trace share its compile."""
+    import jax
+
+    if getattr(env, "_profile_step", None) is None:
+        env._profile_step = jax.jit(env.step_fn)
+    return env._profile_step
+
+
 def time_step(env, steps: int, timing: bool = False) -> dict:
     """Median wall seconds of ``steps`` jitted env steps after one warm-up (compile) step; with
     ``timing``, also Warp's kernel activity over those steps (``kernels``)."""
@@ -207,7 +216,7 @@ def time_step(env, steps: int, timing: bool = False) -> dict:
 
     n = env.num_worlds
     state, obs = env.reset(jax.random.PRNGKey(0), np.arange(n) % env.n_init)
-    step = jax.jit(env.step_fn)
+    step = _jit_step(env)
     act = np.tile(np.asarray(WAIT_ACTION, np.float32), (n, 1))
     t0 = time.perf_counter()
     state, obs = step(env.params, state, act)
@@ -239,6 +248,23 @@ def time_step(env, steps: int, timing: bool = False) -> dict:
     if timing:
         out["kernels"] = kernel_table(wp.timing_end(), steps)
     return out
+
+
+def _trace_row(report: dict, env, args, unroll: int, tag: str) -> None:
+    """--trace: the env's steps under the profiler into ``report["trace" + tag]``, and printed."""
+    try:
+        t = trace_steps(env, args.trace, args.trace_dir / f"u{unroll}", args.top)
+    except Exception as e:  # noqa: BLE001 - a profiler that cannot run here: keep the rows, say why
+        t = {"wall_s_per_step": float("nan"), "error": f"{type(e).__name__}: {e}"}
+    report[f"trace{tag}"] = t
+    print(f"\ntrace{tag}: {1e3 * t['wall_s_per_step']:.2f} ms a step under the profiler; "
+          + t.get("error", f"{t.get('trace')}"))
+    for r in t.get("streams", [])[:12]:
+        print(f"  {r['stream'][:70]:<70} busy {r['busy_ms_per_step']:8.2f} ms  span {r['span_ms_per_step']:8.2f} ms"
+              f"  {r['ops_per_step']:7.0f} ops a step")
+    for r in t.get("ops", [])[:args.top]:
+        print(f"  {r['op'][:60]:<60} {r['ms_per_step']:8.3f} ms {r['count_per_step']:6.0f}x  {r['stream'][:30]}")
+    print(flush=True)
 
 
 def main(argv=None) -> int:
@@ -297,26 +323,10 @@ def main(argv=None) -> int:
                 report["modes"][f"harness {key}"] = h
                 print(f"{'harness ' + key:<28} step {1e3 * h['step_s']:9.2f} ms   (cameras and done check once per "
                       f"{args.replan} steps; first replan {h['first_replan_s']:.1f} s)", flush=True)
+            if args.trace and mode in ("WARP", None) and not timing:
+                _trace_row(report, env, args, unroll, tag)
             del env
             save_json(args.out, report)
-    # the traces last: profiling (CUPTI beside Warp's graphs) is the likeliest to fail, after the rows
-    for unroll in args.substep_unroll if args.trace else []:
-        tag = "" if args.substep_unroll == [1] else f" u={unroll}"
-        env = _env(args, "WARP" if gpu else None, unroll)
-        try:
-            t = trace_steps(env, args.trace, args.trace_dir / f"u{unroll}", args.top)
-        except Exception as e:  # noqa: BLE001 - a profiler that cannot run here: keep the rows, say why
-            t = {"wall_s_per_step": float("nan"), "error": f"{type(e).__name__}: {e}"}
-        report[f"trace{tag}"] = t
-        del env
-        print(f"\ntrace{tag}: {1e3 * t['wall_s_per_step']:.2f} ms a step under the profiler; "
-              + t.get("error", f"{t['trace']}"))
-        for r in t.get("streams", [])[:12]:
-            print(f"  {r['stream'][:70]:<70} busy {r['busy_ms_per_step']:8.2f} ms  span {r['span_ms_per_step']:8.2f} ms"
-                  f"  {r['ops_per_step']:7.0f} ops a step")
-        for r in t.get("ops", [])[:args.top]:
-            print(f"  {r['op'][:60]:<60} {r['ms_per_step']:8.3f} ms {r['count_per_step']:6.0f}x  {r['stream'][:30]}")
-        save_json(args.out, report)
     # the kernel table: of the first unroll value's timed row
     tag0 = "" if args.substep_unroll == [1] else f" u={args.substep_unroll[0]}"
     timed = report["modes"].get("NONE + kernel timing" + tag0)
