@@ -115,6 +115,7 @@ def main(argv=None) -> int:
     ap.add_argument("--replan-steps", type=int, default=5, help="evaluate.py --replan-steps (for --render replan)")
     ap.add_argument("--naccdmax-per-world", type=int, default=None, help="evaluate.py --naccdmax-per-world")
     ap.add_argument("--substep-unroll", type=int, default=1, help="evaluate.py --substep-unroll")
+    ap.add_argument("--warp-graph-mode", default=None, help="evaluate.py --warp-graph-mode")
     ap.add_argument("--jobs", type=int, nargs="+", default=[1],
                     help="worker processes (evaluate.py --jobs): rows for each value, same tasks")
     ap.add_argument("--merge", nargs="+", default=["on"], choices=["on", "off"],
@@ -147,6 +148,7 @@ def main(argv=None) -> int:
                          max_steps=args.max_steps, out=out, bundle=args.bundle, render=render, progress=False,
                          replan_steps=args.replan_steps, naccdmax_per_world=args.naccdmax_per_world, jobs=jobs, merge_tasks=merge == "on",
                          check_done_every=check or None, substep_unroll=args.substep_unroll,
+                         warp_graph_mode=args.warp_graph_mode,
                          plus_suites=tuple(args.plus_suites) if plus and args.plus_suites else None,
                          plus_categories=tuple(args.plus_categories) if plus and args.plus_categories else None)
         t0 = time.time()

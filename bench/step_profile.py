@@ -124,7 +124,10 @@ def summarize_trace(events: list[dict], steps: int, top: int = 30) -> dict:
                       for k, v in per_stream.items()), key=lambda r: -r["busy_ms_per_step"])
     ops = sorted(({"op": k, "ms_per_step": v[0] / 1e3 / steps, "count_per_step": v[1] / steps, "stream": v[2]}
                   for k, v in per_op.items()), key=lambda r: -r["ms_per_step"])
-    return {"streams": streams, "ops": ops[:top]}
+    # Warp graph captures on the host (MJX-warp's WARP mode captures anew when a call's buffer
+    # addresses are new): each one runs its kernels eagerly from Python, the step's host cost
+    captures = sum(1 for e in events if e.get("ph") == "X" and "capture_begin" in e.get("name", ""))
+    return {"streams": streams, "ops": ops[:top], "captures_per_step": captures / steps}
 
 
 def trace_steps(env, steps: int, trace_dir: Path, top: int) -> dict:
@@ -257,8 +260,8 @@ def _trace_row(report: dict, env, args, unroll: int, tag: str) -> None:
     except Exception as e:  # noqa: BLE001 - a profiler that cannot run here: keep the rows, say why
         t = {"wall_s_per_step": float("nan"), "error": f"{type(e).__name__}: {e}"}
     report[f"trace{tag}"] = t
-    print(f"\ntrace{tag}: {1e3 * t['wall_s_per_step']:.2f} ms a step under the profiler; "
-          + t.get("error", f"{t.get('trace')}"))
+    print(f"\ntrace{tag}: {1e3 * t['wall_s_per_step']:.2f} ms a step under the profiler, "
+          f"{t.get('captures_per_step', float('nan')):.1f} Warp graph captures a step; " + t.get("error", f"{t.get('trace')}"))
     for r in t.get("streams", [])[:12]:
         print(f"  {r['stream'][:70]:<70} busy {r['busy_ms_per_step']:8.2f} ms  span {r['span_ms_per_step']:8.2f} ms"
               f"  {r['ops_per_step']:7.0f} ops a step")
@@ -279,7 +282,9 @@ def main(argv=None) -> int:
     ap.add_argument("--naccdmax-per-world", type=int, default=None, help="CCD slots per world (mjx_envs/env.py)")
     ap.add_argument("--top", type=int, default=25, help="kernels shown in the table (the JSON has all)")
     ap.add_argument("--modes", nargs="+", default=["WARP", "NONE", "NONE+timing"],
-                    choices=["WARP", "NONE", "NONE+timing"], help="GPU: which of the three timings to run")
+                    choices=["WARP", "NONE", "NONE+timing", "WARP_STAGED", "WARP_STAGED_EX"],
+                    help="GPU: which timings to run (the staged modes: one graph per call site, inputs copied "
+                         "into staging buffers, against WARP's graph per buffer addresses)")
     ap.add_argument("--substep-unroll", type=int, nargs="+", default=[1],
                     help="each timing once per value: the substeps' scan unrolled this many (1: rolled)")
     ap.add_argument("--harness", action="store_true",
@@ -297,6 +302,8 @@ def main(argv=None) -> int:
                  f"{args.replan} and {args.trace}")
 
     import jax
+
+    from mjx_envs.env import release_warp_graphs
 
     dev = jax.devices()[0]
     device = f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
@@ -323,9 +330,14 @@ def main(argv=None) -> int:
                 report["modes"][f"harness {key}"] = h
                 print(f"{'harness ' + key:<28} step {1e3 * h['step_s']:9.2f} ms   (cameras and done check once per "
                       f"{args.replan} steps; first replan {h['first_replan_s']:.1f} s)", flush=True)
-            if args.trace and mode in ("WARP", None) and not timing:
+            if args.trace and mode in ("WARP", None) and not timing:  # the profiler's trace of WARP
                 _trace_row(report, env, args, unroll, tag)
             del env
+            # the graphs MJX-warp captured for this env: as many as call sites when each call site's
+            # buffers keep their addresses, more when calls capture anew (and their memory with them)
+            r["warp_graphs_released"] = release_warp_graphs()
+            if gpu:
+                print(f"{'':<28} {r['warp_graphs_released']} Warp graphs held after its steps", flush=True)
             save_json(args.out, report)
     # the kernel table: of the first unroll value's timed row
     tag0 = "" if args.substep_unroll == [1] else f" u={args.substep_unroll[0]}"

@@ -70,6 +70,10 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--substep-unroll", type=int, default=1,
                     help="the control step's 25 physics substeps per iteration of their loop (1: a rolled loop; "
                          "25: none). Speed only, results are the same; more compiles longer")
+    ap.add_argument("--warp-graph-mode", default=None,
+                    help="how MJX-warp replays its kernels on a GPU: WARP (MJX's default: a CUDA graph per call "
+                         "site and buffer addresses), WARP_STAGED or WARP_STAGED_EX (one graph per call site, "
+                         "inputs copied into staging buffers), NONE (every kernel launched). Speed and memory only")
     ap.add_argument("--no-progress", action="store_true")
     return ap
 
@@ -86,7 +90,8 @@ def main(argv=None) -> int:
         text_cache=args.text_cache, render=args.render, robot_init=args.robot_init, layout=args.layout,
         progress=not args.no_progress, policy_dtype=args.policy_dtype, attention=args.attention,
         layer_unroll=args.layer_unroll, jobs=args.jobs, merge_tasks=not args.no_merge_tasks,
-        naccdmax_per_world=args.naccdmax_per_world, substep_unroll=args.substep_unroll)
+        naccdmax_per_world=args.naccdmax_per_world, substep_unroll=args.substep_unroll,
+        warp_graph_mode=args.warp_graph_mode)
     try:
         E.run_evaluation(cfg)
     except ValueError as e:

@@ -136,6 +136,7 @@ from mjx_envs.scene import POLICY_CAMERAS, PortSettings, build_scene, fixture_pl
 from mjx_envs.tasks import MAX_STEPS, get_task
 
 __all__ = ["LiberoEnv", "State", "EnvParams", "make", "scene_signature", "EpisodeProtocol", "run_episode",
+           "release_warp_graphs",
            "quat2axisangle", "NACONMAX_PER_WORLD", "NJMAX_PER_WORLD", "NUM_WAIT_STEPS", "WAIT_ACTION", "srgb_textures_to_linear"]
 
 NACONMAX_PER_WORLD = 512
@@ -1062,6 +1063,44 @@ def make(suite: str, task: int | Sequence[int] = 0, num_worlds: int = 1, image_s
     several task ids of one scene. ValueError for an unknown suite or task id, or tasks whose
     scenes differ."""
     return LiberoEnv(suite, task, num_worlds, image_size, render, **kwargs)
+
+
+def release_warp_graphs() -> int:
+    """Drop the CUDA graphs that MJX-warp's FFI callables hold, and the device memory their captures
+    reserve; returns how many were dropped. Call it once an env is done with (the evaluation does
+    after each env), not between steps: a live env's next call captures its graph again.
+
+    Why: MJX-warp registers one Warp callable per kernel entry point (kinematics, com_pos, step, the
+    renderer) in a module-level registry that outlives every env. In its default graph mode (WARP) a
+    callable keeps up to 32 graphs, one per set of buffer addresses it was called with, and a call
+    whose inputs or outputs are the jitted step's own arguments or results sees new addresses every
+    step, so it captures anew and the cache fills (2026-12-24, H100 trace: 8 captures per control
+    step). Each captured mjwarp.step holds its scratch (the convex narrowphase's EPA buffers alone
+    556 MB at 500 worlds), so these graphs outlive their env and the next env in the same process
+    ran out of device memory. A no-op on the CPU (no captures) or with an MJX without the registry."""
+    try:
+        from mujoco.mjx.warp import ffi as mjxw_ffi
+    except ImportError:  # MJX without its warp backend
+        return 0
+    registry = getattr(mjxw_ffi, "_JAX_CALLABLE_VARIADIC_TUPLE_REGISTRY", None) or {}
+    lock = getattr(mjxw_ffi, "_JAX_CALLABLE_VARIADIC_TUPLE_REGISTRY_LOCK", None)
+    dropped = 0
+    if lock is not None:
+        lock.acquire()
+    try:
+        for fn in list(registry.values()):
+            captures = getattr(fn, "captures", None)  # WARP mode: an LRU of graphs by buffer address
+            if captures:
+                dropped += len(captures)
+                captures.clear()
+            for desc in getattr(fn, "call_descriptors", {}).values():  # the staged modes: one per call site
+                if getattr(desc, "capture", None) is not None:
+                    desc.capture = None
+                    dropped += 1
+    finally:
+        if lock is not None:
+            lock.release()
+    return dropped
 
 
 # ----------------------------------------------------------------------------------------------

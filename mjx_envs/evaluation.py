@@ -78,7 +78,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from mjx_envs import perturb as P
-from mjx_envs.env import NUM_WAIT_STEPS, EpisodeProtocol, run_episode
+from mjx_envs.env import NUM_WAIT_STEPS, WARP_GRAPH_MODES, EpisodeProtocol, release_warp_graphs, run_episode
 from mjx_envs.tasks import MAX_STEPS, get_suite, get_task
 from mjx_envs.workers import run_first_alone, write_json_atomic
 
@@ -137,6 +137,9 @@ class EvalConfig:
     # the control step's substeps per iteration of their scan (OSCConfig.substep_unroll): speed only,
     # the records are the same for any value (bench/step_profile.py --substep-unroll measures it)
     substep_unroll: int = 1
+    # how MJX-warp replays its kernels on a GPU (mjx_envs.env.WARP_GRAPH_MODES; None: MJX's default,
+    # WARP). Speed and memory only: the records are the same
+    warp_graph_mode: str | None = None
 
     def policy_execution(self) -> dict:
         """The set forewam execution overrides, as CheckpointPolicy's keyword arguments."""
@@ -165,6 +168,8 @@ class EvalConfig:
             raise ValueError(f"check_done_every must be >= 1, got {self.check_done_every}")
         if self.naccdmax_per_world is not None and self.naccdmax_per_world < 1:
             raise ValueError(f"--naccdmax-per-world must be >= 1, got {self.naccdmax_per_world}")
+        if self.warp_graph_mode is not None and self.warp_graph_mode not in WARP_GRAPH_MODES:
+            raise ValueError(f"--warp-graph-mode must be one of {', '.join(WARP_GRAPH_MODES)}, got {self.warp_graph_mode!r}")
         if not isinstance(self.substep_unroll, int) or self.substep_unroll < 1:
             raise ValueError(f"--substep-unroll must be an int >= 1, got {self.substep_unroll!r}")
         if self.render not in RENDER_CHOICES:
@@ -428,6 +433,8 @@ def _make_env(cfg: EvalConfig, task_scenes: list[tuple], suite: str, tasks: list
               robot_init_joints=cfg.robot_init == "joints", osc_config=OSCConfig(substep_unroll=cfg.substep_unroll))
     if cfg.naccdmax_per_world is not None:
         kw["naccdmax_per_world"] = cfg.naccdmax_per_world
+    if cfg.warp_graph_mode is not None:
+        kw["warp_graph_mode"] = cfg.warp_graph_mode
     rows = [np.concatenate([r, np.stack(extra_rows[t])], axis=0) if extra_rows.get(t) else r
             for t, (_, r) in zip(tasks, task_scenes)]
     if len(tasks) > 1:
@@ -991,8 +998,11 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
             # free the env's device memory (MJX-warp buffers, the render context) before the next
             # group builds its own: it sits in reference cycles (its jitted methods), and JAX's and
             # Warp's pools reuse only what was freed (2026-12-23, H100: libero_goal's 500-world env
-            # ran out of memory after libero_spatial's in one process)
+            # ran out of memory after libero_spatial's in one process). gc alone did not do it
+            # (2026-12-24, the same OOM): MJX-warp's callables keep their captured CUDA graphs, with
+            # the scratch memory they reserve, in a registry that outlives the env
             del env
+            release_warp_graphs()
             gc.collect()
             for t in tasks:
                 scenes.pop((suite, t, dist), None)

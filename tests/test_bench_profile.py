@@ -46,7 +46,8 @@ def test_trace_summary_per_stream_and_op():
           {"ph": "X", "pid": 1, "tid": 7, "name": "fusion_1", "ts": 500, "dur": 1000},  # overlaps the first
           {"ph": "X", "pid": 1, "tid": 7, "name": "warp_kernel", "ts": 4000, "dur": 2000},
           {"ph": "X", "pid": 2, "tid": 1, "name": "host_op", "ts": 0, "dur": 6000},
-          {"ph": "i", "pid": 1, "tid": 7, "name": "marker", "ts": 10}]
+          {"ph": "i", "pid": 1, "tid": 7, "name": "marker", "ts": 10},
+          {"ph": "X", "pid": 2, "tid": 1, "name": "$context.py:13501 capture_begin", "ts": 10, "dur": 0}]
     t = sp.summarize_trace(ev, steps=2)
     gpu = next(r for r in t["streams"] if r["stream"] == "/device:GPU:0 / Stream #7")
     assert gpu["busy_ms_per_step"] == pytest.approx(1.75) and gpu["ops_per_step"] == 1.5
@@ -55,6 +56,7 @@ def test_trace_summary_per_stream_and_op():
     ops = {o["op"]: o for o in t["ops"]}
     assert ops["fusion_1"]["ms_per_step"] == pytest.approx(1.0) and ops["fusion_1"]["count_per_step"] == 1
     assert ops["warp_kernel"]["stream"] == "/device:GPU:0 / Stream #7" and "marker" not in ops
+    assert t["captures_per_step"] == 0.5  # one Warp graph capture over the two steps
     assert [o["op"] for o in sp.summarize_trace(ev, steps=1, top=1)["ops"]] == ["host_op"]
     with pytest.raises(ValueError, match="steps must be >= 1"):
         sp.summarize_trace(ev, steps=0)
@@ -94,7 +96,9 @@ def test_step_profile_unroll_harness_and_trace_rows(tmp_path):
     for k, r in rep["modes"].items():
         assert r["step_s"] > 0 and r["failed_worlds"] == 0, k
     assert rep["modes"]["harness default u=2"]["replan"] == 2
+    assert rep["modes"]["default u=1"]["warp_graphs_released"] == 0  # the CPU captures no graphs
     for tag in ("trace u=1", "trace u=2"):
         t = rep[tag]
         assert t["wall_s_per_step"] > 0 and "error" not in t, t
         assert t["streams"] and t["ops"] and all(r["busy_ms_per_step"] >= 0 for r in t["streams"])
+        assert t["captures_per_step"] == 0

@@ -992,6 +992,24 @@ def test_overflow_flag_fails_world(env, rollout):
     assert not np.any(s3.failed)
 
 
+def test_release_warp_graphs_drops_every_callables_captures(monkeypatch):
+    """release_warp_graphs empties each registered MJX-warp callable's graph LRU (WARP mode) and
+    its call sites' staged captures, and counts them; with nothing captured it drops nothing."""
+    import collections
+    from types import SimpleNamespace
+
+    from mujoco.mjx.warp import ffi as mjxw_ffi
+
+    lru = collections.OrderedDict(a=object(), b=object())
+    staged = {1: SimpleNamespace(capture=object()), 2: SimpleNamespace(capture=None)}
+    fake = {"k1": SimpleNamespace(captures=lru, call_descriptors={}),
+            "k2": SimpleNamespace(captures=collections.OrderedDict(), call_descriptors=staged)}
+    monkeypatch.setattr(mjxw_ffi, "_JAX_CALLABLE_VARIADIC_TUPLE_REGISTRY", fake)
+    assert mjx_envs.env.release_warp_graphs() == 3
+    assert not lru and staged[1].capture is None and staged[2].capture is None
+    assert mjx_envs.env.release_warp_graphs() == 0
+
+
 @needs_sources
 def test_unrolled_substeps_step_as_the_rolled_loop(rollout):
     """OSCConfig.substep_unroll changes only how the 25 substeps are looped (5: the 24 before the

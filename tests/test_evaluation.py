@@ -84,6 +84,7 @@ def test_evaluate_layout_axis_adds_objects(tmp_path, capsys):
     (["--policy-dtype", "float16"], "invalid choice"),
     (["--naccdmax-per-world", "0"], "--naccdmax-per-world must be >= 1"),
     (["--substep-unroll", "0"], "--substep-unroll must be an int >= 1"),
+    (["--warp-graph-mode", "CUDA"], "--warp-graph-mode must be one of WARP, NONE"),
     (["--render", "sometimes"], "invalid choice"),
     (["--policy", "forewam:/nonexistent", "--layer-unroll", "0"], "--layer-unroll must be >= 1"),
 ])
@@ -223,16 +224,37 @@ def test_a_vision_policy_gets_images_on_every_call(tmp_path, render):
     assert [(e["steps"], e["success"], e["failed"]) for e in eps] == [(5, False, False)] * 2
 
 
+def test_env_options_reach_the_env(monkeypatch):
+    """The speed options (substep unroll, MJX-warp's graph mode, CCD slots) are what the env is made
+    with; unset, the env gets MJX's defaults."""
+    import mjx_envs
+
+    seen = []
+    monkeypatch.setattr(mjx_envs, "make", lambda *a, **kw: seen.append(kw) or "env")
+    rows = [("scene", np.zeros((2, 5)))]
+    cfg = E.EvalConfig(suite="libero_goal", substep_unroll=3, warp_graph_mode="WARP_STAGED_EX", naccdmax_per_world=64)
+    assert E._make_env(cfg, rows, "libero_goal", [0], 4, {}, 32) == "env"
+    kw = seen[-1]
+    assert kw["osc_config"].substep_unroll == 3 and kw["warp_graph_mode"] == "WARP_STAGED_EX"
+    assert kw["naccdmax_per_world"] == 64 and kw["num_worlds"] == 4
+    E._make_env(E.EvalConfig(suite="libero_goal"), rows, "libero_goal", [0], 4, {}, 32)
+    assert "warp_graph_mode" not in seen[-1] and seen[-1]["osc_config"].substep_unroll == 1
+
+
 @needs_sources
-def test_too_few_ccd_slots_are_recorded_as_failed_episodes(tmp_path):
+def test_too_few_ccd_slots_are_recorded_as_failed_episodes(tmp_path, monkeypatch):
     """--naccdmax-per-world reaches the env: one slot per world overflows libero_goal's convex
-    narrowphase, and every episode is recorded as failed with the reason, not as a plain miss."""
+    narrowphase, and every episode is recorded as failed with the reason, not as a plain miss.
+    The env's Warp graphs are released once it is done with (one env: once)."""
+    released = []
+    monkeypatch.setattr(E, "release_warp_graphs", lambda: released.append(1) or 0)
     assert main(["--suite", "libero_goal", "--tasks", "0", "--episodes-per-task", "2", "--num-worlds", "2",
                  "--max-steps", "2", "--wait-steps", "1", "--no-progress", "--policy", "zero", "--render", "never",
                  "--naccdmax-per-world", "1", "--out", str(tmp_path / "o")]) == 0
     eps = json.loads((tmp_path / "o" / "results.json").read_text())["episodes"]
     assert len(eps) == 2 and all(e["failed"] and not e["success"] for e in eps)
     assert all(e["reason"].startswith("unstable") for e in eps)
+    assert released == [1]
 
 
 @needs_sources
