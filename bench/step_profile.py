@@ -130,7 +130,7 @@ def summarize_trace(events: list[dict], steps: int, top: int = 30) -> dict:
     return {"streams": streams, "ops": ops[:top], "captures_per_step": captures / steps}
 
 
-def trace_steps(env, steps: int, trace_dir: Path, top: int) -> dict:
+def trace_steps(env, steps: int, trace_dir: Path, top: int, donate: bool = False) -> dict:
     """``steps`` jitted env steps (after a warm-up) under ``jax.profiler.trace`` with a perfetto
     trace, summarized by :func:`summarize_trace` (the raw trace stays in ``trace_dir``)."""
     import glob
@@ -143,7 +143,7 @@ def trace_steps(env, steps: int, trace_dir: Path, top: int) -> dict:
 
     n = env.num_worlds
     state, _ = env.reset(jax.random.PRNGKey(0), np.arange(n) % env.n_init)
-    step = _jit_step(env)
+    step = _jit_step(env, donate)
     act = np.tile(np.asarray(WAIT_ACTION, np.float32), (n, 1))
     state, obs = step(env.params, state, act)
     jax.block_until_ready(obs)
@@ -201,25 +201,30 @@ def time_harness(env, steps: int, replan: int) -> dict:
             "failed_worlds": int(np.asarray(state.failed).sum())}
 
 
-def _jit_step(env):
-    """One jitted ``env.step_fn`` per env, so that the timings and the trace share its compile."""
+def _jit_step(env, donate: bool = False):
+    """One jitted ``env.step_fn`` per env, so that the timings and the trace share its compile;
+    ``donate``: the state argument donated (its buffers reused for the new state, so that each
+    step's FFI calls may see the same addresses as the last: MJX-warp's WARP mode replays a graph
+    only for addresses it captured with)."""
     import jax
 
-    if getattr(env, "_profile_step", None) is None:
-        env._profile_step = jax.jit(env.step_fn)
-    return env._profile_step
+    cache = env.__dict__.setdefault("_profile_steps", {})
+    if donate not in cache:
+        cache[donate] = jax.jit(env.step_fn, donate_argnums=(1,) if donate else ())
+    return cache[donate]
 
 
-def time_step(env, steps: int, timing: bool = False) -> dict:
+def time_step(env, steps: int, timing: bool = False, donate: bool = False) -> dict:
     """Median wall seconds of ``steps`` jitted env steps after one warm-up (compile) step; with
-    ``timing``, also Warp's kernel activity over those steps (``kernels``)."""
+    ``timing``, also Warp's kernel activity over those steps (``kernels``); ``donate``: the step
+    donates its state argument (:func:`_jit_step`)."""
     import jax
 
     from mjx_envs.env import WAIT_ACTION
 
     n = env.num_worlds
     state, obs = env.reset(jax.random.PRNGKey(0), np.arange(n) % env.n_init)
-    step = _jit_step(env)
+    step = _jit_step(env, donate)
     act = np.tile(np.asarray(WAIT_ACTION, np.float32), (n, 1))
     t0 = time.perf_counter()
     state, obs = step(env.params, state, act)
@@ -253,10 +258,10 @@ def time_step(env, steps: int, timing: bool = False) -> dict:
     return out
 
 
-def _trace_row(report: dict, env, args, unroll: int, tag: str) -> None:
+def _trace_row(report: dict, env, args, unroll: int, tag: str, donate: bool = False) -> None:
     """--trace: the env's steps under the profiler into ``report["trace" + tag]``, and printed."""
     try:
-        t = trace_steps(env, args.trace, args.trace_dir / f"u{unroll}", args.top)
+        t = trace_steps(env, args.trace, args.trace_dir / f"u{unroll}{'_donate' if donate else ''}", args.top, donate)
     except Exception as e:  # noqa: BLE001 - a profiler that cannot run here: keep the rows, say why
         t = {"wall_s_per_step": float("nan"), "error": f"{type(e).__name__}: {e}"}
     report[f"trace{tag}"] = t
@@ -282,9 +287,10 @@ def main(argv=None) -> int:
     ap.add_argument("--naccdmax-per-world", type=int, default=None, help="CCD slots per world (mjx_envs/env.py)")
     ap.add_argument("--top", type=int, default=25, help="kernels shown in the table (the JSON has all)")
     ap.add_argument("--modes", nargs="+", default=["WARP", "NONE", "NONE+timing"],
-                    choices=["WARP", "NONE", "NONE+timing", "WARP_STAGED", "WARP_STAGED_EX"],
+                    choices=["WARP", "NONE", "NONE+timing", "WARP_STAGED", "WARP_STAGED_EX", "WARP+donate"],
                     help="GPU: which timings to run (the staged modes: one graph per call site, inputs copied "
-                         "into staging buffers, against WARP's graph per buffer addresses)")
+                         "into staging buffers, against WARP's graph per buffer addresses; +donate: WARP with "
+                         "the step's state argument donated)")
     ap.add_argument("--substep-unroll", type=int, nargs="+", default=[1],
                     help="each timing once per value: the substeps' scan unrolled this many (1: rolled)")
     ap.add_argument("--harness", action="store_true",
@@ -313,25 +319,26 @@ def main(argv=None) -> int:
     report = {"device": device, "jax": jax.__version__, "args": {k: (str(v) if isinstance(v, Path) else v)
                                                                   for k, v in vars(args).items()}, "modes": {}}
     # on the CPU MJX-warp has no graphs (its default there is JAX's capture): one plain row
-    plan = ([(m.split("+")[0], m.endswith("+timing")) for m in args.modes] if gpu else [(None, False)])
+    plan = ([(m.split("+")[0], m.endswith("+timing"), m.endswith("+donate")) for m in args.modes] if gpu
+            else [(None, False, False)])
     for unroll in args.substep_unroll:
         tag = "" if args.substep_unroll == [1] else f" u={unroll}"
-        for mode, timing in plan:
+        for mode, timing, donate in plan:
             env = _env(args, mode, unroll)
-            r = time_step(env, args.steps, timing=timing)
-            key = (mode or "default") + (" + kernel timing" if timing else "") + tag
+            r = time_step(env, args.steps, timing=timing, donate=donate)
+            key = (mode or "default") + (" + kernel timing" if timing else "") + (" + donate" if donate else "") + tag
             report["modes"][key] = r
             queued = (f"   queued: dispatch {1e3 * r['dispatch_s_per_step']:8.2f} ms, done {1e3 * r['queued_s_per_step']:8.2f} ms"
                       " a step" if "dispatch_s_per_step" in r else "")
             print(f"{key:<28} step {1e3 * r['step_s']:9.2f} ms   first (compile) {r['first_step_s']:7.1f} s   "
                   f"failed worlds {r['failed_worlds']}{queued}", flush=True)
-            if args.harness and not timing:
+            if args.harness and not timing and not donate:
                 h = time_harness(env, args.steps, args.replan)
                 report["modes"][f"harness {key}"] = h
                 print(f"{'harness ' + key:<28} step {1e3 * h['step_s']:9.2f} ms   (cameras and done check once per "
                       f"{args.replan} steps; first replan {h['first_replan_s']:.1f} s)", flush=True)
             if args.trace and mode in ("WARP", None) and not timing:  # the profiler's trace of WARP
-                _trace_row(report, env, args, unroll, tag)
+                _trace_row(report, env, args, unroll, tag + (" donate" if donate else ""), donate)
             del env
             # the graphs MJX-warp captured for this env: as many as call sites when each call site's
             # buffers keep their addresses, more when calls capture anew (and their memory with them)

@@ -102,3 +102,17 @@ def test_step_profile_unroll_harness_and_trace_rows(tmp_path):
         assert t["wall_s_per_step"] > 0 and "error" not in t, t
         assert t["streams"] and t["ops"] and all(r["busy_ms_per_step"] >= 0 for r in t["streams"])
         assert t["captures_per_step"] == 0
+
+
+@needs_sources
+def test_donated_step_times_and_leaves_the_state_usable():
+    """The donating step (``WARP+donate`` on a GPU) steps like the plain one: the state it hands
+    back is the next step's input, and the worlds do not fail."""
+    from types import SimpleNamespace
+
+    args = SimpleNamespace(naccdmax_per_world=None, suite="libero_goal", task=0, worlds=1, image_size=32,
+                           no_render=True, bundle=None)
+    env = sp._env(args, None)
+    r = sp.time_step(env, 2, donate=True)
+    assert r["step_s"] > 0 and r["failed_worlds"] == 0
+    assert sp._jit_step(env, True) is sp._jit_step(env, True) is not sp._jit_step(env, False)
