@@ -117,6 +117,7 @@ tests/test_env.py).
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 from typing import Any, Callable, Sequence
@@ -1074,7 +1075,7 @@ def release_warp_graphs() -> int:
     renderer) in a module-level registry that outlives every env. In its default graph mode (WARP) a
     callable keeps up to 32 graphs, one per set of buffer addresses it was called with, and a call
     whose inputs or outputs are the jitted step's own arguments or results sees new addresses every
-    step, so it captures anew and the cache fills (2026-12-24, H100 trace: 8 captures per control
+    step, so it captures anew and the cache fills (2026-12-24, H100 trace: 9 captures per control
     step). Each captured mjwarp.step holds its scratch (the convex narrowphase's EPA buffers alone
     556 MB at 500 worlds), so these graphs outlive their env and the next env in the same process
     ran out of device memory. A no-op on the CPU (no captures) or with an MJX without the registry."""
@@ -1083,11 +1084,9 @@ def release_warp_graphs() -> int:
     except ImportError:  # MJX without its warp backend
         return 0
     registry = getattr(mjxw_ffi, "_JAX_CALLABLE_VARIADIC_TUPLE_REGISTRY", None) or {}
-    lock = getattr(mjxw_ffi, "_JAX_CALLABLE_VARIADIC_TUPLE_REGISTRY_LOCK", None)
+    lock = getattr(mjxw_ffi, "_JAX_CALLABLE_VARIADIC_TUPLE_REGISTRY_LOCK", None) or contextlib.nullcontext()
     dropped = 0
-    if lock is not None:
-        lock.acquire()
-    try:
+    with lock:
         for fn in list(registry.values()):
             captures = getattr(fn, "captures", None)  # WARP mode: an LRU of graphs by buffer address
             if captures:
@@ -1097,9 +1096,6 @@ def release_warp_graphs() -> int:
                 if getattr(desc, "capture", None) is not None:
                     desc.capture = None
                     dropped += 1
-    finally:
-        if lock is not None:
-            lock.release()
     return dropped
 
 
