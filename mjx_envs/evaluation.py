@@ -294,25 +294,43 @@ class PolicyContext:
     t: int  # policy step index (from 0) of the first action of the chunk
 
 
+def _check_horizon(horizon) -> int:
+    if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
+        raise ValueError(f"a policy's horizon (actions per chunk) must be an int >= 1, got {horizon!r}")
+    return int(horizon)
+
+
 class ZeroPolicy:
+    """All-zero action chunks of ``horizon`` actions [N, horizon, 7]. The evaluation builds it with
+    ``horizon = --replan-steps``, so that it is called, and its images rendered (``--render
+    replan``), exactly as often as a replanning policy: a one-action chunk would make the loop
+    replan, and render, on every step (what the throughput rows before 2026-12-25 measured)."""
+
     name = "zero"
     multi_task = True  # reads nothing task-specific: may run worlds of several tasks in one call
     needs_images = False
 
+    def __init__(self, horizon: int = 5):
+        self.horizon = _check_horizon(horizon)
+
     def __call__(self, obs, ctx):
-        return np.zeros((len(ctx.instructions), 1, 7), np.float32)
+        return np.zeros((len(ctx.instructions), self.horizon, 7), np.float32)
 
 
 class RandomPolicy:
+    """Uniform actions in [-1, 1], a fresh [N, horizon, 7] chunk per call (``horizon`` as for
+    :class:`ZeroPolicy`); every executed action is an independent draw whatever the horizon."""
+
     name = "random"
     multi_task = True
     needs_images = False
 
-    def __init__(self, seed: int = 0):
+    def __init__(self, seed: int = 0, horizon: int = 5):
         self.r = np.random.default_rng(seed)
+        self.horizon = _check_horizon(horizon)
 
     def __call__(self, obs, ctx):
-        return self.r.uniform(-1, 1, size=(len(ctx.instructions), 1, 7)).astype(np.float32)
+        return self.r.uniform(-1, 1, size=(len(ctx.instructions), self.horizon, 7)).astype(np.float32)
 
 
 class ReplayPolicy:
@@ -394,13 +412,15 @@ class ScriptedPolicy:
         return np.asarray(a)[:, None]
 
 
-def make_policy(spec: str, seed: int = 0, text_cache: str | None = None, execution: dict | None = None):
+def make_policy(spec: str, seed: int = 0, text_cache: str | None = None, execution: dict | None = None,
+                horizon: int = 5):
     """``--policy`` string -> policy object (module docstring). ``execution``: a forewam policy's dtype,
-    attention and layer_unroll overrides (EvalConfig.policy_execution)."""
+    attention and layer_unroll overrides (EvalConfig.policy_execution). ``horizon``: the chunk length
+    of the ``zero`` and ``random`` stand-ins (the evaluation passes ``--replan-steps``)."""
     if spec == "zero":
-        return ZeroPolicy()
+        return ZeroPolicy(horizon)
     if spec == "random":
-        return RandomPolicy(seed)
+        return RandomPolicy(seed, horizon)
     if spec == "scripted":
         return ScriptedPolicy(seed)
     if spec.startswith("replay:"):
@@ -809,7 +829,8 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
         tmp = jsonl.with_suffix(".jsonl.tmp")
         tmp.write_text("".join(json.dumps(r) + "\n" for r in done.values()))
         os.replace(tmp, jsonl)
-    policy = policy if policy is not None else make_policy(cfg.policy, cfg.seed, cfg.text_cache, cfg.policy_execution())
+    policy = policy if policy is not None else make_policy(cfg.policy, cfg.seed, cfg.text_cache, cfg.policy_execution(),
+                                                                     horizon=cfg.replan_steps)
     image_size = getattr(policy, "image_size", None) or cfg.image_size
     # Render only when someone looks: a vision policy, videos, or --render replan / always (and then,
     # but for always, only the steps whose images a replanning policy call reads: _run_batch).

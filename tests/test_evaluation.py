@@ -224,6 +224,44 @@ def test_a_vision_policy_gets_images_on_every_call(tmp_path, render):
     assert [(e["steps"], e["success"], e["failed"]) for e in eps] == [(5, False, False)] * 2
 
 
+def test_zero_and_random_policies_honour_the_replan_steps():
+    """The stand-in policies return chunks of ``horizon`` actions (the evaluation's --replan-steps):
+    a one-action chunk would make the loop call them, and render, on every step."""
+    ctx = E.PolicyContext(state=None, instructions=["a", "b"], rng=None, env=None, init_ids=np.zeros(2, int), t=0)
+    z = E.make_policy("zero", horizon=4)(None, ctx)
+    assert z.shape == (2, 4, 7) and not z.any()
+    rp = E.make_policy("random", seed=3, horizon=6)
+    r1, r2 = rp(None, ctx), rp(None, ctx)
+    assert r1.shape == r2.shape == (2, 6, 7) and np.abs(r1).max() <= 1 and not np.array_equal(r1, r2)
+    np.testing.assert_array_equal(E.make_policy("random", seed=3, horizon=6)(None, ctx), r1)  # seeded
+    for bad in (0, -2, 2.5, True):
+        with pytest.raises(ValueError, match="horizon .* must be an int >= 1"):
+            E.make_policy("zero", horizon=bad)
+
+
+@needs_sources
+def test_zero_policy_renders_only_on_replanning_steps(tmp_path, monkeypatch):
+    """--policy zero --render replan --replan-steps 2 over 5 steps: the cameras run for the obs of
+    policy steps 0, 2 and 4 only (the last wait step's and those of steps 1 and 3), as for a vision
+    policy replanning every 2 steps; before 2026-12-25 the zero policy's one-action chunk made
+    every step render."""
+    from mjx_envs import env as ENV
+
+    renders = []
+    real = ENV.LiberoEnv.step
+
+    def step(self, state, actions, render=None):
+        renders.append(render)
+        return real(self, state, actions, render=render)
+
+    monkeypatch.setattr(ENV.LiberoEnv, "step", step)
+    cfg = E.EvalConfig(suite="libero_goal", tasks=(0,), episodes_per_task=2, num_worlds=2, max_steps=5, num_wait=1,
+                       replan_steps=2, image_size=32, render="replan", policy="zero", out=str(tmp_path / "o"),
+                       progress=False)
+    E.run_evaluation(cfg)
+    assert renders == [True, False, True, False, True, False]  # the wait step, then policy steps 0-4
+
+
 def test_env_options_reach_the_env(monkeypatch):
     """The speed options (substep unroll, MJX-warp's graph mode, CCD slots) are what the env is made
     with; unset, the env gets MJX's defaults."""
