@@ -255,6 +255,10 @@ def time_step(env, steps: int, timing: bool = False, donate: bool = False) -> di
         out.update(dispatch_s_per_step=(t1 - t0) / steps, queued_s_per_step=(t2 - t0) / steps)
     if timing:
         out["kernels"] = kernel_table(wp.timing_end(), steps)
+    # the final joint positions after the same actions from the same reset: the graph modes must
+    # agree (main compares each row with the first one that ran as many steps)
+    out["steps_run"] = 1 + steps * (1 if timing else 2)
+    out["_final_qpos"] = np.asarray(state.data.qpos, np.float64)
     return out
 
 
@@ -321,17 +325,23 @@ def main(argv=None) -> int:
     # on the CPU MJX-warp has no graphs (its default there is JAX's capture): one plain row
     plan = ([(m.split("+")[0], m.endswith("+timing"), m.endswith("+donate")) for m in args.modes] if gpu
             else [(None, False, False)])
+    reference_qpos: dict[int, tuple[str, np.ndarray]] = {}  # steps run -> (first row, its final qpos)
     for unroll in args.substep_unroll:
         tag = "" if args.substep_unroll == [1] else f" u={unroll}"
         for mode, timing, donate in plan:
             env = _env(args, mode, unroll)
             r = time_step(env, args.steps, timing=timing, donate=donate)
             key = (mode or "default") + (" + kernel timing" if timing else "") + (" + donate" if donate else "") + tag
+            qpos = r.pop("_final_qpos")
+            ref = reference_qpos.setdefault(r["steps_run"], (key, qpos))
+            if ref[0] != key:
+                r["qpos_max_abs_diff"] = {ref[0]: float(np.max(np.abs(qpos - ref[1])))}
             report["modes"][key] = r
             queued = (f"   queued: dispatch {1e3 * r['dispatch_s_per_step']:8.2f} ms, done {1e3 * r['queued_s_per_step']:8.2f} ms"
                       " a step" if "dispatch_s_per_step" in r else "")
+            diff = "".join(f"   qpos vs {k}: max |diff| {v:.3g}" for k, v in r.get("qpos_max_abs_diff", {}).items())
             print(f"{key:<28} step {1e3 * r['step_s']:9.2f} ms   first (compile) {r['first_step_s']:7.1f} s   "
-                  f"failed worlds {r['failed_worlds']}{queued}", flush=True)
+                  f"failed worlds {r['failed_worlds']}{queued}{diff}", flush=True)
             if args.harness and not timing and not donate:
                 h = time_harness(env, args.steps, args.replan)
                 report["modes"][f"harness {key}"] = h

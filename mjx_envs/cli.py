@@ -71,9 +71,10 @@ def parser() -> argparse.ArgumentParser:
                     help="the control step's 25 physics substeps per iteration of their loop (1: a rolled loop; "
                          "25: none). Speed only, results are the same; more compiles longer")
     ap.add_argument("--warp-graph-mode", default=None,
-                    help="how MJX-warp replays its kernels on a GPU: WARP (MJX's default: a CUDA graph per call "
-                         "site and buffer addresses), WARP_STAGED or WARP_STAGED_EX (one graph per call site, "
-                         "inputs copied into staging buffers), NONE (every kernel launched). Speed and memory only")
+                    help="how MJX-warp replays its kernels on a GPU: WARP_STAGED (the default on a GPU: one graph "
+                         "per call site, inputs copied into staging buffers), WARP_STAGED_EX (the same, copies "
+                         "outside the graph), WARP (MJX's own default: a graph per call site and buffer addresses, "
+                         "some captured anew every step), NONE (every kernel launched). Speed and memory only")
     ap.add_argument("--no-progress", action="store_true")
     return ap
 

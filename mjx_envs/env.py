@@ -142,11 +142,18 @@ __all__ = ["LiberoEnv", "State", "EnvParams", "make", "scene_signature", "Episod
 
 NACONMAX_PER_WORLD = 512
 # how MJX-warp runs its kernels inside a jitted step (mujoco.mjx.warp.types.GraphMode; the env's
-# warp_graph_mode, None = MJX's default: WARP on a GPU, JAX on the CPU): WARP captures a CUDA graph per
+# warp_graph_mode; None = DEFAULT_GPU_WARP_GRAPH_MODE on a GPU, MJX's default, JAX, on the CPU): WARP captures a CUDA graph per
 # call site and buffer addresses and replays it; NONE launches every kernel on each call (slower, but
 # Warp's per-kernel timing sees them: bench/step_profile.py); the STAGED modes capture once with
 # staging buffers; JAX leaves the capture to XLA (MJX-warp's tests call it incompatible on a GPU).
 WARP_GRAPH_MODES = ("WARP", "NONE", "WARP_STAGED", "WARP_STAGED_EX", "JAX")
+# the env's mode on a GPU when none is given. WARP re-captures the graphs of the call sites whose
+# buffers move between steps (9 a control step) and keeps up to 32 per callable with their scratch;
+# WARP_STAGED captured 7 graphs in all and replayed them (2026-12-25, H100, libero_spatial task 0,
+# 500 worlds, one run: 259 ms a step against WARP's 299 with both cameras every step, 134 against 182
+# with the cameras once per 5 steps), and libero_10's env then ran after libero_spatial's in one
+# process without running out of memory (bench/NOTES.md, section 6). On the CPU: MJX's default.
+DEFAULT_GPU_WARP_GRAPH_MODE = "WARP_STAGED"
 NJMAX_PER_WORLD = 2048
 NUM_WAIT_STEPS = 10
 WAIT_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)
@@ -585,8 +592,10 @@ class LiberoEnv:
         mujoco.mj_forward(m, d)
         template = mjx.put_data(m, d, impl="warp", naconmax=max(self.naconmax, d.ncon), njmax=self.njmax,
                                 naccdmax=min(self.naccdmax, max(self.naconmax, d.ncon)))
-        mx = mjx.put_model(m, impl="warp", graph_mode=None if self.warp_graph_mode is None
-                           else _graph_mode(self.warp_graph_mode))
+        graph_mode = self.warp_graph_mode
+        if graph_mode is None and jax.default_backend() == "gpu":
+            graph_mode = DEFAULT_GPU_WARP_GRAPH_MODE
+        mx = mjx.put_model(m, impl="warp", graph_mode=None if graph_mode is None else _graph_mode(graph_mode))
         dt = template.qpos.dtype
         self.params = EnvParams(mx=mx, template=template, init_qpos=jnp.asarray(qpos, dt),
                                 init_qvel=jnp.asarray(qvel, dt), init_time=jnp.asarray(times, dt))

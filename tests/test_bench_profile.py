@@ -97,6 +97,10 @@ def test_step_profile_unroll_harness_and_trace_rows(tmp_path):
         assert r["step_s"] > 0 and r["failed_worlds"] == 0, k
     assert rep["modes"]["harness default u=2"]["replan"] == 2
     assert rep["modes"]["default u=1"]["warp_graphs_released"] == 0  # the CPU captures no graphs
+    # each row's final joint positions against the first row that ran as many steps
+    assert "qpos_max_abs_diff" not in rep["modes"]["default u=1"]
+    diff = rep["modes"]["default u=2"]["qpos_max_abs_diff"]
+    assert set(diff) == {"default u=1"} and diff["default u=1"] < 1e-6
     for tag in ("trace u=1", "trace u=2"):
         t = rep[tag]
         assert t["wall_s_per_step"] > 0 and "error" not in t, t
@@ -116,3 +120,25 @@ def test_donated_step_times_and_leaves_the_state_usable():
     r = sp.time_step(env, 2, donate=True)
     assert r["step_s"] > 0 and r["failed_worlds"] == 0
     assert sp._jit_step(env, True) is sp._jit_step(env, True) is not sp._jit_step(env, False)
+
+
+@needs_sources
+@pytest.mark.parametrize("backend, given, expected", [("gpu", None, "WARP_STAGED"), ("gpu", "WARP", "WARP"),
+                                                      ("cpu", None, None), ("cpu", "NONE", "NONE")])
+def test_env_graph_mode_default_is_staged_on_a_gpu(monkeypatch, backend, given, expected):
+    """Unset, the env asks MJX-warp for WARP_STAGED on a GPU (one graph per call site: measured
+    faster and leaner than MJX's WARP) and for MJX's own default elsewhere; a given mode wins."""
+    from mjx_envs import env as ENV
+
+    seen = []
+    real = ENV.mjx.put_model
+
+    def put_model(m, impl=None, graph_mode="unset", **kw):
+        seen.append(graph_mode)
+        return real(m, impl=impl, **kw)  # the CPU's own mode: this test is about what is asked for
+
+    monkeypatch.setattr(ENV.jax, "default_backend", lambda: backend)
+    monkeypatch.setattr(ENV.mjx, "put_model", put_model)
+    mjx_envs.make("libero_goal", 0, num_worlds=1, render=False, warp_graph_mode=given)
+    assert len(seen) == 1
+    assert (None if seen[0] is None else seen[0].name) == expected
