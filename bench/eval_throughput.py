@@ -135,6 +135,7 @@ def main(argv=None) -> int:
 
     signal.signal(signal.SIGTERM, stop)
 
+    from mjx_envs.env import effective_warp_graph_mode
     from mjx_envs.evaluation import EvalConfig, run_evaluation
 
     rows = []
@@ -175,6 +176,7 @@ def main(argv=None) -> int:
         per_task = wall / max(n_tasks, 1)
         rows.append({"suite": suite, "tasks": n_tasks, "envs": len(tim), "merge": merge, "jobs": jobs, "worlds": n, "render": render,
                      "check_done_every": done_every, "episodes": eps, "wall_s": round(wall, 1),
+                     "warp_graph_mode": effective_warp_graph_mode(args.warp_graph_mode) or "MJX default",
                      "build_and_first_batch_s": round(first, 1),
                      "first_reset_and_step_s": round(sum(first_steps), 1) if first_steps else None,
                      "stepping_world_steps_per_s": (round(env_steps / stepping, 1) if first_steps and stepping > 0

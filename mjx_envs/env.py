@@ -137,7 +137,7 @@ from mjx_envs.scene import POLICY_CAMERAS, PortSettings, build_scene, fixture_pl
 from mjx_envs.tasks import MAX_STEPS, get_task
 
 __all__ = ["LiberoEnv", "State", "EnvParams", "make", "scene_signature", "EpisodeProtocol", "run_episode",
-           "release_warp_graphs",
+           "release_warp_graphs", "effective_warp_graph_mode",
            "quat2axisangle", "NACONMAX_PER_WORLD", "NJMAX_PER_WORLD", "NUM_WAIT_STEPS", "WAIT_ACTION", "srgb_textures_to_linear"]
 
 NACONMAX_PER_WORLD = 512
@@ -162,6 +162,14 @@ EEF_BODY = "robot0_right_hand"
 # BROADPHASE, NARROWPHASE, CCD, HFIELD. Not failures: solver ITERATIONS / LS_ITERATIONS limits and
 # EPA_HORIZON (a less precise contact, not a lost one).
 _OVERFLOW_MASK = (1 << 0) | (1 << 1) | (1 << 2) | (1 << 3) | (1 << 4) | (1 << 5)
+
+
+def effective_warp_graph_mode(given: str | None = None) -> str | None:
+    """The MJX-warp graph mode an env made with ``warp_graph_mode=given`` runs with: ``given``, else
+    :data:`DEFAULT_GPU_WARP_GRAPH_MODE` on a GPU, else None (MJX's own default, JAX on the CPU)."""
+    if given is None and jax.default_backend() == "gpu":
+        return DEFAULT_GPU_WARP_GRAPH_MODE
+    return given
 
 
 def _graph_mode(name: str):
@@ -592,9 +600,7 @@ class LiberoEnv:
         mujoco.mj_forward(m, d)
         template = mjx.put_data(m, d, impl="warp", naconmax=max(self.naconmax, d.ncon), njmax=self.njmax,
                                 naccdmax=min(self.naccdmax, max(self.naconmax, d.ncon)))
-        graph_mode = self.warp_graph_mode
-        if graph_mode is None and jax.default_backend() == "gpu":
-            graph_mode = DEFAULT_GPU_WARP_GRAPH_MODE
+        graph_mode = effective_warp_graph_mode(self.warp_graph_mode)
         mx = mjx.put_model(m, impl="warp", graph_mode=None if graph_mode is None else _graph_mode(graph_mode))
         dt = template.qpos.dtype
         self.params = EnvParams(mx=mx, template=template, init_qpos=jnp.asarray(qpos, dt),

@@ -47,6 +47,7 @@ def test_libero_plus_row_runs_the_selected_part(tmp_path):
     assert len(rows) == 1 and rows[0]["episodes"] == len(expect) > 0
     assert rows[0]["envs"] == 1 and rows[0]["projected_full_libero_min"] is None
     assert rows[0]["projected_full_libero_plus_min"] > 0
+    assert rows[0]["warp_graph_mode"] == "MJX default"  # the CPU: no graphs to choose
     # the env's first reset and step (their compilation) apart from the stepping after them
     r = rows[0]
     assert 0 < r["first_reset_and_step_s"] < r["build_and_first_batch_s"]

@@ -140,5 +140,5 @@ def test_env_graph_mode_default_is_staged_on_a_gpu(monkeypatch, backend, given, 
     monkeypatch.setattr(ENV.jax, "default_backend", lambda: backend)
     monkeypatch.setattr(ENV.mjx, "put_model", put_model)
     mjx_envs.make("libero_goal", 0, num_worlds=1, render=False, warp_graph_mode=given)
-    assert len(seen) == 1
+    assert len(seen) == 1 and ENV.effective_warp_graph_mode(given) == expected
     assert (None if seen[0] is None else seen[0].name) == expected
