@@ -76,9 +76,29 @@ def _env(args, graph_mode, unroll: int = 1):
     from mjx_envs.control import OSCConfig
 
     kw = {} if args.naccdmax_per_world is None else {"naccdmax_per_world": args.naccdmax_per_world}
-    return mjx_envs.make(args.suite, args.task, num_worlds=args.worlds, image_size=args.image_size,
-                         render=not args.no_render, bundle=args.bundle, warp_graph_mode=graph_mode,
+    kw.update(scene_kwargs(args.suite, getattr(args, "tasks", None) or [args.task], args.bundle))
+    return mjx_envs.make(args.suite, num_worlds=args.worlds, image_size=args.image_size,
+                         render=not args.no_render, warp_graph_mode=graph_mode,
                          osc_config=OSCConfig(substep_unroll=unroll), **kw)
+
+
+def scene_kwargs(suite: str, tasks: list[int], bundle) -> dict:
+    """``mjx_envs.make`` arguments of the env the evaluation runs ``tasks`` in: one task's own scene;
+    several tasks of one scene together; several of a union group (mjx_envs.scene.union_groups,
+    libero_object's and libero_10's) in their union scene. ValueError for tasks of different
+    scenes that share no union."""
+    from mjx_envs.scene import union_groups, union_scene
+
+    if len(set(tasks)) != len(tasks):
+        raise ValueError(f"--tasks {tasks}: a task is given twice")
+    if len(tasks) == 1:
+        return {"task": tasks[0], "bundle": bundle}
+    group = next((g for g in union_groups(suite, bundle) if set(tasks) <= set(g)), None)
+    if group is None:  # tasks of one scene (libero_spatial, libero_goal), or make's error names the clash
+        return {"task": list(tasks), "bundle": bundle}
+    (model, infos), rows = union_scene(suite, group, bundle)
+    return {"task": list(tasks), "scene": [(model, infos[group.index(t)]) for t in tasks],
+            "init_states": [rows[group.index(t)] for t in tasks]}
 
 
 def busy_ms(intervals) -> float:
@@ -283,6 +303,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suite", default="libero_object", choices=SUITES)
     ap.add_argument("--task", type=int, default=0)
+    ap.add_argument("--tasks", type=int, nargs="+", default=None,
+                    help="several tasks in one env, as the evaluation merges them (one scene, or their union "
+                         "scene: e.g. --suite libero_10 --tasks 0 1 2 3 4 5 6 7 8 9); overrides --task")
     ap.add_argument("--worlds", type=int, default=500)
     ap.add_argument("--steps", type=int, default=5, help="timed control steps after the warm-up step")
     ap.add_argument("--image-size", type=int, default=224)
@@ -317,7 +340,7 @@ def main(argv=None) -> int:
 
     dev = jax.devices()[0]
     device = f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
-    print(f"device {device}  jax {jax.__version__}  {args.suite} task {args.task}  {args.worlds} worlds  "
+    print(f"device {device}  jax {jax.__version__}  {args.suite} task(s) {args.tasks or args.task}  {args.worlds} worlds  "
           f"{'physics only' if args.no_render else f'2 cameras at {args.image_size}'}", flush=True)
     gpu = dev.platform == "gpu"
     report = {"device": device, "jax": jax.__version__, "args": {k: (str(v) if isinstance(v, Path) else v)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 
 pytest.importorskip("mujoco")
@@ -142,3 +143,21 @@ def test_env_graph_mode_default_is_staged_on_a_gpu(monkeypatch, backend, given, 
     mjx_envs.make("libero_goal", 0, num_worlds=1, render=False, warp_graph_mode=given)
     assert len(seen) == 1 and ENV.effective_warp_graph_mode(given) == expected
     assert (None if seen[0] is None else seen[0].name) == expected
+
+
+@needs_sources
+def test_step_profile_runs_tasks_in_the_env_the_evaluation_would():
+    """--tasks: several tasks of a union group get their union scene (one model for all, each its
+    own task's info and init states), tasks of one scene that scene, one task its own; a task
+    given twice is refused."""
+    from mjx_envs.scene import union_scene
+
+    kw = sp.scene_kwargs("libero_object", [3, 1], None)
+    (model, infos), rows = union_scene("libero_object", tuple(range(10)))
+    assert kw["task"] == [3, 1] and [sc[0].nbody for sc in kw["scene"]] == [model.nbody] * 2
+    assert [sc[1].task_name for sc in kw["scene"]] == [infos[3].task_name, infos[1].task_name]
+    np.testing.assert_array_equal(kw["init_states"][0], rows[3])
+    assert sp.scene_kwargs("libero_goal", [0, 2], None) == {"task": [0, 2], "bundle": None}
+    assert sp.scene_kwargs("libero_goal", [4], "B") == {"task": 4, "bundle": "B"}
+    with pytest.raises(ValueError, match="given twice"):
+        sp.scene_kwargs("libero_goal", [1, 1], None)
