@@ -153,6 +153,9 @@ WARP_GRAPH_MODES = ("WARP", "NONE", "WARP_STAGED", "WARP_STAGED_EX", "JAX")
 # 500 worlds, one run: 259 ms a step against WARP's 299 with both cameras every step, 134 against 182
 # with the cameras once per 5 steps), and libero_10's env then ran after libero_spatial's in one
 # process without running out of memory (bench/NOTES.md, section 6). On the CPU: MJX's default.
+# Safe only while every model field a world varies is one MJX-warp stages on each call (an input it
+# does not name is copied once, at capture): body_pos/quat (step, kinematics), geom_rgba, light_*,
+# mat_texid and mat_rgba (render), as of mujoco-mjx 3.17.0; a new per-world field must be checked so.
 DEFAULT_GPU_WARP_GRAPH_MODE = "WARP_STAGED"
 NJMAX_PER_WORLD = 2048
 NUM_WAIT_STEPS = 10
