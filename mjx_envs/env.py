@@ -154,9 +154,13 @@ WARP_GRAPH_MODES = ("WARP", "NONE", "WARP_STAGED", "WARP_STAGED_EX", "JAX")
 # with the cameras once per 5 steps), and libero_10's env then ran after libero_spatial's in one
 # process without running out of memory (bench/NOTES.md, section 6). On the CPU: MJX's default.
 # Safe only while every model field a world varies is one MJX-warp stages on each call (an input it
-# does not name is copied once, at capture): body_pos/quat (step, kinematics), geom_rgba, light_*,
-# mat_texid and mat_rgba (render), as of mujoco-mjx 3.17.0; a new per-world field must be checked so.
+# does not name is copied once, at capture): PER_WORLD_MODEL_FIELDS, checked against MJX-warp's
+# lists by test_every_per_world_model_field_is_staged_on_each_call.
 DEFAULT_GPU_WARP_GRAPH_MODE = "WARP_STAGED"
+# the model fields the env gives each world its own values of (fixture placement in the physics;
+# state-site twins, lights and background materials in the cameras)
+PER_WORLD_MODEL_FIELDS = ("body_pos", "body_quat", "geom_rgba", "light_diffuse", "light_ambient", "light_specular",
+                          "light_castshadow", "mat_texid", "mat_rgba")
 NJMAX_PER_WORLD = 2048
 NUM_WAIT_STEPS = 10
 WAIT_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)

@@ -161,3 +161,42 @@ def test_step_profile_runs_tasks_in_the_env_the_evaluation_would():
     assert sp.scene_kwargs("libero_goal", [4], "B") == {"task": 4, "bundle": "B"}
     with pytest.raises(ValueError, match="given twice"):
         sp.scene_kwargs("libero_goal", [1, 1], None)
+
+
+@needs_sources
+def test_every_per_world_model_field_is_staged_on_each_call(monkeypatch):
+    """WARP_STAGED, the GPU default, copies an FFI input that MJX-warp does not list as staged only
+    once, when it captures the call's graph: a per-world model field left out would freeze at its
+    first values. Every MJX-warp call a step and a render make (traced here on the CPU) that takes
+    one of the env's per-world model fields must list it."""
+    import inspect
+
+    import jax
+    from mujoco.mjx.warp import ffi as mjxw_ffi
+
+    from mjx_envs import env as ENV
+
+    seen = []  # (shim, its flattened argument names, its staged inputs or None for all)
+    real = mjxw_ffi.jax_callable_variadic_tuple
+
+    def spy(func, *a, **kw):
+        inner = real(func, *a, **kw)
+
+        def call(*args, **kwargs):
+            names = {p.name for p in mjxw_ffi.flatten_signature(inspect.signature(func), args).parameters.values()}
+            seen.append((func.__name__, names, kw.get("stage_in_argnames")))
+            return inner(*args, **kwargs)
+
+        return call
+
+    monkeypatch.setattr(mjxw_ffi, "jax_callable_variadic_tuple", spy)
+    env = mjx_envs.make("libero_goal", 0, num_worlds=1, image_size=32)
+    state, _ = env.reset(0, [0])
+    jax.block_until_ready(env.step(state, np.zeros((1, 7), np.float32)))  # done before the env goes
+    shims = {name for name, _, _ in seen}
+    assert {"_step_shim", "_kinematics_shim"} <= shims and any("render" in s for s in shims), shims
+    for field in ENV.PER_WORLD_MODEL_FIELDS:
+        takers = [(name, staged) for name, names, staged in seen if field in names]
+        assert takers, f"{field}: no MJX-warp call takes it (renamed?)"
+        left_out = sorted({name for name, staged in takers if staged is not None and field not in staged})
+        assert not left_out, f"{field} is not staged by {left_out}"
