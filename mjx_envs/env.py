@@ -142,8 +142,9 @@ __all__ = ["LiberoEnv", "State", "EnvParams", "make", "scene_signature", "Episod
 
 NACONMAX_PER_WORLD = 512
 # how MJX-warp runs its kernels inside a jitted step (mujoco.mjx.warp.types.GraphMode; the env's
-# warp_graph_mode; None = DEFAULT_GPU_WARP_GRAPH_MODE on a GPU, MJX's default, JAX, on the CPU): WARP captures a CUDA graph per
-# call site and buffer addresses and replays it; NONE launches every kernel on each call (slower, but
+# warp_graph_mode; None: effective_warp_graph_mode, i.e. DEFAULT_GPU_WARP_GRAPH_MODE on a GPU and
+# MJX's default, JAX, on the CPU): WARP captures a CUDA graph per call site and buffer addresses and
+# replays it; NONE launches every kernel on each call (slower, but
 # Warp's per-kernel timing sees them: bench/step_profile.py); the STAGED modes capture once with
 # staging buffers; JAX leaves the capture to XLA (MJX-warp's tests call it incompatible on a GPU).
 WARP_GRAPH_MODES = ("WARP", "NONE", "WARP_STAGED", "WARP_STAGED_EX", "JAX")

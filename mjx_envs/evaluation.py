@@ -137,8 +137,8 @@ class EvalConfig:
     # the control step's substeps per iteration of their scan (OSCConfig.substep_unroll): speed only,
     # the records are the same for any value (bench/step_profile.py --substep-unroll measures it)
     substep_unroll: int = 1
-    # how MJX-warp replays its kernels on a GPU (mjx_envs.env.WARP_GRAPH_MODES; None: MJX's default,
-    # WARP). Speed and memory only: the records are the same
+    # how MJX-warp replays its kernels on a GPU (mjx_envs.env.WARP_GRAPH_MODES; None: the env's
+    # default, mjx_envs.env.effective_warp_graph_mode). Speed and memory only: the records are the same
     warp_graph_mode: str | None = None
 
     def policy_execution(self) -> dict:

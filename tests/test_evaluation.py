@@ -264,7 +264,7 @@ def test_zero_policy_renders_only_on_replanning_steps(tmp_path, monkeypatch):
 
 def test_env_options_reach_the_env(monkeypatch):
     """The speed options (substep unroll, MJX-warp's graph mode, CCD slots) are what the env is made
-    with; unset, the env gets MJX's defaults."""
+    with; unset, the evaluation leaves them to the env's own defaults."""
     import mjx_envs
 
     seen = []
