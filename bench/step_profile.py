@@ -28,7 +28,7 @@ Three more questions, each optional:
 - ``--harness``: the evaluation's own loop (``run_episode``'s body: ``env.step`` with the cameras
   only on one step in ``--replan`` as a policy replanning that often needs, the on-device tallies,
   the host reading the done flags once per replan), per control step, against the jitted step alone.
-- ``--trace N``: N steps under ``jax.profiler`` (WARP mode), the trace summarized on the spot: per
+- ``--trace N``: N steps under ``jax.profiler`` (of the first mode named), the trace summarized on the spot: per
   GPU stream the time busy per control step, and the heaviest ops by name (Warp's kernels and XLA's
   fusions alike), so that what fills the gap between the kernels' time and the step's wall is named.
 On the CPU (no CUDA graphs, no CUDA activity to time) it times one env in MJX's default mode there
@@ -282,14 +282,25 @@ def time_step(env, steps: int, timing: bool = False, donate: bool = False) -> di
     return out
 
 
-def _trace_row(report: dict, env, args, unroll: int, tag: str, donate: bool = False) -> None:
-    """--trace: the env's steps under the profiler into ``report["trace" + tag]``, and printed."""
+def _row_key(name: str, taken) -> str:
+    """``name``, or ``name #2``, ``#3``... where rows of that name exist already: a mode named twice
+    gets a row of its own, so that its run-to-run spread shows beside the other modes'."""
+    n = 1
+    while (key := name + (f" #{n}" if n > 1 else "")) in taken:
+        n += 1
+    return key
+
+
+def _trace_row(report: dict, env, args, unroll: int, tag: str, donate: bool = False, mode: str = "") -> None:
+    """--trace: the env's steps under the profiler into ``report["trace" + tag]`` (``mode``: the row
+    whose env it is), and printed."""
     try:
         t = trace_steps(env, args.trace, args.trace_dir / f"u{unroll}{'_donate' if donate else ''}", args.top, donate)
     except Exception as e:  # noqa: BLE001 - a profiler that cannot run here: keep the rows, say why
         t = {"wall_s_per_step": float("nan"), "error": f"{type(e).__name__}: {e}"}
+    t["mode"] = mode
     report[f"trace{tag}"] = t
-    print(f"\ntrace{tag}: {1e3 * t['wall_s_per_step']:.2f} ms a step under the profiler, "
+    print(f"\ntrace{tag} ({mode}): {1e3 * t['wall_s_per_step']:.2f} ms a step under the profiler, "
           f"{t.get('captures_per_step', float('nan')):.1f} Warp graph captures a step; " + t.get("error", f"{t.get('trace')}"))
     for r in t.get("streams", [])[:12]:
         print(f"  {r['stream'][:70]:<70} busy {r['busy_ms_per_step']:8.2f} ms  span {r['span_ms_per_step']:8.2f} ms"
@@ -324,7 +335,7 @@ def main(argv=None) -> int:
                     help="also time the evaluation loop's body (env.step, tallies, done checks) per step")
     ap.add_argument("--replan", type=int, default=5, help="--harness: cameras and done check once per this many steps")
     ap.add_argument("--trace", type=int, default=0, metavar="N",
-                    help="also N steps under jax.profiler (WARP mode on a GPU), summarized per stream and op")
+                    help="also N steps under jax.profiler (the first mode named), summarized per stream and op")
     ap.add_argument("--trace-dir", type=Path, default=Path("/tmp/step_profile_trace"))
     ap.add_argument("--out", default="bench/results/step_profile.json")
     args = ap.parse_args(argv)
@@ -349,20 +360,27 @@ def main(argv=None) -> int:
     plan = ([(m.split("+")[0], m.endswith("+timing"), m.endswith("+donate")) for m in args.modes] if gpu
             else [(None, False, False)])
     reference_qpos: dict[int, tuple[str, np.ndarray]] = {}  # steps run -> (first row, its final qpos)
+    traced: set[tuple[int, bool]] = set()  # (unroll, donate) already under the profiler
     for unroll in args.substep_unroll:
         tag = "" if args.substep_unroll == [1] else f" u={unroll}"
         for mode, timing, donate in plan:
             env = _env(args, mode, unroll)
             r = time_step(env, args.steps, timing=timing, donate=donate)
             key = (mode or "default") + (" + kernel timing" if timing else "") + (" + donate" if donate else "") + tag
+            key = _row_key(key, report["modes"])
             qpos = r.pop("_final_qpos")
             ref = reference_qpos.setdefault(r["steps_run"], (key, qpos))
             if ref[0] != key:
-                r["qpos_max_abs_diff"] = {ref[0]: float(np.max(np.abs(qpos - ref[1])))}
+                d = np.abs(qpos - ref[1]).reshape(qpos.shape[0], -1).max(axis=1)  # [worlds]
+                r["qpos_max_abs_diff"] = {ref[0]: float(d.max())}
+                r["qpos_diff_worlds"] = {ref[0]: {"median": float(np.median(d)), "over_1e-6": int((d > 1e-6).sum()),
+                                                  "worlds": int(d.size)}}
             report["modes"][key] = r
             queued = (f"   queued: dispatch {1e3 * r['dispatch_s_per_step']:8.2f} ms, done {1e3 * r['queued_s_per_step']:8.2f} ms"
                       " a step" if "dispatch_s_per_step" in r else "")
-            diff = "".join(f"   qpos vs {k}: max |diff| {v:.3g}" for k, v in r.get("qpos_max_abs_diff", {}).items())
+            diff = "".join(f"   qpos vs {k}: max |diff| {v:.3g}, median over worlds {r['qpos_diff_worlds'][k]['median']:.3g},"
+                           f" {r['qpos_diff_worlds'][k]['over_1e-6']} of {r['qpos_diff_worlds'][k]['worlds']} worlds over 1e-6"
+                           for k, v in r.get("qpos_max_abs_diff", {}).items())
             print(f"{key:<28} step {1e3 * r['step_s']:9.2f} ms   first (compile) {r['first_step_s']:7.1f} s   "
                   f"failed worlds {r['failed_worlds']}{queued}{diff}", flush=True)
             if args.harness and not timing and not donate:
@@ -370,8 +388,10 @@ def main(argv=None) -> int:
                 report["modes"][f"harness {key}"] = h
                 print(f"{'harness ' + key:<28} step {1e3 * h['step_s']:9.2f} ms   (cameras and done check once per "
                       f"{args.replan} steps; first replan {h['first_replan_s']:.1f} s)", flush=True)
-            if args.trace and mode in ("WARP", None) and not timing:  # the profiler's trace of WARP
-                _trace_row(report, env, args, unroll, tag + (" donate" if donate else ""), donate)
+            # the profiler's trace: of the first mode named (per unroll value, with and without donation)
+            if args.trace and not timing and (unroll, donate) not in traced:
+                traced.add((unroll, donate))
+                _trace_row(report, env, args, unroll, tag + (" donate" if donate else ""), donate, key)
             del env
             # the graphs MJX-warp captured for this env: as many as call sites when each call site's
             # buffers keep their addresses, more when calls capture anew (and their memory with them)

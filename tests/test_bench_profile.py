@@ -107,6 +107,16 @@ def test_step_profile_unroll_harness_and_trace_rows(tmp_path):
         assert t["wall_s_per_step"] > 0 and "error" not in t, t
         assert t["streams"] and t["ops"] and all(r["busy_ms_per_step"] >= 0 for r in t["streams"])
         assert t["captures_per_step"] == 0
+        assert t["mode"] == "default " + tag.split()[1]  # the row whose env went under the profiler
+
+
+def test_a_mode_named_twice_gets_a_row_of_its_own():
+    """``--modes WARP_STAGED WARP_STAGED WARP``: the repeat is compared with the first row, not
+    written over it, so that the GPU's run-to-run spread shows beside the other mode's."""
+    rows = {}
+    for name in ("WARP_STAGED", "WARP_STAGED", "WARP", "WARP_STAGED"):
+        rows[sp._row_key(name, rows)] = {}
+    assert list(rows) == ["WARP_STAGED", "WARP_STAGED #2", "WARP", "WARP_STAGED #3"]
 
 
 @needs_sources
