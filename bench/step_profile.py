@@ -87,7 +87,7 @@ def scene_kwargs(suite: str, tasks: list[int], bundle) -> dict:
     several tasks of one scene together; several of a union group (mjx_envs.scene.union_groups,
     libero_object's and libero_10's) in their union scene. ValueError for tasks of different
     scenes that share no union."""
-    from mjx_envs.scene import union_groups, union_scene
+    from mjx_envs.scene import union_groups, union_scene, union_task_scenes
 
     if len(set(tasks)) != len(tasks):
         raise ValueError(f"--tasks {tasks}: a task is given twice")
@@ -96,9 +96,8 @@ def scene_kwargs(suite: str, tasks: list[int], bundle) -> dict:
     group = next((g for g in union_groups(suite, bundle) if set(tasks) <= set(g)), None)
     if group is None:  # tasks of one scene (libero_spatial, libero_goal), or make's error names the clash
         return {"task": list(tasks), "bundle": bundle}
-    (model, infos), rows = union_scene(suite, group, bundle)
-    return {"task": list(tasks), "scene": [(model, infos[group.index(t)]) for t in tasks],
-            "init_states": [rows[group.index(t)] for t in tasks]}
+    scenes = union_task_scenes(union_scene(suite, group, bundle), group, tasks)
+    return {"task": list(tasks), "scene": [s for s, _ in scenes], "init_states": [rows for _, rows in scenes]}
 
 
 def busy_ms(intervals) -> float:

@@ -837,7 +837,7 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
     render = {"always": True, "replan": True, "never": False}.get(
         cfg.render, getattr(policy, "needs_images", True) or cfg.video > 0)
 
-    from mjx_envs.scene import task_scene, union_groups, union_has_slots, union_scene
+    from mjx_envs.scene import task_scene, union_groups, union_has_slots, union_scene, union_task_scenes
 
     scenes: dict[tuple[str, int, bool], tuple] = {}  # one scene load per task (and slots), for planning and the env
     unions: dict[tuple[str, tuple[int, ...], bool], tuple] = {}  # union scenes, once per group (and slots)
@@ -867,8 +867,7 @@ def run_evaluation(cfg: EvalConfig, policy=None) -> dict:
             return [scene_for(suite, t, dist) for t in tasks]  # a lone task runs in its own scene
         if (suite, g, dist) not in unions:
             unions[(suite, g, dist)] = union_scene(suite, g, cfg.bundle, distractors=dist)
-        (m, infos), rows = unions[(suite, g, dist)]
-        return [((m, infos[g.index(t)]), rows[g.index(t)]) for t in tasks]
+        return union_task_scenes(unions[(suite, g, dist)], g, tasks)
 
     def targets_for(suite, task, distractors=False):
         k = (suite, task, bool(distractors))

@@ -67,6 +67,7 @@ __all__ = [
     "load_scene",
     "load_union_scene",
     "union_scene",
+    "union_task_scenes",
     "union_groups",
     "union_incompatibility",
     "home_qpos",
@@ -1431,6 +1432,18 @@ def union_scene(suite: str, task_ids: Sequence[int], bundle: str | Path | None =
         register_bundle_bddl(bundle, suite, t)
         rows.append(np.load(td / "init_states.npy"))
     return load_union_scene(d / sub), rows
+
+
+def union_task_scenes(union, group: Sequence[int], tasks: Sequence[int]
+                      ) -> list[tuple[tuple[mujoco.MjModel, SceneInfo], np.ndarray]]:
+    """((model, info), init rows) of each of ``tasks`` in a union group's scene: ``union`` is
+    :func:`union_scene`'s answer for ``group`` (every world of the env shares the one model; each
+    task keeps its own scene facts and LIBERO init rows)."""
+    (model, infos), rows = union
+    missing = [t for t in tasks if t not in group]
+    if missing:
+        raise ValueError(f"tasks {missing} are not in the union group {list(group)}")
+    return [((model, infos[list(group).index(t)]), rows[list(group).index(t)]) for t in tasks]
 
 
 def register_bundle_bddl(bundle: str | Path, suite: str, task: int) -> None:

@@ -1081,3 +1081,15 @@ def test_grasp_replay_matches_libero():
     assert not bool(s.failed[0])
     assert obj_z[-1] - obj_z[0] > 0.1  # lifted, as in LIBERO
     assert err.max() < 5e-3
+
+
+def test_union_task_scenes_routes_each_task_to_its_own_facts_and_rows():
+    """A union scene's tasks share its model but keep their own scene facts and init rows, in the
+    order the tasks are asked for; a task outside the group is refused by name."""
+    from mjx_envs.scene import union_task_scenes
+
+    union = (("model", ("info4", "info6", "info9")), ["rows4", "rows6", "rows9"])
+    assert union_task_scenes(union, (4, 6, 9), [9, 4]) == [(("model", "info9"), "rows9"),
+                                                            (("model", "info4"), "rows4")]
+    with pytest.raises(ValueError, match=r"tasks \[5\] are not in the union group \[4, 6, 9\]"):
+        union_task_scenes(union, (4, 6, 9), [4, 5])
