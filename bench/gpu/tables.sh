@@ -23,7 +23,9 @@
 #            EVALM_CHECK="1 5": one row per done-check interval (1: the host waits for every step, as before)
 #   plus   : bench/eval_throughput.py --suites libero_plus on the LIBERO-Plus tasks of PLUS_SUITES (libero_spatial)
 #            whose base task is in PLUS_TASKS (0 1 2: 696 of its 2,402, one call's worth), all categories,
-#            PLUS_WORLDS (500) worlds per batch, merged, --jobs PLUS_JOBS (1), PLUS_MAX_STEPS (the suite's); projects all 10,030
+#            PLUS_WORLDS (500) worlds per batch, merged, --jobs PLUS_JOBS (1), PLUS_MAX_STEPS (the suite's), PLUS_NACCD
+#            (CCD slots per world, as EVAL_NACCD); projects all 10,030. Each suite's row is written when it ends, so
+#            PLUS_SUITES="libero_spatial libero_object libero_goal libero_10" over two calls runs the whole list
 #            (needs .gpu/lp, the LIBERO-Plus wheel, carried in an earlier call)
 #   warpcache: Warp's kernel cache (~/.cache/warp, ~19 MB as xz) to $OUT as warpcache_aa, _ab (15 MiB parts);
 #            copied into .gpu/wk here, setup.sh unpacks it on the next fresh machine (run it last: it
@@ -75,11 +77,12 @@ for st in "$@"; do
       done ;;
     plus)  # LIBERO-Plus's own task list, one base suite at a time (its envs merged as evaluate.py does)
       for s in ${PLUS_SUITES:-libero_spatial}; do
-        L=$((END - SECONDS)); [ $L -gt 30 ] || break; j=/tmp/res/eval_throughput_plus_$s${PLUS_TASKS:+_t${PLUS_TASKS// /}}${PLUS_RENDER:+_$PLUS_RENDER}.json
+        L=$((END - SECONDS)); [ $L -gt 30 ] || break; j=/tmp/res/eval_throughput_plus_$s${PLUS_TASKS:+_t${PLUS_TASKS// /}}${PLUS_RENDER:+_$PLUS_RENDER}${PLUS_WORLDS:+_w$PLUS_WORLDS}.json
         have $j && continue
         timeout $L python3 bench/eval_throughput.py --bundle /tmp/bundle --suites libero_plus --plus-suites $s \
           --tasks ${PLUS_TASKS:-0 1 2} --worlds ${PLUS_WORLDS:-500} --render ${PLUS_RENDER:-always} --merge on \
-          --jobs ${PLUS_JOBS:-1} ${PLUS_MAX_STEPS:+--max-steps $PLUS_MAX_STEPS} --json $j 2>&1 | quiet
+          --jobs ${PLUS_JOBS:-1} ${PLUS_MAX_STEPS:+--max-steps $PLUS_MAX_STEPS} ${PLUS_NACCD:+--naccdmax-per-world $PLUS_NACCD} \
+          --json $j 2>&1 | quiet
         kill_children
       done ;;
     warpcache)
