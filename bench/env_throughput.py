@@ -10,6 +10,8 @@ Task 0 of each suite (--suites), init states cycled over the worlds, smooth rand
 [-1, 1]. Each row: one env of N worlds; `physics` = env.step with render=False, `render` = env.step
 with both 224x224 (or --image-size) cameras. Times are medians over --steps jitted steps after one
 warm-up step, each ended with block_until_ready. Prints a table and writes JSON with the device.
+`--refresh kinematics robot` gives one row per way the controller refreshes the robot's kinematics
+each substep (OSCConfig.refresh; robot makes one MJX-warp call a substep instead of the default's three).
 `mem_gb`: on a GPU the device memory in use when the row ends (CUDA's count, so JAX and Warp buffers
 alike; JAX's preallocation is off unless XLA_PYTHON_CLIENT_PREALLOCATE says otherwise), on the CPU the
 process's peak RSS. Both can include earlier rows of the same process (the RSS peak always; on the GPU
@@ -36,6 +38,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from bench._report import save_json  # noqa: E402
+from mjx_envs.control import OSCConfig  # noqa: E402
 
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 
@@ -147,6 +150,9 @@ def main(argv=None):
     ap.add_argument("--naccdmax-per-world", type=int, default=None,
                     help="CCD slots per world (default: the env's, as many as contacts); the convex narrowphase's "
                          "scratch buffers scale with it (mjx_envs/env.py), a world that needs more is reported failed")
+    ap.add_argument("--refresh", nargs="+", default=["kinematics"], choices=["kinematics", "robot", "forward"],
+                    help="the controller's refresh of the robot's kinematics each substep (OSCConfig.refresh): "
+                         "one row per mode")
     ap.add_argument("--out", default="bench/results/env_throughput.json")
     args = ap.parse_args(argv)
     buffers = {k: v for k, v in (("naconmax_per_world", args.naconmax_per_world), ("njmax", args.njmax),
@@ -155,23 +161,25 @@ def main(argv=None):
     dev = jax.devices()[0]
     device = f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
     print(f"device {device}  jax {jax.__version__}", flush=True)
-    cols = ["suite", "worlds", "mode", "step_ms", "control_steps/s", "obs/s", "frames/s", "failed", "contacts/world",
+    cols = ["suite", "worlds", "mode", "refresh", "step_ms", "control_steps/s", "obs/s", "frames/s", "failed", "contacts/world",
             "pairs/world", "first_s", "mem_gb"]
     print(" | ".join(f"{c:>15}" for c in cols), flush=True)
     rows = []
     render_worlds = [] if args.no_render else (args.worlds if args.render_worlds is None else args.render_worlds)
-    plan = [(n, "physics") for n in args.worlds] + [(n, "render") for n in render_worlds]
+    plan = [(n, "physics", rf) for n in args.worlds for rf in args.refresh] + \
+        [(n, "render", rf) for n in render_worlds for rf in args.refresh]
     for suite in args.suites:
-        for n, mode in plan:
-            env = make_env(suite, args.task, n, args.image_size, mode == "render", args.bundle, **buffers)
+        for n, mode, rf in plan:
+            env = make_env(suite, args.task, n, args.image_size, mode == "render", args.bundle,
+                           osc_config=OSCConfig(refresh=rf), **buffers)
             r = bench(env, args.steps)
-            r.update(suite=suite, worlds=n, mode=mode, image_size=args.image_size if mode == "render" else None,
+            r.update(suite=suite, worlds=n, mode=mode, refresh=rf, image_size=args.image_size if mode == "render" else None,
                      naconmax_per_world=env.naconmax // n, naccdmax_per_world=env.naccdmax // n, njmax=env.njmax)
             if mode == "render":
                 r["obs_per_s"] = r["control_steps_per_s"]
                 r["frames_per_s"] = 2 * r["control_steps_per_s"]
             rows.append(r)
-            vals = [suite, n, mode, f"{r['step_s'] * 1e3:.1f}", f"{r['control_steps_per_s']:.1f}",
+            vals = [suite, n, mode, rf, f"{r['step_s'] * 1e3:.1f}", f"{r['control_steps_per_s']:.1f}",
                     f"{r.get('obs_per_s', 0):.1f}", f"{r.get('frames_per_s', 0):.1f}", r["failed_worlds"],
                     f"{r['contacts_per_world']:.1f}", f"{r['collision_pairs_per_world']:.1f}", f"{r['first_step_s']:.1f}",
                     f"{r.get('device_used_gb', r.get('host_peak_rss_gb', 0)):.2f}"]

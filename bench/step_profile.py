@@ -25,6 +25,10 @@ Three more questions, each optional:
   that factor in its ``lax.scan`` (``OSCConfig.substep_unroll``; 1 is the rolled loop). A rolled loop
   on the GPU runs as a while loop whose condition the host reads between iterations, each iteration
   a few FFI calls: unrolling trades compile time for those waits.
+- ``--refresh kinematics robot``: each timing again per way the controller refreshes the robot's
+  kinematics every substep (``OSCConfig.refresh``): ``kinematics`` (the default) with MJX-warp's
+  kinematics and com_pos, three MJX-warp calls a substep; ``robot`` in JAX, leaving one (its
+  ``mjx.step``). Each row's final qpos is compared with the first row's.
 - ``--harness``: the evaluation's own loop (``run_episode``'s body: ``env.step`` with the cameras
   only on one step in ``--replan`` as a policy replanning that often needs, the on-device tallies,
   the host reading the done flags once per replan), per control step, against the jitted step alone.
@@ -71,7 +75,7 @@ def kernel_table(results, steps: int) -> list[dict]:
     return sorted(rows, key=lambda r: -r["ms_per_step"])
 
 
-def _env(args, graph_mode, unroll: int = 1):
+def _env(args, graph_mode, unroll: int = 1, refresh: str = "kinematics"):
     import mjx_envs
     from mjx_envs.control import OSCConfig
 
@@ -79,7 +83,7 @@ def _env(args, graph_mode, unroll: int = 1):
     kw.update(scene_kwargs(args.suite, getattr(args, "tasks", None) or [args.task], args.bundle))
     return mjx_envs.make(args.suite, num_worlds=args.worlds, image_size=args.image_size,
                          render=not args.no_render, warp_graph_mode=graph_mode,
-                         osc_config=OSCConfig(substep_unroll=unroll), **kw)
+                         osc_config=OSCConfig(substep_unroll=unroll, refresh=refresh), **kw)
 
 
 def scene_kwargs(suite: str, tasks: list[int], bundle) -> dict:
@@ -294,7 +298,8 @@ def _trace_row(report: dict, env, args, unroll: int, tag: str, donate: bool = Fa
     """--trace: the env's steps under the profiler into ``report["trace" + tag]`` (``mode``: the row
     whose env it is), and printed."""
     try:
-        t = trace_steps(env, args.trace, args.trace_dir / f"u{unroll}{'_donate' if donate else ''}", args.top, donate)
+        t = trace_steps(env, args.trace, args.trace_dir / f"u{unroll}{tag.replace(' ', '_')}{'_donate' if donate else ''}",
+                        args.top, donate)
     except Exception as e:  # noqa: BLE001 - a profiler that cannot run here: keep the rows, say why
         t = {"wall_s_per_step": float("nan"), "error": f"{type(e).__name__}: {e}"}
     t["mode"] = mode
@@ -328,6 +333,9 @@ def main(argv=None) -> int:
                     help="GPU: which timings to run (the staged modes: one graph per call site, inputs copied "
                          "into staging buffers, against WARP's graph per buffer addresses; +donate: WARP with "
                          "the step's state argument donated)")
+    ap.add_argument("--refresh", nargs="+", default=["kinematics"], choices=["kinematics", "robot", "forward"],
+                    help="each timing once per value: how the controller refreshes the robot's kinematics each "
+                         "substep (OSCConfig.refresh; robot: in JAX, one MJX-warp call a substep instead of three)")
     ap.add_argument("--substep-unroll", type=int, nargs="+", default=[1],
                     help="each timing once per value: the substeps' scan unrolled this many (1: rolled)")
     ap.add_argument("--harness", action="store_true",
@@ -359,11 +367,11 @@ def main(argv=None) -> int:
     plan = ([(m.split("+")[0], m.endswith("+timing"), m.endswith("+donate")) for m in args.modes] if gpu
             else [(None, False, False)])
     reference_qpos: dict[int, tuple[str, np.ndarray]] = {}  # steps run -> (first row, its final qpos)
-    traced: set[tuple[int, bool]] = set()  # (unroll, donate) already under the profiler
-    for unroll in args.substep_unroll:
-        tag = "" if args.substep_unroll == [1] else f" u={unroll}"
+    traced: set[tuple[str, int, bool]] = set()  # (refresh, unroll, donate) already under the profiler
+    for refresh, unroll in [(rf, u) for rf in args.refresh for u in args.substep_unroll]:
+        tag = ("" if args.substep_unroll == [1] else f" u={unroll}") + ("" if args.refresh == ["kinematics"] else f" {refresh}")
         for mode, timing, donate in plan:
-            env = _env(args, mode, unroll)
+            env = _env(args, mode, unroll, refresh)
             r = time_step(env, args.steps, timing=timing, donate=donate)
             key = (mode or "default") + (" + kernel timing" if timing else "") + (" + donate" if donate else "") + tag
             key = _row_key(key, report["modes"])
@@ -388,8 +396,8 @@ def main(argv=None) -> int:
                 print(f"{'harness ' + key:<28} step {1e3 * h['step_s']:9.2f} ms   (cameras and done check once per "
                       f"{args.replan} steps; first replan {h['first_replan_s']:.1f} s)", flush=True)
             # the profiler's trace: of the first mode named (per unroll value, with and without donation)
-            if args.trace and not timing and (unroll, donate) not in traced:
-                traced.add((unroll, donate))
+            if args.trace and not timing and (refresh, unroll, donate) not in traced:
+                traced.add((refresh, unroll, donate))
                 _trace_row(report, env, args, unroll, tag + (" donate" if donate else ""), donate, key)
             del env
             # the graphs MJX-warp captured for this env: as many as call sites when each call site's
@@ -398,8 +406,9 @@ def main(argv=None) -> int:
             if gpu:
                 print(f"{'':<28} {r['warp_graphs_released']} Warp graphs held after its steps", flush=True)
             save_json(args.out, report)
-    # the kernel table: of the first unroll value's timed row
-    tag0 = "" if args.substep_unroll == [1] else f" u={args.substep_unroll[0]}"
+    # the kernel table: of the first refresh and unroll values' timed row
+    tag0 = (("" if args.substep_unroll == [1] else f" u={args.substep_unroll[0]}")
+            + ("" if args.refresh == ["kinematics"] else f" {args.refresh[0]}"))
     timed = report["modes"].get("NONE + kernel timing" + tag0)
     if timed is not None:
         ks = timed["kernels"]

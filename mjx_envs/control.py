@@ -19,7 +19,9 @@ Everything here is pure and jittable; vmap over worlds with ``in_axes=(None, 0, 
 The controller needs *fresh* kinematics/dynamics at the current qpos/qvel (robosuite calls
 ``sim.forward()`` before computing torques). ``mjx.step``'s output holds quantities of the
 *previous* qpos, so each substep first refreshes the data (see ``OSCController.refresh``): by
-default with warp's kinematics + com_pos only, with the arm's M and qfrc_bias computed here.
+default with warp's kinematics + com_pos only, with the arm's M and qfrc_bias computed here
+(``OSCConfig.refresh='robot'``: the robot's own kinematics in JAX too, so that a substep makes one
+MJX-warp call, its ``mjx.step``, instead of three).
 
 Typical use (per world; vmap for batches)::
 
@@ -47,6 +49,8 @@ GRIPPER_ACTUATORS = ("gripper0_gripper_finger_joint1", "gripper0_gripper_finger_
 GRIPPER_JOINTS = ("gripper0_finger_joint1", "gripper0_finger_joint2")
 EEF_SITE = "gripper0_grip_site"
 ACTION_DIM = 7
+# OSCController(refresh=...): where each substep's fresh robot kinematics come from
+REFRESH_MODES = ("robot", "kinematics", "forward")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,6 +76,11 @@ class OSCConfig:
     # Substeps per iteration of the scan over them (1: a rolled loop). Speed only, the result is
     # the same: a rolled loop on the GPU may wait on the host between iterations.
     substep_unroll: int = 1
+    # Where each substep's fresh robot kinematics come from (REFRESH_MODES; OSCController's
+    # docstring). Speed only: the modes agree to float32 rounding (tests/test_control.py). 'robot'
+    # leaves one MJX-warp call a substep instead of three; it stays opt-in until it is measured on
+    # a GPU (bench/step_profile.py --refresh robot kinematics; bench/NOTES.md section 8).
+    refresh: str = "kinematics"
 
     @property
     def kd(self) -> float:
@@ -203,17 +212,22 @@ class OSCController:
     """
 
     def __init__(self, mj_model: mujoco.MjModel, config: OSCConfig = OSCConfig(),
-                 refresh: str = "kinematics"):
+                 refresh: str | None = None):
         """refresh: how each substep gets fresh quantities at the current state.
-        'kinematics': mjx.kinematics + mjx.com_pos (both run under warp), then M and qfrc_bias of the
-        arm are computed here in JAX (CRB + RNE over the robot's subtree): no collision/solver pass.
-        'forward': a full mjx.forward; M and qfrc_bias are read from the data (about 2x the cost)."""
-        if refresh not in ("kinematics", "forward"):
-            raise ValueError("refresh must be 'kinematics' or 'forward'")
+        'kinematics' (``OSCConfig``'s default): mjx.kinematics + mjx.com_pos (both run under warp,
+        over the whole scene), then M and qfrc_bias of the arm in JAX (CRB + RNE over the robot's
+        subtree): no collision/solver pass. 'robot': the robot's own kinematics and com quantities
+        in JAX too (``_RobotKinematics``, MuJoCo's algebra over the robot's ~20 bodies): no MJX-warp
+        call besides the substep's ``mjx.step``. 'forward': a full mjx.forward; M and qfrc_bias are read from
+        the data (about 2x the cost of 'kinematics'). None: ``config.refresh``."""
+        refresh = config.refresh if refresh is None else refresh
+        if refresh not in REFRESH_MODES:
+            raise ValueError(f"refresh must be one of {', '.join(REFRESH_MODES)}, got {refresh!r}")
         self.config = config
         self.refresh_mode = refresh
         self.idx = RobotIndex.from_model(mj_model)
         self.tree = _RobotTree.from_model(mj_model, self.idx)
+        self.kin = _RobotKinematics.from_model(mj_model, self.idx)
         c = config
         self._scale = (np.asarray(c.output_max) - np.asarray(c.output_min)) / (c.input_max - c.input_min)
         self._out_mid = (np.asarray(c.output_max) + np.asarray(c.output_min)) / 2.0
@@ -251,9 +265,13 @@ class OSCController:
     # -- API ------------------------------------------------------------------------------------
     def refresh(self, model, data):
         """Fresh eef pose, cdof/subtree_com/cinert (and, in 'forward' mode, M and qfrc_bias) at the
-        data's current qpos/qvel: robosuite's ``sim.forward()`` before the controller update."""
+        data's current qpos/qvel: robosuite's ``sim.forward()`` before the controller update. In
+        'robot' mode only the robot's bodies, joints, dofs and eef site are refreshed; what belongs to
+        the rest of the scene is left as it was (the controller does not read it)."""
         if self.refresh_mode == "forward":
             return mjx.forward(model, data)
+        if self.refresh_mode == "robot":
+            return self.kin.fresh(model, data)
         return mjx.com_pos(model, mjx.kinematics(model, data))
 
     def controller_reset(self, data, goal_ori: jax.Array | None = None, q0: jax.Array | None = None
@@ -503,6 +521,173 @@ class _RobotTree:
         bias = jnp.sum(arm_cdof * (arm_desc @ frc), axis=1)
         return mm, bias
 
+
+def _quat_to_mat_tensor() -> np.ndarray:
+    """[3, 3, 4, 4] constant T with R(q)_ab = sum_jk T_abjk q_j q_k for a unit (w, x, y, z) quaternion
+    (mju_quat2Mat as one contraction: fewer, larger ops than component formulas under vmap)."""
+    t = np.zeros((3, 3, 4, 4))
+    w, x, y, z = range(4)
+
+    def add(a, b, j, k, v):
+        t[a, b, j, k] += v
+
+    for a, (p, q) in enumerate(((y, z), (x, z), (x, y))):  # diagonal: 1 - 2(p^2 + q^2) = w2+x2+y2+z2 - 2(..)
+        for j in range(4):
+            add(a, a, j, j, 1.0)
+        add(a, a, p, p, -2.0)
+        add(a, a, q, q, -2.0)
+    for (a, b, u, v, ww, sg) in ((0, 1, x, y, z, -1), (1, 0, x, y, z, 1), (0, 2, x, z, y, 1), (2, 0, x, z, y, -1),
+                                 (1, 2, y, z, x, -1), (2, 1, y, z, x, 1)):
+        add(a, b, u, v, 2.0)  # 2(uv -+ w ww)
+        add(a, b, w, ww, 2.0 * sg)
+    return t
+
+
+_QUAT_TO_MAT = _quat_to_mat_tensor()
+
+
+def _quat_to_mat(q: jax.Array) -> jax.Array:
+    """[..., 4] unit (w, x, y, z) quaternions -> [..., 3, 3] rotations."""
+    return jnp.einsum("abjk,...j,...k->...ab", jnp.asarray(_QUAT_TO_MAT, q.dtype), q, q)
+
+
+def _mm(a: jax.Array, b: jax.Array) -> jax.Array:
+    """[3, 3] @ [3, 3] as three elementwise products and sums: no dot and no reduction, so XLA
+    fuses the robot's whole chain of them into few kernels (a dot of 3x3 matrices stays a kernel
+    of its own on a GPU)."""
+    return a[:, 0:1] * b[0:1, :] + a[:, 1:2] * b[1:2, :] + a[:, 2:3] * b[2:3, :]
+
+
+def _mv(a: jax.Array, v: jax.Array) -> jax.Array:
+    """[3, 3] @ [3] (see ``_mm``)."""
+    return a[:, 0] * v[0] + a[:, 1] * v[1] + a[:, 2] * v[2]
+
+
+def _skew_np(v) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _RobotKinematics:
+    """The robot's own forward kinematics and com quantities, in JAX (refresh mode 'robot').
+
+    The controller reads only the robot: the eef site's pose, ``cdof`` of the robot's dofs,
+    ``cinert`` of its bodies and the ``subtree_com`` of its root body. All of them depend only on
+    the bodies of the robot's kinematic tree (the bodies whose root is the robot's root: the
+    mount, base, links, hand and fingers) and their 9 joints, so they are computed here over those
+    ~20 bodies, with MuJoCo's algebra (mj_kinematics, mj_comPos), instead of running MJX-warp's
+    kinematics and com_pos over the whole scene: those are two of the three FFI calls of every
+    substep, and most of a control step's host time goes to such calls (bench/NOTES.md §8).
+    The rest of the data is left as it was; ``mjx.step`` recomputes all of it from qpos/qvel.
+    """
+
+    bodies: tuple[int, ...]  # the root's subtree, in MuJoCo's (topological) order
+    parent: tuple[int, ...]  # parent body id of each (the world, 0, for the root)
+    joints: tuple[tuple[tuple[int, int, int], ...], ...]  # per body: (joint id, type, qpos adr)
+    dofs: np.ndarray  # [nd] dof ids of the subtree's joints
+    dof_jnt: np.ndarray  # [nd] their joint ids
+    dof_slide: np.ndarray  # [nd] bool: slide (else hinge)
+    root: int
+    site: int
+    site_body: int
+    jnt_pos: np.ndarray  # [njnt, 3]
+    jnt_axis: np.ndarray  # [njnt, 3]
+    qpos0: np.ndarray  # [nq]
+    body_ipos: np.ndarray  # [nbody, 3]
+    body_iquat: np.ndarray  # [nbody, 4]
+    body_mass: np.ndarray  # [nbody]
+    body_inertia: np.ndarray  # [nbody, 3]
+    subtree_mass: float
+    site_pos: np.ndarray  # [3]
+    site_quat: np.ndarray  # [4]
+
+    @classmethod
+    def from_model(cls, m: mujoco.MjModel, idx: RobotIndex) -> "_RobotKinematics":
+        root = int(m.body_rootid[idx.site_body])
+        if root == 0:
+            raise ValueError("the eef site must be on a body below the world")
+        bodies = [b for b in range(m.nbody) if int(m.body_rootid[b]) == root]
+        hinge, slide = int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)
+        joints, dofs = [], []
+        for b in bodies:
+            if int(m.body_mocapid[b]) >= 0:
+                raise ValueError(f"robot body {b} is a mocap body")
+            js = []
+            for j in range(int(m.body_jntadr[b]), int(m.body_jntadr[b]) + int(m.body_jntnum[b])):
+                t = int(m.jnt_type[j])
+                if t not in (hinge, slide):
+                    raise ValueError("the robot's tree may only hold hinge and slide joints")
+                js.append((j, t, int(m.jnt_qposadr[j])))
+                dofs.append(int(m.jnt_dofadr[j]))
+            joints.append(tuple(js))
+        dofs = np.asarray(dofs, np.int32)
+        dof_jnt = np.asarray(m.dof_jntid[dofs], np.int32)
+        f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
+        return cls(tuple(bodies), tuple(int(m.body_parentid[b]) for b in bodies), tuple(joints), dofs,
+                   dof_jnt, np.asarray(m.jnt_type[dof_jnt] == slide), root, idx.site, idx.site_body,
+                   f32(m.jnt_pos), f32(m.jnt_axis), f32(m.qpos0), f32(m.body_ipos), f32(m.body_iquat),
+                   f32(m.body_mass), f32(m.body_inertia), float(m.body_subtreemass[root]),
+                   f32(m.site_pos[idx.site]), f32(m.site_quat[idx.site]))
+
+    def fresh(self, model, data):
+        """``data`` with what the controller reads of the robot refreshed at its qpos: site_xpos /
+        site_xmat of the eef site, subtree_com of the robot's root, cdof of its dofs and cinert of
+        its bodies (the other fields, the robot's xpos and xmat among them, are left as they were).
+        Per world (vmap for batches); ``model.body_pos`` / ``body_quat`` may be per world (the
+        fixture placement). Rotations are chained as matrices (MuJoCo chains quaternions and
+        normalizes them): the two agree to float32 rounding."""
+        dt = data.qpos.dtype
+        c = lambda a: jnp.asarray(a, dt)  # noqa: E731
+        bs = np.asarray(self.bodies)
+        qpos = data.qpos
+        # body frames in the parent's, from the (maybe per-world) model
+        local_rot = _quat_to_mat(model.body_quat[bs].astype(dt))  # [nb, 3, 3]
+        local_pos = model.body_pos[bs].astype(dt)  # [nb, 3]
+        eye = np.eye(3)
+        pos_of, rot_of = {0: jnp.zeros(3, dt)}, {0: jnp.eye(3, dtype=dt)}
+        anchor, axis = {}, {}
+        for i, (b, p, js) in enumerate(zip(self.bodies, self.parent, self.joints)):
+            rot = _mm(rot_of[p], local_rot[i])
+            pos = pos_of[p] + _mv(rot_of[p], local_pos[i])
+            for j, t, a in js:
+                ax = _mv(rot, c(self.jnt_axis[j]))
+                an = pos + _mv(rot, c(self.jnt_pos[j]))
+                angle = qpos[a] - self.qpos0[a]
+                if t == int(mujoco.mjtJoint.mjJNT_SLIDE):
+                    pos = pos + ax * angle
+                else:  # rotation about the joint axis through the anchor (Rodrigues, constant axis)
+                    k = _skew_np(self.jnt_axis[j])
+                    rot = _mm(rot, c(eye) + jnp.sin(angle) * c(k) + (1.0 - jnp.cos(angle)) * c(k @ k))
+                    pos = an - _mv(rot, c(self.jnt_pos[j]))
+                anchor[j], axis[j] = an, ax
+            pos_of[b], rot_of[b] = pos, rot
+        xpos = jnp.stack([pos_of[b] for b in self.bodies])  # [nb, 3]
+        xmat = jnp.stack([rot_of[b] for b in self.bodies])  # [nb, 3, 3]
+        ipos = xpos + jnp.sum(xmat * c(self.body_ipos[bs])[:, None, :], axis=2)
+        imat = jnp.sum(xmat[:, :, :, None] * c(_quat_to_mat(jnp.asarray(self.body_iquat[bs])))[:, None, :, :], axis=2)
+        mass = c(self.body_mass[bs])
+        com = jnp.sum(ipos * mass[:, None], axis=0) / self.subtree_mass
+        # cinert about the root's subtree com, in world axes (mju_inertCom)
+        dif = ipos - com
+        full = (jnp.einsum("bij,bj,bkj->bik", imat, c(self.body_inertia[bs]), imat)
+                + mass[:, None, None] * (jnp.sum(dif * dif, axis=1)[:, None, None] * c(eye)
+                                         - dif[:, :, None] * dif[:, None, :]))
+        cinert = jnp.concatenate([full[:, [0, 1, 2, 0, 0, 1], [0, 1, 2, 1, 2, 2]], mass[:, None] * dif,
+                                  mass[:, None]], axis=1)
+        ax = jnp.stack([axis[int(j)] for j in self.dof_jnt])
+        an = jnp.stack([anchor[int(j)] for j in self.dof_jnt])
+        slide = jnp.asarray(self.dof_slide)[:, None]
+        cdof = jnp.concatenate([jnp.where(slide, 0.0, ax), jnp.where(slide, ax, jnp.cross(ax, com - an))], axis=1)
+        # the eef site (mj_local2Global)
+        sb = self.site_body
+        site_pos = pos_of[sb] + _mv(rot_of[sb], c(self.site_pos))
+        site_mat = _mm(rot_of[sb], c(_quat_to_mat(jnp.asarray(self.site_quat))))
+        impl = data._impl.replace(cinert=data._impl.cinert.at[bs].set(cinert.astype(data._impl.cinert.dtype)))
+        return data.replace(
+            site_xpos=data.site_xpos.at[self.site].set(site_pos),
+            site_xmat=data.site_xmat.at[self.site].set(site_mat.reshape(data.site_xmat.shape[1:])),
+            subtree_com=data.subtree_com.at[self.root].set(com),
+            cdof=data.cdof.at[self.dofs].set(cdof), _impl=impl)
 
 def _impl_field(data, name: str):
     impl = getattr(data, "_impl", None)

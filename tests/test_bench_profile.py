@@ -110,6 +110,22 @@ def test_step_profile_unroll_harness_and_trace_rows(tmp_path):
         assert t["mode"] == "default " + tag.split()[1]  # the row whose env went under the profiler
 
 
+@needs_sources
+def test_step_profile_refresh_rows_step_alike(tmp_path):
+    """--refresh kinematics robot: one row per way the controller refreshes the robot's kinematics,
+    and the robot's own JAX kinematics step the scene as MJX-warp's do (float32 rounding apart)."""
+    out = tmp_path / "p.json"
+    assert sp.main(["--suite", "libero_goal", "--worlds", "2", "--steps", "2", "--no-render", "--refresh",
+                    "kinematics", "robot", "--out", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    assert set(rep["modes"]) == {"default kinematics", "default robot"}
+    assert rep["args"]["refresh"] == ["kinematics", "robot"]
+    diff = rep["modes"]["default robot"]["qpos_max_abs_diff"]["default kinematics"]
+    assert 0 <= diff < 1e-4, diff
+    with pytest.raises(SystemExit):
+        sp.main(["--refresh", "fast", "--out", str(out)])
+
+
 def test_a_mode_named_twice_gets_a_row_of_its_own():
     """``--modes WARP_STAGED WARP_STAGED WARP``: the repeat is compared with the first row, not
     written over it, so that the GPU's run-to-run spread shows beside the other mode's."""

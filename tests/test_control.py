@@ -239,7 +239,7 @@ def _random_state(m, seed):
                      qvel=np.r_[rng.normal(size=7) * 0.4, rng.normal(size=2) * 0.02])
 
 
-@pytest.mark.parametrize("mode", ["kinematics", "forward"])
+@pytest.mark.parametrize("mode", ["robot", "kinematics", "forward"])
 def test_dynamics_and_torques_match_c(panda, mode):
     m, mx, _ = panda
     ctl = OSCController(m, OSCConfig(clip_torques=False), refresh=mode)
@@ -272,6 +272,37 @@ def test_dynamics_and_torques_match_c(panda, mode):
         np.testing.assert_allclose(tau, tau_ref, rtol=1e-4, atol=1e-4 * np.abs(tau_ref).max())
         worst = max(worst, np.abs(tau - tau_ref).max() / np.abs(tau_ref).max())
     print(f"[{mode}] max |tau - tau_C| / max|tau_C| = {worst:.2e}")
+
+
+def _primitive_count(jaxpr, name: str) -> int:
+    """Occurrences of primitive ``name`` in a jaxpr, sub-jaxprs (scan bodies, vmaps) included."""
+    n = 0
+    for e in jaxpr.eqns:
+        n += e.primitive.name == name
+        for p in e.params.values():
+            for sub in p if isinstance(p, (list, tuple)) else [p]:
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    n += _primitive_count(inner, name)
+    return n
+
+
+def test_robot_refresh_leaves_one_warp_call_per_substep(panda):
+    """refresh 'robot' computes the robot's kinematics in JAX: the control step's only MJX-warp FFI
+    calls are the substeps' mjx.step, one in each of its two substep scans (25 calls a control
+    step), against 10 (79 a control step) with warp's kinematics + com_pos (the default)."""
+    m, mx, _ = panda
+    assert OSCConfig().refresh == "kinematics" and OSCController(m).refresh_mode == "kinematics"
+    assert OSCController(m, OSCConfig(refresh="robot")).refresh_mode == "robot"
+    dx = to_mjx(m, init_data(m))
+    counts = {}
+    for mode in ("robot", "kinematics"):
+        ctl = OSCController(m, OSCConfig(refresh=mode))
+        j = jax.make_jaxpr(ctl.control_step)(mx, dx, ctl.libero_reset(mx, dx), jnp.zeros(7))
+        counts[mode] = _primitive_count(j.jaxpr, "ffi_call")
+    assert counts == {"robot": 2, "kinematics": 10}
+    with pytest.raises(ValueError, match="refresh must be one of robot, kinematics, forward"):
+        OSCController(m, OSCConfig(refresh="fast"))
 
 
 # Four worlds stepped together (vmap): +x and close; yaw about world z and open; a mixed action;

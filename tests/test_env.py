@@ -195,6 +195,43 @@ def test_moved_fixtures_match_mujoco_c(env, rollout):
 
 
 @needs_sources
+def test_robot_refresh_matches_mujoco_c(env, rollout):
+    """The controller's own robot kinematics (OSCConfig.refresh 'robot': no MJX-warp kinematics /
+    com_pos call per substep) equal MuJoCo C's mj_kinematics + mj_comPos in the real scene, with
+    each world's model poses and a stepped state, in everything the controller reads."""
+    from mjx_envs.control import OSCConfig, OSCController
+
+    s = rollout["sa"]
+    m = env.mj_model
+    k = OSCController(m, OSCConfig(refresh="robot")).kin
+    b = np.asarray(k.bodies)
+    names = {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, i) for i in b}
+    assert {"robot0_link1", "robot0_right_hand", "gripper0_leftfinger"} <= names and len(names) < m.nbody
+    free = int(mujoco.mjtJoint.mjJNT_FREE)
+    assert not any(m.jnt_type[j] == free for i in b for j in range(m.body_jntadr[i], m.body_jntadr[i] + m.body_jntnum[i]))
+    fresh = jax.jit(jax.vmap(lambda bp, bq, d: k.fresh(env._model(env.params, bp, bq), d)))(
+        s.body_pos, s.body_quat, s.data)
+    saved = m.body_pos.copy(), m.body_quat.copy()
+    try:
+        for w in range(N):
+            m.body_pos[:], m.body_quat[:] = np.asarray(s.body_pos[w]), np.asarray(s.body_quat[w])
+            d = mujoco.MjData(m)
+            d.qpos[:] = np.asarray(s.data.qpos[w])
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            def got(a):
+                return np.asarray(a[w])
+
+            np.testing.assert_allclose(got(fresh.site_xpos)[k.site], d.site_xpos[k.site], atol=1e-6)
+            np.testing.assert_allclose(got(fresh.site_xmat)[k.site].reshape(9), d.site_xmat[k.site], atol=1e-6)
+            np.testing.assert_allclose(got(fresh.subtree_com)[k.root], d.subtree_com[k.root], atol=1e-6)
+            np.testing.assert_allclose(got(fresh.cdof)[k.dofs], d.cdof[k.dofs], atol=2e-6)
+            np.testing.assert_allclose(got(fresh._impl.cinert)[b], d.cinert[b], rtol=2e-6, atol=2e-5)
+    finally:
+        m.body_pos[:], m.body_quat[:] = saved
+
+
+@needs_sources
 def test_fixed_fixture_poses(env):
     p = env.info.fixture_placements[0]
     pose = {p.body: (np.array([p.ranges[0][0], p.ranges[0][1], p.z]), np.array([1.0, 0, 0, 0]))}
