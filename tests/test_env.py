@@ -171,6 +171,20 @@ def test_determinism_and_fixture_randomisation(env, rollout):
     np.testing.assert_allclose(xpos[:, fix[0]], bp0[:, fix[0]], atol=1e-5)
 
 
+def _worlds_in_c(m, s):
+    """Each world of State ``s`` in MuJoCo C: yields (w, MjData) with ``m``'s body poses set to the
+    world's (restored afterwards) and the world's qpos; the caller runs the passes it compares."""
+    saved = m.body_pos.copy(), m.body_quat.copy()
+    try:
+        for w in range(s.data.qpos.shape[0]):
+            m.body_pos[:], m.body_quat[:] = np.asarray(s.body_pos[w]), np.asarray(s.body_quat[w])
+            d = mujoco.MjData(m)
+            d.qpos[:] = np.asarray(s.data.qpos[w])
+            yield w, d
+    finally:
+        m.body_pos[:], m.body_quat[:] = saved
+
+
 @needs_sources
 def test_moved_fixtures_match_mujoco_c(env, rollout):
     """With per-world fixture poses, every geom pose and the contact set equal MuJoCo C's for the
@@ -179,19 +193,12 @@ def test_moved_fixtures_match_mujoco_c(env, rollout):
     m = env.mj_model
     nac = int(np.asarray(s.data._impl.nacon).reshape(-1)[0])
     wid = np.asarray(s.data._impl.contact__worldid)[:nac]
-    saved = m.body_pos.copy(), m.body_quat.copy()
-    try:
-        for w in range(N):
-            m.body_pos[:], m.body_quat[:] = np.asarray(s.body_pos[w]), np.asarray(s.body_quat[w])
-            d = mujoco.MjData(m)
-            d.qpos[:] = np.asarray(s.data.qpos[w])
-            mujoco.mj_forward(m, d)
-            np.testing.assert_allclose(np.asarray(s.data.geom_xpos[w]), d.geom_xpos, atol=2e-5)
-            np.testing.assert_allclose(np.asarray(s.data.geom_xmat[w]).reshape(-1, 9), d.geom_xmat, atol=2e-5)
-            np.testing.assert_allclose(np.asarray(s.data.site_xpos[w]), d.site_xpos, atol=2e-5)
-            assert int(np.sum(wid == w)) == d.ncon
-    finally:
-        m.body_pos[:], m.body_quat[:] = saved
+    for w, d in _worlds_in_c(m, s):
+        mujoco.mj_forward(m, d)
+        np.testing.assert_allclose(np.asarray(s.data.geom_xpos[w]), d.geom_xpos, atol=2e-5)
+        np.testing.assert_allclose(np.asarray(s.data.geom_xmat[w]).reshape(-1, 9), d.geom_xmat, atol=2e-5)
+        np.testing.assert_allclose(np.asarray(s.data.site_xpos[w]), d.site_xpos, atol=2e-5)
+        assert int(np.sum(wid == w)) == d.ncon
 
 
 @needs_sources
@@ -211,24 +218,14 @@ def test_robot_refresh_matches_mujoco_c(env, rollout):
     assert not any(m.jnt_type[j] == free for i in b for j in range(m.body_jntadr[i], m.body_jntadr[i] + m.body_jntnum[i]))
     fresh = jax.jit(jax.vmap(lambda bp, bq, d: k.fresh(env._model(env.params, bp, bq), d)))(
         s.body_pos, s.body_quat, s.data)
-    saved = m.body_pos.copy(), m.body_quat.copy()
-    try:
-        for w in range(N):
-            m.body_pos[:], m.body_quat[:] = np.asarray(s.body_pos[w]), np.asarray(s.body_quat[w])
-            d = mujoco.MjData(m)
-            d.qpos[:] = np.asarray(s.data.qpos[w])
-            mujoco.mj_kinematics(m, d)
-            mujoco.mj_comPos(m, d)
-            def got(a):
-                return np.asarray(a[w])
-
-            np.testing.assert_allclose(got(fresh.site_xpos)[k.site], d.site_xpos[k.site], atol=1e-6)
-            np.testing.assert_allclose(got(fresh.site_xmat)[k.site].reshape(9), d.site_xmat[k.site], atol=1e-6)
-            np.testing.assert_allclose(got(fresh.subtree_com)[k.root], d.subtree_com[k.root], atol=1e-6)
-            np.testing.assert_allclose(got(fresh.cdof)[k.dofs], d.cdof[k.dofs], atol=2e-6)
-            np.testing.assert_allclose(got(fresh._impl.cinert)[b], d.cinert[b], rtol=2e-6, atol=2e-5)
-    finally:
-        m.body_pos[:], m.body_quat[:] = saved
+    for w, d in _worlds_in_c(m, s):
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        np.testing.assert_allclose(np.asarray(fresh.site_xpos[w, k.site]), d.site_xpos[k.site], atol=1e-6)
+        np.testing.assert_allclose(np.asarray(fresh.site_xmat[w, k.site]).reshape(9), d.site_xmat[k.site], atol=1e-6)
+        np.testing.assert_allclose(np.asarray(fresh.subtree_com[w, k.root]), d.subtree_com[k.root], atol=1e-6)
+        np.testing.assert_allclose(np.asarray(fresh.cdof[w])[k.dofs], d.cdof[k.dofs], atol=2e-6)
+        np.testing.assert_allclose(np.asarray(fresh._impl.cinert[w])[b], d.cinert[b], rtol=2e-6, atol=2e-5)
 
 
 @needs_sources
