@@ -172,7 +172,8 @@ class ForeWAMConfig:
 
     @property
     def context_len(self) -> int:
-        """Text rows (zero-padded to text_len) plus one proprio row."""
+        """Rows of the reference context: text zero-padded to text_len, then one proprio row
+        (`model.build_context` keeps one padding row, and `model.context_bias` stands in for the rest)."""
         return self.video.text_len + 1
 
     def replace(self, **kw) -> "ForeWAMConfig":

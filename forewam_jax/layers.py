@@ -149,16 +149,19 @@ def resolve_attention(impl: str, dtype) -> str:
 
 
 def attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None = None,
-              scale: float | None = None, impl: str = "xla") -> jax.Array:
+              scale: float | None = None, impl: str = "xla", key_bias: jax.Array | None = None) -> jax.Array:
     """Scaled dot-product attention.
 
     q [B, T, H, D], k/v [B, S, H, D], mask bool [T, S] (True = may attend) or None.
+    key_bias [B, S] fp32 or None: added to every query's logit of key s (the log-multiplicity of a
+    key that stands for several identical ones, `model.context_bias`); it always takes the XLA form
+    (short contexts only, where the fused kernel buys nothing).
     impl: "xla" (logits and softmax in fp32, written out), "cudnn" (cuDNN's fused kernel via
     `jax.nn.dot_product_attention`; bf16/fp16 on a GPU) or "auto" (`resolve_attention`).
     Returns [B, T, H, D] in q.dtype.
     """
     scale = 1.0 / math.sqrt(q.shape[-1]) if scale is None else scale
-    if resolve_attention(impl, q.dtype) == "cudnn":
+    if resolve_attention(impl, q.dtype) == "cudnn" and key_bias is None:
         m = None if mask is None else jnp.broadcast_to(jnp.asarray(mask, bool), (1, 1) + tuple(mask.shape))
         try:
             return jax.nn.dot_product_attention(q, k.astype(q.dtype), v.astype(q.dtype), mask=m, scale=scale,
@@ -167,6 +170,8 @@ def attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None =
             if impl != "auto":
                 raise
     logits = jnp.einsum("bthd,bshd->bhts", q, k, preferred_element_type=jnp.float32) * scale
+    if key_bias is not None:
+        logits = logits + key_bias.astype(jnp.float32)[:, None, None, :]
     if mask is not None:
         logits = jnp.where(mask[None, None], logits, jnp.finfo(jnp.float32).min)
     probs = jax.nn.softmax(logits, axis=-1)

@@ -36,12 +36,15 @@ class KVCache:
     k, v:         [L, B, S_video, H, Dh] video self-attention keys (after RMSNorm and RoPE) and values.
     ctx_k, ctx_v: [L, B, L_ctx, H, Dh] the action branch's cross-attention keys/values of the
                   text + proprio context (fixed for the whole denoising loop, so computed once).
+    ctx_bias:     [B, L_ctx] fp32 log-multiplicity of each context row (`context_bias`); None reads
+                  every row once.
     """
 
     k: jax.Array
     v: jax.Array
     ctx_k: jax.Array
     ctx_v: jax.Array
+    ctx_bias: jax.Array | None = None
 
 
 class JointOutput(NamedTuple):
@@ -171,14 +174,41 @@ def count_params(tree) -> int:
 def build_context(params: dict, text_context: jax.Array, proprio: jax.Array,
                   config: ForeWAMConfig) -> jax.Array:
     """Text rows [B, L<=512, text_dim] (umT5 output, cut to its real length or zero-padded) and proprio
-    [B, 8] -> context [B, 513, text_dim]: text zero-padded to 512 rows (WAN_SPEC pitfall 1), then the
-    projected proprio row."""
+    [B, 8] -> context [B, T, text_dim]: the text rows, ONE zero row (if L < 512), then the projected
+    proprio row; T = min(L + 1, 512) + 1.
+
+    The reference zero-pads the text to 512 rows and attends to every padding row (WAN_SPEC pitfall
+    1). Those rows are identical, so their keys and values are too: one zero row whose logit carries
+    the log of their count (`context_bias`, added inside every cross-attention) gives the same
+    softmax exactly, and a 20-token instruction costs 22 context rows instead of 513."""
     b, l, _ = text_context.shape
-    if l > config.video.text_len:
-        raise ValueError(f"text_context has {l} rows, more than text_len={config.video.text_len}")
-    text = jnp.pad(text_context.astype(jnp.float32), ((0, 0), (0, config.video.text_len - l), (0, 0)))
+    n = config.video.text_len
+    if l > n:
+        raise ValueError(f"text_context has {l} rows, more than text_len={n}")
+    text = jnp.pad(text_context.astype(jnp.float32), ((0, 0), (0, min(l + 1, n) - l), (0, 0)))
     prop = dense(params["proprio_proj"], proprio.astype(jnp.float32), jnp.float32)
     return jnp.concatenate([text, prop[:, None]], axis=1)
+
+
+def context_bias(context: jax.Array, config: ForeWAMConfig) -> jax.Array | None:
+    """Logit bias [B, T] fp32 that makes attention over `context` [B, T, text_dim] (text rows, then the
+    proprio row last) equal attention over the reference's 512 zero-padded text rows + proprio.
+
+    The reference has z + (513 - T) all-zero text rows where `context` has z (padding inside the
+    batch plus `build_context`'s one zero row); each of the z carries multiplicity (z + 513 - T) / z,
+    i.e. bias log of it; every other row 0. A full 513-row context IS the reference: None (no bias,
+    so its cross-attention may take the fused kernel)."""
+    b, t, _ = context.shape
+    implicit = config.video.text_len + 1 - t  # zero text rows the reference has beyond these
+    if implicit < 0:
+        raise ValueError(f"context has {t} rows, more than text_len + 1 = {config.video.text_len + 1}")
+    if implicit == 0:
+        return None
+    zero = jnp.all(context[:, :-1] == 0, axis=-1)  # [B, T-1] padding rows of the text part
+    z = jnp.sum(zero, axis=1, keepdims=True).astype(jnp.float32)
+    log_mult = jnp.log((z + implicit) / jnp.maximum(z, 1.0))
+    bias = jnp.where(zero, log_mult, 0.0)
+    return jnp.concatenate([bias, jnp.zeros((b, 1), jnp.float32)], axis=1)
 
 
 def _broadcast_sigma(sigma, b: int) -> jax.Array:
@@ -228,7 +258,7 @@ def video_forward(params: dict, z_substrate: jax.Array, context: jax.Array, sigm
     """One video-DiT pass over [C, D, F].
 
     z_substrate [B, F_lat, H_lat, W_lat, C]: frame 0 is the clean current latent, frames 1.. the future
-    slots at noise level sigma_future (scalar or [B]); context [B, 513, text_dim] from `build_context`.
+    slots at noise level sigma_future (scalar or [B]); context [B, T<=513, text_dim] from `build_context`.
     remat: `jax.checkpoint` each block (training: the backward recomputes one block at a time).
     """
     _check_substrate(z_substrate, config)
@@ -238,7 +268,7 @@ def video_forward(params: dict, z_substrate: jax.Array, context: jax.Array, sigm
     angles = rope_angles(jnp.asarray(lay.video_positions), cfg.head_dim, cfg.rope_theta)
     x, (k, v) = run_blocks(params["video_dit"]["blocks"], x, e0, lay.video_segments, angles, lay.video_mask,
                            ctx, cfg, dtype, remat=remat, attn_impl=config.attention,
-                           unroll=config.layer_unroll)
+                           unroll=config.layer_unroll, ctx_bias=context_bias(context, config))
     c, r = config.tokens_per_frame, config.num_registers
     vel = _video_head(params, x, temb, config) if with_head else None
     return VideoOutput(k=k, v=v, registers=x[:, c:c + r], velocity=vel)
@@ -274,7 +304,7 @@ def prefill(params: dict, z_substrate: jax.Array, context: jax.Array, *, config:
     """
     out = video_forward(params, z_substrate, context, sigma_future, config=config, with_head=False, remat=remat)
     ctx_k, ctx_v = action_context_kv(params, context, config=config)
-    return KVCache(k=out.k, v=out.v, ctx_k=ctx_k, ctx_v=ctx_v), out.registers
+    return KVCache(k=out.k, v=out.v, ctx_k=ctx_k, ctx_v=ctx_v, ctx_bias=context_bias(context, config)), out.registers
 
 
 def denoise_step(params: dict, kv: KVCache, a_t: jax.Array, sigma, *, config: ForeWAMConfig,
@@ -300,7 +330,7 @@ def denoise_step(params: dict, kv: KVCache, a_t: jax.Array, sigma, *, config: Fo
         q, k, v = self_qkv(bp, y, mod, seg, angles, heads, eps, dtype)
         out = attention(q, jnp.concatenate([vk.astype(dtype), k], 1), jnp.concatenate([vv.astype(dtype), v], 1),
                         impl=config.attention)
-        return block_post(bp, y, out, mod, seg, ck, cv, heads, eps, dtype, config.attention), None
+        return block_post(bp, y, out, mod, seg, ck, cv, heads, eps, dtype, config.attention, kv.ctx_bias), None
 
     if remat:
         layer = jax.checkpoint(layer, prevent_cse=False)  # inside scan CSE cannot undo the remat
@@ -348,6 +378,7 @@ def joint_forward(params: dict, z_substrate: jax.Array, context: jax.Array, a_t:
     ang_a = rope_angles(jnp.asarray(lay.action_positions), vc.head_dim, vc.rope_theta)
     mask = jnp.asarray(lay.joint_mask)
     s, seg_a = x.shape[1], ((0, a_t.shape[1]),)
+    bias = context_bias(context, config)
 
     def layer(carry, bps):
         x, y = carry
@@ -358,9 +389,11 @@ def joint_forward(params: dict, z_substrate: jax.Array, context: jax.Array, a_t:
         out = attention(jnp.concatenate([qv, qa], 1), jnp.concatenate([kv_, ka], 1),
                         jnp.concatenate([vv, va], 1), mask, impl=config.attention)
         ck, cv = cross_kv(vb["cross_attn"], ctx_v, heads, vc.eps, dtype)
-        x = block_post(vb, x, out[:, :s], mv, lay.video_segments, ck, cv, heads, vc.eps, dtype, config.attention)
+        x = block_post(vb, x, out[:, :s], mv, lay.video_segments, ck, cv, heads, vc.eps, dtype, config.attention,
+                       bias)
         ck, cv = cross_kv(ab["cross_attn"], ctx_a, heads, config.action.eps, dtype)
-        y = block_post(ab, y, out[:, s:], ma, seg_a, ck, cv, heads, config.action.eps, dtype, config.attention)
+        y = block_post(ab, y, out[:, s:], ma, seg_a, ck, cv, heads, config.action.eps, dtype, config.attention,
+                       bias)
         return (x, y), None
 
     (x, y), _ = jax.lax.scan(layer, (x, y), (params["video_dit"]["blocks"], params["action_dit"]["blocks"]))

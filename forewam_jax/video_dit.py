@@ -158,10 +158,11 @@ def cross_kv(cp: dict, ctx: jax.Array, num_heads: int, eps: float, dtype):
 
 def block_post(bp: dict, x: jax.Array, attn_out: jax.Array, mod: jax.Array, segments: Segments,
                ctx_k: jax.Array, ctx_v: jax.Array, num_heads: int, eps: float, dtype,
-               attn_impl: str = "xla") -> jax.Array:
+               attn_impl: str = "xla", ctx_bias: jax.Array | None = None) -> jax.Array:
     """Everything after the self-attention core: output proj + gate, cross-attn, FFN.
 
-    x [B, S, d] fp32, attn_out [B, S, H, Dh], ctx_k/v [B, L, H, Dh] -> new x [B, S, d] fp32.
+    x [B, S, d] fp32, attn_out [B, S, H, Dh], ctx_k/v [B, L, H, Dh], ctx_bias [B, L] (log-multiplicity
+    of each context row, `model.context_bias`) or None -> new x [B, S, d] fp32.
     """
     b, s, _ = x.shape
     ap, cp = bp["self_attn"], bp["cross_attn"]
@@ -170,7 +171,7 @@ def block_post(bp: dict, x: jax.Array, attn_out: jax.Array, mod: jax.Array, segm
     # Cross-attention: affine LN, no modulation, no gate (WAN_SPEC pitfall 6).
     xc = layer_norm(x, eps, bp["norm3"])
     q = rms_norm(dense(cp["q"], xc, dtype), cp["norm_q"]["scale"], eps).reshape(b, s, num_heads, -1)
-    c = attention(q, ctx_k.astype(dtype), ctx_v.astype(dtype), impl=attn_impl)
+    c = attention(q, ctx_k.astype(dtype), ctx_v.astype(dtype), impl=attn_impl, key_bias=ctx_bias)
     x = x + dense(cp["o"], c.reshape(b, s, -1), dtype).astype(jnp.float32)
     f = seg_modulate(layer_norm(x, eps), segments, mod[:, :, 3], mod[:, :, 4])
     f = dense(bp["ffn"]["2"], gelu_tanh(dense(bp["ffn"]["0"], f, dtype)), dtype).astype(jnp.float32)
@@ -189,17 +190,18 @@ def head(p: dict, x: jax.Array, temb: jax.Array, segments: Segments, eps: float,
 
 def run_blocks(blocks: dict, x: jax.Array, e0: jax.Array, segments: Segments, angles: jax.Array,
                mask: np.ndarray | None, ctx_emb: jax.Array, cfg: VideoDiTConfig, dtype, remat: bool = False,
-               attn_impl: str = "xla", unroll: int = 1):
+               attn_impl: str = "xla", unroll: int = 1, ctx_bias: jax.Array | None = None):
     """The plain video stack: scan over layers. Returns (x [B, S, d], (k, v) each [L, B, S, H, Dh]).
     remat: `jax.checkpoint` the layer body, so the backward keeps only each block's input.
-    attn_impl: `layers.attention`'s impl; unroll: layers per scan iteration (`lax.scan`'s unroll)."""
+    attn_impl: `layers.attention`'s impl; unroll: layers per scan iteration (`lax.scan`'s unroll);
+    ctx_bias [B, L]: the context rows' log-multiplicities (`model.context_bias`) or None."""
 
     def layer(x, bp):
         mod = block_modulation(bp, e0)
         q, k, v = self_qkv(bp, x, mod, segments, angles, cfg.num_heads, cfg.eps, dtype)
         out = attention(q, k, v, None if mask is None else jnp.asarray(mask), impl=attn_impl)
         ck, cv = cross_kv(bp["cross_attn"], ctx_emb, cfg.num_heads, cfg.eps, dtype)
-        x = block_post(bp, x, out, mod, segments, ck, cv, cfg.num_heads, cfg.eps, dtype, attn_impl)
+        x = block_post(bp, x, out, mod, segments, ck, cv, cfg.num_heads, cfg.eps, dtype, attn_impl, ctx_bias)
         return x, (k, v)
 
     if remat:

@@ -97,7 +97,8 @@ def _eval_conditioning(teacher):
     batch = {k: v[:2] for k, v in _batch(SyntheticData(CFG, B, seed=0, num_batches=1)).items()}
     kv, ctx = _prefill(teacher.params, batch, jax.random.key(7))
     rep = lambda x, ax: jnp.repeat(x, N_EVAL, axis=ax)  # noqa: E731
-    return KVCache(k=rep(kv.k, 1), v=rep(kv.v, 1), ctx_k=rep(kv.ctx_k, 1), ctx_v=rep(kv.ctx_v, 1)), rep(ctx, 0)
+    return KVCache(k=rep(kv.k, 1), v=rep(kv.v, 1), ctx_k=rep(kv.ctx_k, 1), ctx_v=rep(kv.ctx_v, 1),
+                   ctx_bias=rep(kv.ctx_bias, 0)), rep(ctx, 0)
 
 
 def _samples(ap, cond, num_steps, seed):

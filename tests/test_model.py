@@ -9,7 +9,7 @@ from forewam_jax import (ROUTINGS, count_params, denoise_step, get_config, init_
                          joint_forward, prefill, token_layout, video_forward)
 from forewam_jax import flow
 from forewam_jax.layers import apply_rope, rope_angles, rope_split
-from forewam_jax.model import build_context
+from forewam_jax.model import build_context, context_bias
 from forewam_jax.video_dit import init_video_dit
 
 
@@ -67,6 +67,57 @@ def test_cache_equivalence(tiny, routing):
     vid = video_forward(params, z, ctx, 1.0, config=cfg)
     np.testing.assert_allclose(vid.velocity, ref.video_velocity, rtol=1e-5, atol=1e-5)
     assert kv.k.shape == (cfg.video.num_layers, 2, cfg.num_video_tokens, cfg.video.num_heads, cfg.video.head_dim)
+
+
+def test_key_bias_is_key_multiplicity():
+    """attention over keys with one key repeated m times == the key once with logit bias log m."""
+    from forewam_jax.layers import attention
+
+    ks = jax.random.split(jax.random.key(4), 3)
+    q = jax.random.normal(ks[0], (2, 3, 2, 8))
+    k = jax.random.normal(ks[1], (2, 4, 2, 8))
+    v = jax.random.normal(ks[2], (2, 4, 2, 8))
+    rep = lambda x: jnp.concatenate([x, jnp.repeat(x[:, -1:], 5, axis=1)], axis=1)  # noqa: E731  last key 6x
+    ref = attention(q, rep(k), rep(v))
+    got = attention(q, k, v, key_bias=jnp.array([[0.0, 0.0, 0.0, np.log(6.0)]] * 2))
+    np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-6)
+    assert float(jnp.max(jnp.abs(attention(q, k, v) - ref))) > 1e-3  # the bias matters
+
+
+def test_compact_context_equals_the_padded_reference(tiny):
+    """build_context keeps one zero padding row and context_bias gives it the weight of all the
+    reference's padding rows: prefill, the action and video velocities and the joint pass equal those
+    over the text zero-padded to text_len, also when the batch pads a shorter instruction."""
+    cfg, params = tiny
+    z, text, proprio, a_t, sigma = _inputs(cfg)
+    n = cfg.video.text_len
+    text = text[:, :3].at[1, 2].set(0.0)  # world 1's instruction is 2 rows, padded to the batch's 3
+    ctx = build_context(params, text, proprio, cfg)
+    full = build_context(params, jnp.pad(text, ((0, 0), (0, n - 3), (0, 0))), proprio, cfg)
+    assert ctx.shape[1] == 3 + 1 + 1 and full.shape[1] == n + 1 == cfg.context_len
+    assert context_bias(full, cfg) is None  # the reference layout itself: plain attention
+    np.testing.assert_allclose(context_bias(ctx, cfg), [[0, 0, 0, np.log(n - 3), 0],
+                                                        [0, 0, np.log((n - 2) / 2), np.log((n - 2) / 2), 0]],
+                               rtol=1e-6)
+    # A text of text_len rows needs no padding row.
+    long = jax.random.normal(jax.random.key(9), (2, n, cfg.video.text_dim))
+    assert build_context(params, long, proprio, cfg).shape[1] == n + 1
+
+    def run(c):
+        kv, regs = prefill(params, z, c, config=cfg)
+        vel = denoise_step(params, kv, a_t, sigma, config=cfg)
+        vid = video_forward(params, z, c, 0.7, config=cfg).velocity
+        joint = joint_forward(params, z, c, a_t, sigma, config=cfg)
+        return kv, regs, vel, vid, joint.action_velocity, joint.video_velocity
+
+    got, ref = jax.jit(run)(ctx), jax.jit(run)(full)
+    np.testing.assert_allclose(got[0].k, ref[0].k, rtol=1e-5, atol=1e-6)
+    for g, r in zip(got[1:], ref[1:]):
+        np.testing.assert_allclose(g, r, rtol=1e-5, atol=1e-5)
+    # Without the bias the short context is a different model: the bias is what makes them equal.
+    plain = jax.jit(lambda p, kv: denoise_step(p, kv, a_t, sigma, config=cfg))(
+        params, got[0].replace(ctx_bias=None))
+    assert float(jnp.max(jnp.abs(plain - ref[2]))) > 1e-4
 
 
 def _group_outputs(params, cfg, z, ctx, a_t, sigma):

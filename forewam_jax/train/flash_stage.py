@@ -264,7 +264,7 @@ def flash_kv(params: dict, batch: dict, rng, config: ForeWAMConfig) -> tuple[KVC
 def _kv_for(action_params: dict, kv: KVCache, ctx: jax.Array, config: ForeWAMConfig) -> KVCache:
     """The video K/V of the prefill with the context K/V of another action DiT (its own cross-attention)."""
     ck, cv = action_context_kv({"action_dit": action_params}, ctx, config=config)
-    return KVCache(k=kv.k, v=kv.v, ctx_k=ck, ctx_v=cv)
+    return kv.replace(ctx_k=ck, ctx_v=cv)  # the same video K/V and context rows (ctx_bias)
 
 
 def action_velocity(action_params: dict, kv: KVCache, ctx: jax.Array, x_t: jax.Array, t: jax.Array,

@@ -29,8 +29,8 @@ import jax.numpy as jnp
 
 from forewam_jax import flow
 from forewam_jax.config import ROUTINGS, ForeWAMConfig
-from forewam_jax.model import (KVCache, action_context_kv, build_context, denoise_step, la_prediction,
-                               prefill, video_forward)
+from forewam_jax.model import (KVCache, action_context_kv, build_context, context_bias, denoise_step,
+                               la_prediction, prefill, video_forward)
 
 
 REMAT_MODES = ("none", "passes", "blocks")
@@ -202,7 +202,7 @@ def forewam_loss(params: dict, batch: dict, rng, *, config: ForeWAMConfig, train
                                 train.remat)(params, z_pre, ctx)
     else:
         ck, cv = action_context_kv(params, ctx, config=cfg)
-        kv, regs = KVCache(k=vid.k, v=vid.v, ctx_k=ck, ctx_v=cv), vid.registers
+        kv, regs = KVCache(k=vid.k, v=vid.v, ctx_k=ck, ctx_v=cv, ctx_bias=context_bias(ctx, cfg)), vid.registers
     if not train.action_kv_grad:
         kv = kv.replace(k=jax.lax.stop_gradient(kv.k), v=jax.lax.stop_gradient(kv.v))
 
