@@ -2,6 +2,14 @@
 
     python bench/latency.py --preset tiny --batch 1 2                   # CPU smoke run
     python bench/latency.py --preset wan2.1-1.3b --batch 1 32 --dtype bfloat16 float32 --out bench/latency.json
+    python bench/latency.py --preset small --batch 8 --dtype float32 --context compact padded   # A/B
+    python bench/latency.py --preset wan2.1-1.3b --batch 1 64 --context compact padded --flops-only
+
+--flops-only traces the stages on abstract shapes (no weights, no timing; any preset on a CPU) and
+reports the prefill's and one step's matmul FLOPs and the KVCache's bytes.
+--context padded runs the instruction zero-padded to text_len rows (513 context rows, the layout of
+the reference and of this code before 2026-12-25); compact (the default) passes it at its length and
+`build_context` keeps one padding row with `context_bias` (22 rows for the 20-token instruction).
 
 Random weights (latency does not depend on their values). Median of --repeats timed calls after
 --warmup calls, each ended with block_until_ready. Prints a table and writes JSON with the device.
@@ -10,6 +18,7 @@ Random weights (latency does not depend on their values). Median of --repeats ti
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import platform
 import statistics
@@ -24,6 +33,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from forewam_jax import build_context, cast_params, denoise_step, get_config, init_params, make_policy_fn, prefill  # noqa: E402
+from bench._flops import count_flops  # noqa: E402
 from bench._report import save_json  # noqa: E402
 from forewam_jax.policy import encode_current  # noqa: E402
 
@@ -43,30 +53,54 @@ def timed(fn, *args, warmup: int, repeats: int) -> tuple[float, float]:
     return statistics.median(times), first
 
 
-def make_obs(cfg, b: int, seed: int = 0) -> dict:
+CONTEXTS = ("compact", "padded")
+
+
+def make_obs(cfg, b: int, seed: int = 0, context: str = "compact") -> dict:
     rng = np.random.default_rng(seed)
     h, w = cfg.image_size
+    # A 20-token instruction embedding, at most half of text_len (tiny: 4 of 8), so that compact and
+    # padded differ on every preset ("padded": zero rows up to text_len, as the reference feeds it).
+    text = rng.normal(size=(b, min(20, cfg.video.text_len // 2), cfg.video.text_dim))
+    if context == "padded":
+        text = np.pad(text, ((0, 0), (0, cfg.video.text_len - text.shape[1]), (0, 0)))
     return {
         "images": jnp.asarray(rng.integers(0, 256, (b, cfg.num_views, h, w, 3), dtype=np.uint8)),
         "proprio": jnp.asarray(rng.normal(size=(b, cfg.proprio_dim)), jnp.float32),
-        # A 20-token instruction embedding; build_context zero-pads it to 512 rows.
-        "text_context": jnp.asarray(rng.normal(size=(b, min(20, cfg.video.text_len), cfg.video.text_dim)),
-                                    jnp.float32),
+        "text_context": jnp.asarray(text, jnp.float32),
     }
 
 
+def flops_row(preset: str, dtype: str, b: int, context: str) -> dict:
+    """FLOPs of the prefill and of one denoise step, and the KVCache's size, traced on abstract shapes."""
+    cfg = get_config(preset, dtype=dtype, param_dtype=dtype)
+    params = jax.eval_shape(lambda: init_params(cfg, jax.random.key(0)))
+    obs = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), make_obs(cfg, b, context=context))
+    lh, lw = cfg.latent_hw
+    z_sub = jax.ShapeDtypeStruct((b, cfg.num_latent_frames, lh, lw, 16), jnp.float32)
+    ctx = jax.eval_shape(lambda p, t, q: build_context(p, t, q, cfg), params, obs["text_context"], obs["proprio"])
+    pre = lambda p, z, c: prefill(p, z, c, config=cfg)  # noqa: E731
+    kv = jax.eval_shape(lambda p, z, c: pre(p, z, c)[0], params, z_sub, ctx)
+    a = jax.ShapeDtypeStruct((b, cfg.horizon, cfg.action_dim), jnp.float32)
+    return {"preset": preset, "dtype": dtype, "batch": b, "context": context, "context_rows": int(ctx.shape[1]),
+            "prefill_gflop": count_flops(pre, params, z_sub, ctx) / 1e9,
+            "denoise_step_gflop": count_flops(lambda p, kv, a: denoise_step(p, kv, a, 0.5, config=cfg),
+                                              params, kv, a) / 1e9,
+            "kv_cache_gb": sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(kv)) / 1e9}
+
+
 def bench_one(preset: str, dtype: str, b: int, params32, warmup: int, repeats: int, attention: str = "auto",
-              unroll: int = 1, reference: dict | None = None) -> dict:
+              unroll: int = 1, reference: dict | None = None, context: str = "compact") -> dict:
     """One row. reference: {(dtype, batch): actions} of the first variant, for the parity column
     (max |actions - reference| with the same weights, observation and noise)."""
     cfg = get_config(preset, dtype=dtype, param_dtype=dtype, attention=attention, layer_unroll=unroll)
     params = params32 if dtype == "float32" else jax.jit(lambda p: cast_params(p, jnp.dtype(dtype)))(params32)
-    obs = make_obs(cfg, b)
+    obs = make_obs(cfg, b, context=context)
     rng = jax.random.key(0)
     from forewam_jax.layers import resolve_attention
 
     row = {"preset": preset, "dtype": dtype, "batch": b, "attention": resolve_attention(attention, dtype),
-           "unroll": unroll}
+           "unroll": unroll, "context": context}
 
     enc = jax.jit(lambda p, im: encode_current(p, im, cfg))
     row["vae_encode_ms"], row["vae_encode_first_ms"] = timed(enc, params, obs["images"], warmup=warmup, repeats=repeats)
@@ -76,12 +110,15 @@ def bench_one(preset: str, dtype: str, b: int, params32, warmup: int, repeats: i
     z_sub = jnp.concatenate([z_cur.astype(jnp.float32),
                              jax.random.normal(rng, (b, cfg.num_future_frames, lh, lw, 16))], 1)
     ctx = jax.jit(lambda p, t, q: build_context(p, t, q, cfg))(params, obs["text_context"], obs["proprio"])
+    row["context_rows"] = int(ctx.shape[1])
     pre = jax.jit(lambda p, z, c: prefill(p, z, c, config=cfg))
+    row["prefill_gflop"] = count_flops(pre, params, z_sub, ctx) / 1e9  # matmuls on the jaxpr, any device
     row["prefill_ms"], row["prefill_first_ms"] = timed(pre, params, z_sub, ctx, warmup=warmup, repeats=repeats)
 
     kv, _ = pre(params, z_sub, ctx)
     a = jax.random.normal(rng, (b, cfg.horizon, cfg.action_dim))
     step = jax.jit(lambda p, kv, a: denoise_step(p, kv, a, 0.5, config=cfg))
+    row["denoise_step_gflop"] = count_flops(step, params, kv, a) / 1e9
     row["denoise_step_ms"], row["denoise_step_first_ms"] = timed(step, params, kv, a, warmup=warmup, repeats=repeats)
     del kv
 
@@ -105,6 +142,10 @@ def main(argv=None):
     ap.add_argument("--attention", nargs="+", default=["auto"], choices=["auto", "xla", "cudnn"],
                     help="attention kernels to compare (ForeWAMConfig.attention)")
     ap.add_argument("--unroll", type=int, nargs="+", default=[1], help="DiT layers per scan iteration")
+    ap.add_argument("--context", nargs="+", default=["compact"], choices=CONTEXTS,
+                    help="instruction at its length (compact) or zero-padded to text_len (padded)")
+    ap.add_argument("--flops-only", action="store_true",
+                    help="count FLOPs and KVCache bytes on abstract shapes; time nothing")
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--out", default="bench/latency.json")
@@ -114,9 +155,22 @@ def main(argv=None):
     device = f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
     print(f"device {device}  jax {jax.__version__}  preset {args.preset}  XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}",
           flush=True)
-    params32 = init_params(get_config(args.preset), jax.random.key(0))
     rows = []
-    cols = ["dtype", "batch", "attention", "unroll", "vae_encode_ms", "prefill_ms", "denoise_step_ms", "policy_10step_ms",
+    if args.flops_only:
+        cols = ["dtype", "batch", "context", "context_rows", "prefill_gflop", "denoise_step_gflop", "kv_cache_gb"]
+        print(" | ".join(f"{c:>18}" for c in cols), flush=True)
+        for dtype in args.dtype:
+            for b in args.batch:
+                for context in args.context:
+                    rows.append(flops_row(args.preset, dtype, b, context))
+                    print(" | ".join(f"{rows[-1][c]:>18.6g}" if isinstance(rows[-1][c], float) else
+                                     f"{rows[-1][c]:>18}" for c in cols), flush=True)
+        write(args, device, rows)
+        print(f"wrote {args.out}")
+        return
+    params32 = init_params(get_config(args.preset), jax.random.key(0))
+    cols = ["dtype", "batch", "attention", "unroll", "context_rows", "prefill_gflop", "denoise_step_gflop",
+            "vae_encode_ms", "prefill_ms", "denoise_step_ms", "policy_10step_ms",
             "policy_2step_ms", "policy_10step_chunks_per_s", "policy_10step_first_ms", "max_abs_diff_vs_first"]
     print(" | ".join(f"{c:>14}" for c in cols), flush=True)
     reference = {}
@@ -124,13 +178,14 @@ def main(argv=None):
         for b in args.batch:
             for attn in args.attention:
                 for unroll in args.unroll:
-                    row = bench_one(args.preset, dtype, b, params32, args.warmup, args.repeats, attn, unroll,
-                                    reference)
-                    rows.append(row)
-                    print(" | ".join(f"{row[c]:>14.4g}" if isinstance(row[c], float) else f"{row[c]:>14}"
-                                     for c in cols), flush=True)
-                    # Written after every row: a run cut by a time limit keeps the rows it finished.
-                    write(args, device, rows)
+                    for context in args.context:
+                        row = bench_one(args.preset, dtype, b, params32, args.warmup, args.repeats, attn, unroll,
+                                        reference, context)
+                        rows.append(row)
+                        print(" | ".join(f"{row[c]:>14.4g}" if isinstance(row[c], float) else f"{row[c]:>14}"
+                                         for c in cols), flush=True)
+                        # Written after every row: a run cut by a time limit keeps the rows it finished.
+                        write(args, device, rows)
     print(f"wrote {args.out}")
 
 

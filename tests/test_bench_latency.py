@@ -1,0 +1,55 @@
+"""bench/latency.py: the stage table on the tiny preset, a CPU run end to end, compact vs padded context."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from bench import latency
+
+
+def test_compact_and_padded_context_rows(tmp_path, capsys):
+    out = tmp_path / "lat.json"
+    latency.main(["--preset", "tiny", "--batch", "2", "--dtype", "float32", "--context", "compact", "padded",
+                  "--warmup", "1", "--repeats", "1", "--out", str(out)])
+    data = json.loads(out.read_text())
+    assert data["device"].startswith("cpu") and data["preset"] == "tiny"
+    compact, padded = data["rows"]
+    # tiny: text_len 8, the bench's instruction 4 rows -> 4 + 1 padding row + proprio, or 8 + proprio
+    assert (compact["context"], padded["context"]) == ("compact", "padded")
+    assert (compact["context_rows"], padded["context_rows"]) == (6, 9)
+    assert compact["prefill_gflop"] < padded["prefill_gflop"]
+    assert compact["denoise_step_gflop"] < padded["denoise_step_gflop"]
+    for row in data["rows"]:
+        for k in ("vae_encode_ms", "prefill_ms", "denoise_step_ms", "policy_10step_ms", "policy_2step_ms",
+                  "prefill_gflop", "denoise_step_gflop"):
+            assert row[k] > 0, k
+    assert padded["max_abs_diff_vs_first"] < 1e-5  # the same actions for the same weights and inputs
+    assert "policy_10step_ms" in capsys.readouterr().out
+
+
+def test_small_instruction_is_compact():
+    """The 20-token instruction of the wan2.1-1.3b and small presets: 22 context rows, or 513 padded."""
+    from forewam_jax import get_config
+
+    cfg = get_config("small")
+    assert latency.make_obs(cfg, 1)["text_context"].shape[1] == 20
+    assert latency.make_obs(cfg, 1, context="padded")["text_context"].shape[1] == cfg.video.text_len
+    with pytest.raises(SystemExit):
+        latency.main(["--context", "short"])
+
+
+def test_flops_only_counts_without_weights(tmp_path):
+    """--flops-only traces abstract shapes: the compact context costs fewer FLOPs and a smaller cache."""
+    out = tmp_path / "flops.json"
+    latency.main(["--preset", "tiny", "--batch", "1", "3", "--dtype", "bfloat16", "--context", "compact", "padded",
+                  "--flops-only", "--out", str(out)])
+    rows = {(r["batch"], r["context"]): r for r in json.loads(out.read_text())["rows"]}
+    assert len(rows) == 4
+    for b in (1, 3):
+        c, p = rows[(b, "compact")], rows[(b, "padded")]
+        assert c["prefill_gflop"] < p["prefill_gflop"] and c["kv_cache_gb"] < p["kv_cache_gb"]
+        assert "prefill_ms" not in c
+    # linear in the batch
+    assert rows[(3, "padded")]["prefill_gflop"] == pytest.approx(3 * rows[(1, "padded")]["prefill_gflop"])
