@@ -106,6 +106,22 @@ def make_policy_fn(config: ForeWAMConfig, num_steps: int = 10, *, jit: bool = Tr
     return jax.jit(policy_fn) if jit else policy_fn
 
 
+def batch_contexts(texts, known: dict, text_len: int, multiple: int = 16) -> np.ndarray:
+    """The instructions' context rows as one zero-padded batch [B, L, text_dim], float32.
+
+    L is the longest instruction in ``known`` (every embedding the policy holds, not only this
+    batch's), rounded up to ``multiple`` rows and at most ``text_len``: batches of other instructions
+    keep one shape, so the jitted policy compiles once (with a text cache, once per run). The extra
+    zero rows change nothing: the model weighs padding rows as the reference's (`model.context_bias`).
+    """
+    from forewam_jax.text import pad_contexts
+
+    rows = pad_contexts([known[t] for t in texts], text_len)
+    longest = min(max(len(c) for c in known.values()), text_len)
+    target = min(text_len, -(-longest // multiple) * multiple)
+    return np.pad(rows, ((0, 0), (0, target - rows.shape[1]), (0, 0)))
+
+
 class CheckpointPolicy:
     """A trained ForeWAM checkpoint as an evaluation policy (``evaluate.py --policy forewam:CKPT``).
 
@@ -171,7 +187,7 @@ class CheckpointPolicy:
                   "(random, NOT umT5)", file=sys.stderr)
 
     def _context(self, texts) -> "np.ndarray":
-        from forewam_jax.text import TextEncoder, pad_contexts
+        from forewam_jax.text import TextEncoder
 
         missing = sorted({t for t in texts if t not in self._contexts})
         if missing:
@@ -179,7 +195,7 @@ class CheckpointPolicy:
                 self._encoder = TextEncoder.fallback(self.config.video.text_dim)
             for t, c in zip(missing, self._encoder.encode(missing)):
                 self._contexts[t] = c
-        return pad_contexts([self._contexts[t] for t in texts], self.config.video.text_len)
+        return batch_contexts(texts, self._contexts, self.config.video.text_len)
 
     def __call__(self, obs, ctx):
         from forewam_jax.data.clips import normalize, unnormalize

@@ -157,3 +157,27 @@ def test_checkpoint_policy_execution_overrides(tmp_path):
         CheckpointPolicy(ck, dtype="float16")
     with pytest.raises(ValueError, match="layer_unroll"):
         CheckpointPolicy(ck, layer_unroll=0)
+
+
+def test_batch_contexts_keep_one_shape_and_the_actions(setup):
+    """Batches of instructions of other lengths share one context shape (one compile), and the policy's
+    actions do not depend on how far a context is zero-padded."""
+    from forewam_jax.policy import batch_contexts
+
+    cfg, params = setup
+    d = cfg.video.text_dim
+    rng = np.random.default_rng(3)
+    known = {k: rng.normal(size=(n, d)).astype(np.float32) for k, n in (("short", 2), ("long", 5), ("huge", 40))}
+    sub = {k: known[k] for k in ("short", "long")}
+    a, b = batch_contexts(["short"], sub, 32, multiple=4), batch_contexts(["long", "short"], sub, 32, multiple=4)
+    assert a.shape == (1, 8, d) and b.shape == (2, 8, d) and a.dtype == np.float32  # 5 rows -> 8
+    np.testing.assert_array_equal(b[1], a[0])
+    np.testing.assert_array_equal(b[0, :5], known["long"])
+    np.testing.assert_array_equal(b[0, 5:], 0.0)
+    assert batch_contexts(["short"], known, 32, multiple=4).shape == (1, 32, d)  # cut at text_len
+    # The tiny preset (text_len 8): 6 instruction rows as given, or zero-padded to 8, act alike.
+    obs = _obs(cfg)
+    fn = make_policy_fn(cfg, num_steps=2)
+    padded = {**obs, "text_context": jnp.pad(obs["text_context"], ((0, 0), (0, 2), (0, 0)))}
+    np.testing.assert_allclose(fn(params, padded, jax.random.key(1)), fn(params, obs, jax.random.key(1)),
+                               rtol=1e-5, atol=1e-6)
