@@ -38,7 +38,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from bench._report import save_json  # noqa: E402
-from mjx_envs.control import OSCConfig  # noqa: E402
+from mjx_envs.control import REFRESH_MODES, OSCConfig  # noqa: E402
 
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 
@@ -150,7 +150,7 @@ def main(argv=None):
     ap.add_argument("--naccdmax-per-world", type=int, default=None,
                     help="CCD slots per world (default: the env's, as many as contacts); the convex narrowphase's "
                          "scratch buffers scale with it (mjx_envs/env.py), a world that needs more is reported failed")
-    ap.add_argument("--refresh", nargs="+", default=["kinematics"], choices=["kinematics", "robot", "forward"],
+    ap.add_argument("--refresh", nargs="+", default=["kinematics"], choices=REFRESH_MODES,
                     help="the controller's refresh of the robot's kinematics each substep (OSCConfig.refresh): "
                          "one row per mode")
     ap.add_argument("--out", default="bench/results/env_throughput.json")

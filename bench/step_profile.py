@@ -55,6 +55,7 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # Warp allocate
 import numpy as np  # noqa: E402
 
 from bench._report import save_json  # noqa: E402
+from mjx_envs.control import REFRESH_MODES  # noqa: E402
 from mjx_envs.tasks import SUITES  # noqa: E402
 
 
@@ -84,6 +85,12 @@ def _env(args, graph_mode, unroll: int = 1, refresh: str = "kinematics"):
     return mjx_envs.make(args.suite, num_worlds=args.worlds, image_size=args.image_size,
                          render=not args.no_render, warp_graph_mode=graph_mode,
                          osc_config=OSCConfig(substep_unroll=unroll, refresh=refresh), **kw)
+
+
+def _row_tag(args, refresh: str, unroll: int) -> str:
+    """A row name's suffix for its unroll and refresh values, empty where the flag was left as default."""
+    return (("" if args.substep_unroll == [1] else f" u={unroll}")
+            + ("" if args.refresh == ["kinematics"] else f" {refresh}"))
 
 
 def scene_kwargs(suite: str, tasks: list[int], bundle) -> dict:
@@ -333,7 +340,7 @@ def main(argv=None) -> int:
                     help="GPU: which timings to run (the staged modes: one graph per call site, inputs copied "
                          "into staging buffers, against WARP's graph per buffer addresses; +donate: WARP with "
                          "the step's state argument donated)")
-    ap.add_argument("--refresh", nargs="+", default=["kinematics"], choices=["kinematics", "robot", "forward"],
+    ap.add_argument("--refresh", nargs="+", default=["kinematics"], choices=REFRESH_MODES,
                     help="each timing once per value: how the controller refreshes the robot's kinematics each "
                          "substep (OSCConfig.refresh; robot: in JAX, one MJX-warp call a substep instead of three)")
     ap.add_argument("--substep-unroll", type=int, nargs="+", default=[1],
@@ -369,7 +376,7 @@ def main(argv=None) -> int:
     reference_qpos: dict[int, tuple[str, np.ndarray]] = {}  # steps run -> (first row, its final qpos)
     traced: set[tuple[str, int, bool]] = set()  # (refresh, unroll, donate) already under the profiler
     for refresh, unroll in [(rf, u) for rf in args.refresh for u in args.substep_unroll]:
-        tag = ("" if args.substep_unroll == [1] else f" u={unroll}") + ("" if args.refresh == ["kinematics"] else f" {refresh}")
+        tag = _row_tag(args, refresh, unroll)
         for mode, timing, donate in plan:
             env = _env(args, mode, unroll, refresh)
             r = time_step(env, args.steps, timing=timing, donate=donate)
@@ -407,9 +414,7 @@ def main(argv=None) -> int:
                 print(f"{'':<28} {r['warp_graphs_released']} Warp graphs held after its steps", flush=True)
             save_json(args.out, report)
     # the kernel table: of the first refresh and unroll values' timed row
-    tag0 = (("" if args.substep_unroll == [1] else f" u={args.substep_unroll[0]}")
-            + ("" if args.refresh == ["kinematics"] else f" {args.refresh[0]}"))
-    timed = report["modes"].get("NONE + kernel timing" + tag0)
+    timed = report["modes"].get("NONE + kernel timing" + _row_tag(args, args.refresh[0], args.substep_unroll[0]))
     if timed is not None:
         ks = timed["kernels"]
         total = sum(k["ms_per_step"] for k in ks)

@@ -227,7 +227,8 @@ class OSCController:
         self.refresh_mode = refresh
         self.idx = RobotIndex.from_model(mj_model)
         self.tree = _RobotTree.from_model(mj_model, self.idx)
-        self.kin = _RobotKinematics.from_model(mj_model, self.idx)
+        # Only the 'robot' mode reads it (and only it needs the tree to hold hinge/slide joints alone).
+        self.kin = _RobotKinematics.from_model(mj_model, self.idx) if refresh == "robot" else None
         c = config
         self._scale = (np.asarray(c.output_max) - np.asarray(c.output_min)) / (c.input_max - c.input_min)
         self._out_mid = (np.asarray(c.output_max) + np.asarray(c.output_min)) / 2.0
@@ -688,6 +689,7 @@ class _RobotKinematics:
             site_xmat=data.site_xmat.at[self.site].set(site_mat.reshape(data.site_xmat.shape[1:])),
             subtree_com=data.subtree_com.at[self.root].set(com),
             cdof=data.cdof.at[self.dofs].set(cdof), _impl=impl)
+
 
 def _impl_field(data, name: str):
     impl = getattr(data, "_impl", None)
