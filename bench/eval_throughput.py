@@ -116,6 +116,7 @@ def main(argv=None) -> int:
     ap.add_argument("--naccdmax-per-world", type=int, default=None, help="evaluate.py --naccdmax-per-world")
     ap.add_argument("--substep-unroll", type=int, default=1, help="evaluate.py --substep-unroll")
     ap.add_argument("--warp-graph-mode", default=None, help="evaluate.py --warp-graph-mode")
+    ap.add_argument("--osc-refresh", default=None, help="evaluate.py --osc-refresh")
     ap.add_argument("--jobs", type=int, nargs="+", default=[1],
                     help="worker processes (evaluate.py --jobs): rows for each value, same tasks")
     ap.add_argument("--merge", nargs="+", default=["on"], choices=["on", "off"],
@@ -149,7 +150,7 @@ def main(argv=None) -> int:
                          max_steps=args.max_steps, out=out, bundle=args.bundle, render=render, progress=False,
                          replan_steps=args.replan_steps, naccdmax_per_world=args.naccdmax_per_world, jobs=jobs, merge_tasks=merge == "on",
                          check_done_every=check or None, substep_unroll=args.substep_unroll,
-                         warp_graph_mode=args.warp_graph_mode,
+                         warp_graph_mode=args.warp_graph_mode, osc_refresh=args.osc_refresh,
                          plus_suites=tuple(args.plus_suites) if plus and args.plus_suites else None,
                          plus_categories=tuple(args.plus_categories) if plus and args.plus_categories else None)
         t0 = time.time()
@@ -177,6 +178,7 @@ def main(argv=None) -> int:
         rows.append({"suite": suite, "tasks": n_tasks, "envs": len(tim), "merge": merge, "jobs": jobs, "worlds": n, "render": render,
                      "check_done_every": done_every, "episodes": eps, "wall_s": round(wall, 1),
                      "warp_graph_mode": effective_warp_graph_mode(args.warp_graph_mode) or "MJX default",
+                     "osc_refresh": args.osc_refresh or "default",
                      "build_and_first_batch_s": round(first, 1),
                      "first_reset_and_step_s": round(sum(first_steps), 1) if first_steps else None,
                      "stepping_world_steps_per_s": (round(env_steps / stepping, 1) if first_steps and stepping > 0

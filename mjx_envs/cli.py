@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from mjx_envs import evaluation as E
+from mjx_envs.control import REFRESH_MODES
 from mjx_envs.perturb import AXES, LAYOUT_KINDS, LEVELS
 
 
@@ -70,6 +71,10 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--substep-unroll", type=int, default=1,
                     help="the control step's 25 physics substeps per iteration of their loop (1: a rolled loop; "
                          "25: none). Speed only, results are the same; more compiles longer")
+    ap.add_argument("--osc-refresh", default=None, choices=REFRESH_MODES,
+                    help="where the controller's robot kinematics come from each substep: kinematics (MJX-warp's "
+                         "kinematics over the whole scene, the default), robot (the robot's chain in JAX: one "
+                         "MJX-warp call a substep instead of three), forward. Speed only, results agree to float32")
     ap.add_argument("--warp-graph-mode", default=None,
                     help="how MJX-warp replays its kernels on a GPU: WARP_STAGED (the default on a GPU: one graph "
                          "per call site, inputs copied into staging buffers), WARP_STAGED_EX (the same, copies "
@@ -92,7 +97,7 @@ def main(argv=None) -> int:
         progress=not args.no_progress, policy_dtype=args.policy_dtype, attention=args.attention,
         layer_unroll=args.layer_unroll, jobs=args.jobs, merge_tasks=not args.no_merge_tasks,
         naccdmax_per_world=args.naccdmax_per_world, substep_unroll=args.substep_unroll,
-        warp_graph_mode=args.warp_graph_mode)
+        warp_graph_mode=args.warp_graph_mode, osc_refresh=args.osc_refresh)
     try:
         E.run_evaluation(cfg)
     except ValueError as e:

@@ -137,6 +137,9 @@ class EvalConfig:
     # the control step's substeps per iteration of their scan (OSCConfig.substep_unroll): speed only,
     # the records are the same for any value (bench/step_profile.py --substep-unroll measures it)
     substep_unroll: int = 1
+    # where the controller's per-substep robot kinematics come from (OSCConfig.refresh, REFRESH_MODES;
+    # None: OSCConfig's default). Speed only: the modes agree to float32 rounding
+    osc_refresh: str | None = None
     # how MJX-warp replays its kernels on a GPU (mjx_envs.env.WARP_GRAPH_MODES; None: the env's
     # default, mjx_envs.env.effective_warp_graph_mode). Speed and memory only: the records are the same
     warp_graph_mode: str | None = None
@@ -172,6 +175,9 @@ class EvalConfig:
             raise ValueError(f"--warp-graph-mode must be one of {', '.join(WARP_GRAPH_MODES)}, got {self.warp_graph_mode!r}")
         if not isinstance(self.substep_unroll, int) or self.substep_unroll < 1:
             raise ValueError(f"--substep-unroll must be an int >= 1, got {self.substep_unroll!r}")
+        from mjx_envs.control import REFRESH_MODES
+        if self.osc_refresh is not None and self.osc_refresh not in REFRESH_MODES:
+            raise ValueError(f"--osc-refresh must be one of {', '.join(REFRESH_MODES)}, got {self.osc_refresh!r}")
         if self.render not in RENDER_CHOICES:
             raise ValueError(f"--render must be one of {', '.join(RENDER_CHOICES)}, got {self.render!r}")
         if self.render == "never" and self.video:
@@ -450,7 +456,9 @@ def _make_env(cfg: EvalConfig, task_scenes: list[tuple], suite: str, tasks: list
 
     horizon = (cfg.max_steps or MAX_STEPS[suite]) + cfg.num_wait
     kw = dict(num_worlds=n, image_size=image_size, render=render, horizon=horizon,
-              robot_init_joints=cfg.robot_init == "joints", osc_config=OSCConfig(substep_unroll=cfg.substep_unroll))
+              robot_init_joints=cfg.robot_init == "joints",
+              osc_config=OSCConfig(substep_unroll=cfg.substep_unroll,
+                                   **({} if cfg.osc_refresh is None else {"refresh": cfg.osc_refresh})))
     if cfg.naccdmax_per_world is not None:
         kw["naccdmax_per_world"] = cfg.naccdmax_per_world
     if cfg.warp_graph_mode is not None:

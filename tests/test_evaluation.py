@@ -16,6 +16,7 @@ needs_sources = pytest.mark.skipif(not (sources.sources_available() and sources.
 
 from mjx_envs import evaluation as E  # noqa: E402
 from mjx_envs.cli import main  # noqa: E402
+from mjx_envs.control import OSCConfig  # noqa: E402
 
 ARGS = ["--suite", "libero_object", "--tasks", "0", "--episodes-per-task", "3", "--num-worlds", "2",
         "--max-steps", "3", "--wait-steps", "1", "--image-size", "32", "--no-progress"]
@@ -86,6 +87,7 @@ def test_evaluate_layout_axis_adds_objects(tmp_path, capsys):
     (["--substep-unroll", "0"], "--substep-unroll must be an int >= 1"),
     (["--warp-graph-mode", "CUDA"], "--warp-graph-mode must be one of WARP, NONE"),
     (["--render", "sometimes"], "invalid choice"),
+    (["--osc-refresh", "joints"], "invalid choice"),
     (["--policy", "forewam:/nonexistent", "--layer-unroll", "0"], "--layer-unroll must be >= 1"),
 ])
 def test_bad_flags(tmp_path, capsys, flags, msg):
@@ -270,13 +272,18 @@ def test_env_options_reach_the_env(monkeypatch):
     seen = []
     monkeypatch.setattr(mjx_envs, "make", lambda *a, **kw: seen.append(kw) or "env")
     rows = [("scene", np.zeros((2, 5)))]
-    cfg = E.EvalConfig(suite="libero_goal", substep_unroll=3, warp_graph_mode="WARP_STAGED_EX", naccdmax_per_world=64)
+    cfg = E.EvalConfig(suite="libero_goal", substep_unroll=3, warp_graph_mode="WARP_STAGED_EX", naccdmax_per_world=64,
+                       osc_refresh="robot")
     assert E._make_env(cfg, rows, "libero_goal", [0], 4, {}, 32) == "env"
     kw = seen[-1]
     assert kw["osc_config"].substep_unroll == 3 and kw["warp_graph_mode"] == "WARP_STAGED_EX"
+    assert kw["osc_config"].refresh == "robot"
     assert kw["naccdmax_per_world"] == 64 and kw["num_worlds"] == 4
     E._make_env(E.EvalConfig(suite="libero_goal"), rows, "libero_goal", [0], 4, {}, 32)
     assert "warp_graph_mode" not in seen[-1] and seen[-1]["osc_config"].substep_unroll == 1
+    assert seen[-1]["osc_config"].refresh == OSCConfig().refresh
+    with pytest.raises(ValueError, match="--osc-refresh must be one of"):
+        E.EvalConfig(suite="libero_goal", osc_refresh="joints").validate()
 
 
 @needs_sources

@@ -11,7 +11,7 @@ LAT64=(python3 bench/latency.py --preset wan2.1-1.3b --batch 64 --dtype bfloat16
 # Limits include compilation: the unrolled variants compile for about 50-75 s per function (2026-12-19).
 declare -A T=([lat_b1_xla_u1]=150 [lat_b1_xla_u1_cmdbuf]=150 [train_wan_b4_blocks]=200 [lat_b1_cudnn_u30]=300
   [lat_b1_xla_u30]=300 [lat_b1_cudnn_u30_cmdbuf_noloop]=300 [lat_b64_cudnn_u30]=400 [train_wan_b8_blocks]=250
-  [lat_b1_xla_u30_padded]=300 [lat_b64_cudnn_u30_padded]=400)
+  [lat_b1_xla_u30_padded]=300 [lat_b64_cudnn_u30_padded]=400 [lat_b1_cudnn_u30_padded]=300)
 declare -A C=(
   [lat_b1_xla_u1]="${LAT[*]} --attention xla --unroll 1"
   [lat_b1_xla_u1_cmdbuf]="env XLA_FLAGS=$CB ${LAT[*]} --attention xla --unroll 1"
@@ -23,6 +23,7 @@ declare -A C=(
   # The context as before 2026-12-25 (513 rows, no bias): the A/B of bench/NOTES.md section 9.
   [lat_b1_xla_u30_padded]="${LAT[*]} --attention xla --unroll 30 --context padded"
   [lat_b64_cudnn_u30_padded]="${LAT64[*]} --attention cudnn --unroll 30 --context padded"
+  [lat_b1_cudnn_u30_padded]="${LAT[*]} --attention cudnn --unroll 30 --context padded"
   [train_wan_b8_blocks]="python3 bench/train_step.py --preset wan2.1-1.3b --batch 8 --bf16 --remat blocks --repeats 3")
 # No names: the ones not yet run (bench/NOTES.md, "Next experiments"), most informative first.
 names=("$@"); [ ${#names[@]} -gt 0 ] || names=(lat_b1_xla_u30 lat_b1_xla_u30_padded lat_b64_cudnn_u30

@@ -16,6 +16,7 @@
 #            host reads the done flags every K steps (--check-done-every; default every --replan-steps, 5);
 #            EVAL_UNROLL: the control step's substeps per scan iteration (--substep-unroll; default 1, rolled);
 #            EVAL_GRAPH: MJX-warp's graph mode (--warp-graph-mode: WARP, WARP_STAGED, WARP_STAGED_EX).
+#            EVAL_REFRESH (and PLUS_REFRESH for plus): the controller's kinematics refresh (--osc-refresh: robot, kinematics).
 #            A run stopped by the limit still writes its row, with the episodes done and the finished workers
 #   evalm  : bench/eval_throughput.py on all 10 tasks of EVALM_SUITES (libero_object, libero_goal, libero_spatial,
 #            libero_10), tasks of one scene or one union scene merged (one env per suite; libero_10 three
@@ -58,12 +59,12 @@ for st in "$@"; do
           --out /tmp/res/env_throughput_4096_$s.json 2>&1 | quiet
       done ;;
     eval)  # the full LIBERO in one --jobs run (the merged envs of the four suites spread over the workers)
-      j=/tmp/res/eval_throughput_full_jobs${EVAL_JOBS:+$EVAL_JOBS}${EVAL_RENDER:+_$EVAL_RENDER}${EVAL_WORLDS:+_w$EVAL_WORLDS}${EVAL_CHECK:+_c$EVAL_CHECK}${EVAL_UNROLL:+_u$EVAL_UNROLL}${EVAL_GRAPH:+_$EVAL_GRAPH}.json
+      j=/tmp/res/eval_throughput_full_jobs${EVAL_JOBS:+$EVAL_JOBS}${EVAL_RENDER:+_$EVAL_RENDER}${EVAL_WORLDS:+_w$EVAL_WORLDS}${EVAL_CHECK:+_c$EVAL_CHECK}${EVAL_UNROLL:+_u$EVAL_UNROLL}${EVAL_GRAPH:+_$EVAL_GRAPH}${EVAL_REFRESH:+_$EVAL_REFRESH}.json
       have $j ||
       timeout $L python3 bench/eval_throughput.py --bundle /tmp/bundle --suites ${EVAL_SUITE:-all} \
         --tasks 0 1 2 3 4 5 6 7 8 9 --worlds ${EVAL_WORLDS:-500} --jobs ${EVAL_JOBS:-4} --merge on \
         --render ${EVAL_RENDER:-always} ${EVAL_NACCD:+--naccdmax-per-world $EVAL_NACCD} \
-        ${EVAL_CHECK:+--check-done-every $EVAL_CHECK} ${EVAL_UNROLL:+--substep-unroll $EVAL_UNROLL} ${EVAL_GRAPH:+--warp-graph-mode $EVAL_GRAPH} --json $j 2>&1 | quiet
+        ${EVAL_CHECK:+--check-done-every $EVAL_CHECK} ${EVAL_UNROLL:+--substep-unroll $EVAL_UNROLL} ${EVAL_GRAPH:+--warp-graph-mode $EVAL_GRAPH} ${EVAL_REFRESH:+--osc-refresh $EVAL_REFRESH} --json $j 2>&1 | quiet
       kill_children ;;
     evalm)  # tasks of one scene in one env (evaluate.py's default): all 10 tasks' 500 episodes in one batch
       for s in ${EVALM_SUITES:-libero_object libero_goal libero_spatial libero_10}; do
@@ -77,12 +78,12 @@ for st in "$@"; do
       done ;;
     plus)  # LIBERO-Plus's own task list, one base suite at a time (its envs merged as evaluate.py does)
       for s in ${PLUS_SUITES:-libero_spatial}; do
-        L=$((END - SECONDS)); [ $L -gt 30 ] || break; j=/tmp/res/eval_throughput_plus_$s${PLUS_TASKS:+_t${PLUS_TASKS// /}}${PLUS_RENDER:+_$PLUS_RENDER}${PLUS_WORLDS:+_w$PLUS_WORLDS}.json
+        L=$((END - SECONDS)); [ $L -gt 30 ] || break; j=/tmp/res/eval_throughput_plus_$s${PLUS_TASKS:+_t${PLUS_TASKS// /}}${PLUS_RENDER:+_$PLUS_RENDER}${PLUS_WORLDS:+_w$PLUS_WORLDS}${PLUS_REFRESH:+_$PLUS_REFRESH}.json
         have $j && continue
         timeout $L python3 bench/eval_throughput.py --bundle /tmp/bundle --suites libero_plus --plus-suites $s \
           --tasks ${PLUS_TASKS:-0 1 2} --worlds ${PLUS_WORLDS:-500} --render ${PLUS_RENDER:-always} --merge on \
           --jobs ${PLUS_JOBS:-1} ${PLUS_MAX_STEPS:+--max-steps $PLUS_MAX_STEPS} ${PLUS_NACCD:+--naccdmax-per-world $PLUS_NACCD} \
-          --json $j 2>&1 | quiet
+          ${PLUS_REFRESH:+--osc-refresh $PLUS_REFRESH} --json $j 2>&1 | quiet
         kill_children
       done ;;
     warpcache)
