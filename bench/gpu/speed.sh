@@ -9,9 +9,11 @@ CB_NOLOOP=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL  # 
 LAT=(python3 bench/latency.py --preset wan2.1-1.3b --batch 1 --dtype bfloat16 --repeats 20)
 LAT64=(python3 bench/latency.py --preset wan2.1-1.3b --batch 64 --dtype bfloat16 --repeats 5)
 # Limits include compilation: the unrolled variants compile for about 50-75 s per function (2026-12-19).
-declare -A T=([lat_b1_xla_u1]=150 [lat_b1_xla_u1_cmdbuf]=150 [train_wan_b4_blocks]=200 [lat_b1_cudnn_u30]=300
+# The first variant on a fresh machine compiles slowest: lat_b1_cudnn_u30 ran into 300 s there (2026-12-25),
+# the cmdbuf variant after it took 201 s.
+declare -A T=([lat_b1_xla_u1]=150 [lat_b1_xla_u1_cmdbuf]=150 [train_wan_b4_blocks]=200 [lat_b1_cudnn_u30]=400
   [lat_b1_xla_u30]=300 [lat_b1_cudnn_u30_cmdbuf_noloop]=300 [lat_b64_cudnn_u30]=400 [train_wan_b8_blocks]=250
-  [lat_b1_xla_u30_padded]=300 [lat_b64_cudnn_u30_padded]=400 [lat_b1_cudnn_u30_padded]=300)
+  [lat_b1_xla_u30_padded]=300 [lat_b64_cudnn_u30_padded]=400 [lat_b1_cudnn_u30_padded]=400)
 declare -A C=(
   [lat_b1_xla_u1]="${LAT[*]} --attention xla --unroll 1"
   [lat_b1_xla_u1_cmdbuf]="env XLA_FLAGS=$CB ${LAT[*]} --attention xla --unroll 1"
