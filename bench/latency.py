@@ -5,6 +5,11 @@
     python bench/latency.py --preset small --batch 8 --dtype float32 --context compact padded   # A/B
     python bench/latency.py --preset wan2.1-1.3b --batch 1 64 --context compact padded --flops-only
 
+--trace N puts N calls of the 10-step policy under jax.profiler after its timing and summarizes the
+trace in the row (per stream: busy time and span per call, the gap between them being time the
+stream waited; the heaviest ops by name), so that launch gaps and kernel time can be told apart.
+A row is written after each stage: a run cut by a time limit keeps the stages it finished.
+
 --flops-only traces the stages on abstract shapes (no weights, no timing; any preset on a CPU) and
 reports the prefill's and one step's matmul FLOPs and the KVCache's bytes.
 --context padded runs the instruction zero-padded to text_len rows (513 context rows, the layout of
@@ -35,6 +40,7 @@ import numpy as np  # noqa: E402
 from forewam_jax import build_context, cast_params, denoise_step, get_config, init_params, make_policy_fn, prefill  # noqa: E402
 from bench._flops import count_flops  # noqa: E402
 from bench._report import save_json  # noqa: E402
+from bench._trace import read_trace  # noqa: E402
 from forewam_jax.policy import encode_current  # noqa: E402
 
 
@@ -89,10 +95,30 @@ def flops_row(preset: str, dtype: str, b: int, context: str) -> dict:
             "kv_cache_gb": sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(kv)) / 1e9}
 
 
+def trace_calls(fn, args: tuple, calls: int, trace_dir: Path, top: int = 40) -> dict:
+    """``calls`` calls of the jitted ``fn(*args)`` (compiled already) under jax.profiler, summarized
+    per call (bench/_trace.py); the raw trace stays in ``trace_dir``."""
+    trace_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    with jax.profiler.trace(str(trace_dir), create_perfetto_trace=True):
+        for _ in range(calls):
+            out = fn(*args)
+        jax.block_until_ready(out)
+        wall = (time.perf_counter() - t0) / calls  # before the profiler stops and writes
+    try:
+        t = read_trace(trace_dir, calls, top)
+    except Exception as e:  # noqa: BLE001 - an unreadable trace: keep the timings, say why
+        t = {"error": f"{type(e).__name__}: {e}"}
+    return {"calls": calls, "wall_ms_per_call": wall * 1e3, **t}
+
+
 def bench_one(preset: str, dtype: str, b: int, params32, warmup: int, repeats: int, attention: str = "auto",
-              unroll: int = 1, reference: dict | None = None, context: str = "compact") -> dict:
+              unroll: int = 1, reference: dict | None = None, context: str = "compact", save=None,
+              trace: int = 0, trace_dir: Path = Path("/tmp/latency_trace")) -> dict:
     """One row. reference: {(dtype, batch): actions} of the first variant, for the parity column
-    (max |actions - reference| with the same weights, observation and noise)."""
+    (max |actions - reference| with the same weights, observation and noise). save(row): called
+    after each stage with the row so far. trace: calls of the 10-step policy traced (trace_calls)."""
+    save = save or (lambda row: None)
     cfg = get_config(preset, dtype=dtype, param_dtype=dtype, attention=attention, layer_unroll=unroll)
     params = params32 if dtype == "float32" else jax.jit(lambda p: cast_params(p, jnp.dtype(dtype)))(params32)
     obs = make_obs(cfg, b, context=context)
@@ -104,6 +130,7 @@ def bench_one(preset: str, dtype: str, b: int, params32, warmup: int, repeats: i
 
     enc = jax.jit(lambda p, im: encode_current(p, im, cfg))
     row["vae_encode_ms"], row["vae_encode_first_ms"] = timed(enc, params, obs["images"], warmup=warmup, repeats=repeats)
+    save(row)
 
     z_cur = enc(params, obs["images"])
     lh, lw = cfg.latent_hw
@@ -114,12 +141,14 @@ def bench_one(preset: str, dtype: str, b: int, params32, warmup: int, repeats: i
     pre = jax.jit(lambda p, z, c: prefill(p, z, c, config=cfg))
     row["prefill_gflop"] = count_flops(pre, params, z_sub, ctx) / 1e9  # matmuls on the jaxpr, any device
     row["prefill_ms"], row["prefill_first_ms"] = timed(pre, params, z_sub, ctx, warmup=warmup, repeats=repeats)
+    save(row)
 
     kv, _ = pre(params, z_sub, ctx)
     a = jax.random.normal(rng, (b, cfg.horizon, cfg.action_dim))
     step = jax.jit(lambda p, kv, a: denoise_step(p, kv, a, 0.5, config=cfg))
     row["denoise_step_gflop"] = count_flops(step, params, kv, a) / 1e9
     row["denoise_step_ms"], row["denoise_step_first_ms"] = timed(step, params, kv, a, warmup=warmup, repeats=repeats)
+    save(row)
     del kv
 
     for n in (10, 2):
@@ -130,6 +159,10 @@ def bench_one(preset: str, dtype: str, b: int, params32, warmup: int, repeats: i
             acts = np.asarray(fn(params, obs, rng), np.float32)
             ref = reference.setdefault((dtype, b), acts)
             row["max_abs_diff_vs_first"] = float(np.max(np.abs(acts - ref)))
+        if n == 10 and trace:
+            row["trace_policy_10step"] = trace_calls(
+                fn, (params, obs, rng), trace, trace_dir / f"{dtype}_b{b}_{row['attention']}_u{unroll}_{context}")
+        save(row)
     row["policy_10step_chunks_per_s"] = b / row["policy_10step_ms"] * 1e3
     return row
 
@@ -146,6 +179,9 @@ def main(argv=None):
                     help="instruction at its length (compact) or zero-padded to text_len (padded)")
     ap.add_argument("--flops-only", action="store_true",
                     help="count FLOPs and KVCache bytes on abstract shapes; time nothing")
+    ap.add_argument("--trace", type=int, default=0, metavar="N",
+                    help="also N calls of the 10-step policy under jax.profiler, summarized in the row")
+    ap.add_argument("--trace-dir", type=Path, default=Path("/tmp/latency_trace"))
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--out", default="bench/latency.json")
@@ -180,13 +216,27 @@ def main(argv=None):
                 for unroll in args.unroll:
                     for context in args.context:
                         row = bench_one(args.preset, dtype, b, params32, args.warmup, args.repeats, attn, unroll,
-                                        reference, context)
+                                        reference, context, trace=args.trace, trace_dir=args.trace_dir,
+                                        save=lambda r: write(args, device, rows + [dict(r, partial=True)]))
                         rows.append(row)
                         print(" | ".join(f"{row[c]:>14.4g}" if isinstance(row[c], float) else f"{row[c]:>14}"
                                          for c in cols), flush=True)
+                        print_trace(row.get("trace_policy_10step"))
                         # Written after every row: a run cut by a time limit keeps the rows it finished.
                         write(args, device, rows)
     print(f"wrote {args.out}")
+
+
+def print_trace(t: dict | None, top: int = 15) -> None:
+    """The traced policy calls: per stream busy time against span (the difference: waiting), top ops."""
+    if not t:
+        return
+    print(f"  trace: {t['wall_ms_per_call']:.2f} ms a call under the profiler; " + t.get("error", t.get("trace", "")))
+    for r in t.get("streams", [])[:8]:
+        print(f"    {r['stream'][:60]:<60} busy {r['busy_ms_per_step']:8.2f} ms  span {r['span_ms_per_step']:8.2f} ms"
+              f"  {r['ops_per_step']:7.0f} ops a call")
+    for r in t.get("ops", [])[:top]:
+        print(f"    {r['op'][:60]:<60} {r['ms_per_step']:8.3f} ms {r['count_per_step']:6.0f}x  {r['stream'][:30]}")
 
 
 def write(args, device: str, rows: list) -> None:

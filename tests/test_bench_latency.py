@@ -53,3 +53,33 @@ def test_flops_only_counts_without_weights(tmp_path):
         assert "prefill_ms" not in c
     # linear in the batch
     assert rows[(3, "padded")]["prefill_gflop"] == pytest.approx(3 * rows[(1, "padded")]["prefill_gflop"])
+
+
+def test_trace_row_and_stages_written_as_they_finish(tmp_path, monkeypatch):
+    """--trace N: N policy calls under the profiler, summarized in the row (on the CPU: the host's
+    threads). A run stopped mid-row keeps the stages it finished, marked partial."""
+    out = tmp_path / "lat.json"
+    latency.main(["--preset", "tiny", "--batch", "1", "--dtype", "float32", "--warmup", "1", "--repeats", "1",
+                  "--trace", "2", "--trace-dir", str(tmp_path / "tr"), "--out", str(out)])
+    (row,) = json.loads(out.read_text())["rows"]
+    t = row["trace_policy_10step"]
+    assert t["calls"] == 2 and t["wall_ms_per_call"] > 0 and "error" not in t
+    assert t["streams"] and t["ops"] and all(r["busy_ms_per_step"] <= r["span_ms_per_step"] + 1e-9
+                                             for r in t["streams"])
+    assert "partial" not in row
+
+    real, calls = latency.timed, []
+
+    def timed(fn, *args, **kw):  # VAE and prefill run; the third stage, the denoise step, is "killed"
+        calls.append(fn)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(fn, *args, **kw)
+
+    monkeypatch.setattr(latency, "timed", timed)
+    with pytest.raises(KeyboardInterrupt):
+        latency.main(["--preset", "tiny", "--batch", "1", "--dtype", "float32", "--warmup", "1", "--repeats", "1",
+                      "--out", str(out)])
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row["partial"] is True and row["vae_encode_ms"] > 0 and row["prefill_ms"] > 0
+    assert "denoise_step_ms" not in row
