@@ -8,6 +8,7 @@ import glob
 import gzip
 import json
 import os
+import time
 from pathlib import Path
 
 
@@ -70,3 +71,30 @@ def read_trace(trace_dir: Path, calls: int, top: int = 30) -> dict:
         doc = json.load(f)
     events = doc["traceEvents"] if isinstance(doc, dict) else doc
     return {"trace": files[-1], **summarize_trace(events, calls, top)}
+
+
+def profile_calls(run, calls: int, trace_dir: Path, top: int = 30) -> dict:
+    """``calls`` calls of ``run()`` (compiled already; it returns what to wait for) under jax.profiler
+    with a perfetto trace, summarized by :func:`read_trace` per call; ``wall_s`` is the wall time a
+    call, taken before the profiler stops and writes. The raw trace stays in ``trace_dir``."""
+    import jax
+
+    trace_dir = Path(trace_dir)
+    trace_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    with jax.profiler.trace(str(trace_dir), create_perfetto_trace=True):
+        for _ in range(calls):
+            out = run()
+        jax.block_until_ready(out)
+        wall = (time.perf_counter() - t0) / calls
+    return {"wall_s": wall, **read_trace(trace_dir, calls, top)}
+
+
+def print_summary(t: dict, top: int, per: str = "step") -> None:
+    """The streams (busy time against span: the difference is time the stream waited) and the
+    ``top`` heaviest ops of a :func:`summarize_trace` result, per ``per`` (a step, a call)."""
+    for r in t.get("streams", [])[:12]:
+        print(f"  {r['stream'][:70]:<70} busy {r['busy_ms_per_step']:8.2f} ms  span {r['span_ms_per_step']:8.2f} ms"
+              f"  {r['ops_per_step']:7.0f} ops a {per}")
+    for r in t.get("ops", [])[:top]:
+        print(f"  {r['op'][:60]:<60} {r['ms_per_step']:8.3f} ms {r['count_per_step']:6.0f}x  {r['stream'][:30]}")

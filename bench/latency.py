@@ -40,7 +40,7 @@ import numpy as np  # noqa: E402
 from forewam_jax import build_context, cast_params, denoise_step, get_config, init_params, make_policy_fn, prefill  # noqa: E402
 from bench._flops import count_flops  # noqa: E402
 from bench._report import save_json  # noqa: E402
-from bench._trace import read_trace  # noqa: E402
+from bench._trace import print_summary, profile_calls  # noqa: E402
 from forewam_jax.policy import encode_current  # noqa: E402
 
 
@@ -98,18 +98,11 @@ def flops_row(preset: str, dtype: str, b: int, context: str) -> dict:
 def trace_calls(fn, args: tuple, calls: int, trace_dir: Path, top: int = 40) -> dict:
     """``calls`` calls of the jitted ``fn(*args)`` (compiled already) under jax.profiler, summarized
     per call (bench/_trace.py); the raw trace stays in ``trace_dir``."""
-    trace_dir.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    with jax.profiler.trace(str(trace_dir), create_perfetto_trace=True):
-        for _ in range(calls):
-            out = fn(*args)
-        jax.block_until_ready(out)
-        wall = (time.perf_counter() - t0) / calls  # before the profiler stops and writes
     try:
-        t = read_trace(trace_dir, calls, top)
-    except Exception as e:  # noqa: BLE001 - an unreadable trace: keep the timings, say why
-        t = {"error": f"{type(e).__name__}: {e}"}
-    return {"calls": calls, "wall_ms_per_call": wall * 1e3, **t}
+        t = profile_calls(lambda: fn(*args), calls, trace_dir, top)
+    except Exception as e:  # noqa: BLE001 - a profiler that cannot run here: keep the timings, say why
+        return {"calls": calls, "error": f"{type(e).__name__}: {e}"}
+    return {"calls": calls, "wall_ms_per_call": t.pop("wall_s") * 1e3, **t}
 
 
 def bench_one(preset: str, dtype: str, b: int, params32, warmup: int, repeats: int, attention: str = "auto",
@@ -231,12 +224,9 @@ def print_trace(t: dict | None, top: int = 15) -> None:
     """The traced policy calls: per stream busy time against span (the difference: waiting), top ops."""
     if not t:
         return
-    print(f"  trace: {t['wall_ms_per_call']:.2f} ms a call under the profiler; " + t.get("error", t.get("trace", "")))
-    for r in t.get("streams", [])[:8]:
-        print(f"    {r['stream'][:60]:<60} busy {r['busy_ms_per_step']:8.2f} ms  span {r['span_ms_per_step']:8.2f} ms"
-              f"  {r['ops_per_step']:7.0f} ops a call")
-    for r in t.get("ops", [])[:top]:
-        print(f"    {r['op'][:60]:<60} {r['ms_per_step']:8.3f} ms {r['count_per_step']:6.0f}x  {r['stream'][:30]}")
+    print(f"  trace: {t.get('wall_ms_per_call', float('nan')):.2f} ms a call under the profiler; "
+          + t.get("error", t.get("trace", "")))
+    print_summary(t, top, per="call")
 
 
 def write(args, device: str, rows: list) -> None:

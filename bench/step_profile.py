@@ -55,7 +55,7 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # Warp allocate
 import numpy as np  # noqa: E402
 
 from bench._report import save_json  # noqa: E402
-from bench._trace import busy_ms, read_trace, summarize_trace  # noqa: E402,F401 (busy_ms: tests use it here)
+from bench._trace import busy_ms, print_summary, profile_calls, summarize_trace  # noqa: E402,F401 (tests use busy_ms, summarize_trace here)
 from mjx_envs.control import REFRESH_MODES  # noqa: E402
 from mjx_envs.tasks import SUITES  # noqa: E402
 
@@ -125,14 +125,14 @@ def trace_steps(env, steps: int, trace_dir: Path, top: int, donate: bool = False
     act = np.tile(np.asarray(WAIT_ACTION, np.float32), (n, 1))
     state, obs = step(env.params, state, act)
     jax.block_until_ready(obs)
-    trace_dir.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    with jax.profiler.trace(str(trace_dir), create_perfetto_trace=True):
-        for _ in range(steps):
-            state, obs = step(env.params, state, act)
-        jax.block_until_ready(obs)
-        wall = (time.perf_counter() - t0) / steps  # before the profiler stops and writes
-    return {"wall_s_per_step": wall, **read_trace(trace_dir, steps, top)}
+
+    def run():
+        nonlocal state
+        state, obs = step(env.params, state, act)
+        return obs
+
+    t = profile_calls(run, steps, trace_dir, top)
+    return {"wall_s_per_step": t.pop("wall_s"), **t}
 
 
 def time_harness(env, steps: int, replan: int) -> dict:
@@ -255,11 +255,7 @@ def _trace_row(report: dict, env, args, unroll: int, tag: str, donate: bool = Fa
     report[f"trace{tag}"] = t
     print(f"\ntrace{tag} ({mode}): {1e3 * t['wall_s_per_step']:.2f} ms a step under the profiler, "
           f"{t.get('captures_per_step', float('nan')):.1f} Warp graph captures a step; " + t.get("error", f"{t.get('trace')}"))
-    for r in t.get("streams", [])[:12]:
-        print(f"  {r['stream'][:70]:<70} busy {r['busy_ms_per_step']:8.2f} ms  span {r['span_ms_per_step']:8.2f} ms"
-              f"  {r['ops_per_step']:7.0f} ops a step")
-    for r in t.get("ops", [])[:args.top]:
-        print(f"  {r['op'][:60]:<60} {r['ms_per_step']:8.3f} ms {r['count_per_step']:6.0f}x  {r['stream'][:30]}")
+    print_summary(t, args.top)
     print(flush=True)
 
 

@@ -78,6 +78,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from mjx_envs import perturb as P
+from mjx_envs.control import REFRESH_MODES
 from mjx_envs.env import NUM_WAIT_STEPS, WARP_GRAPH_MODES, EpisodeProtocol, release_warp_graphs, run_episode
 from mjx_envs.tasks import MAX_STEPS, get_suite, get_task
 from mjx_envs.workers import run_first_alone, write_json_atomic
@@ -175,7 +176,6 @@ class EvalConfig:
             raise ValueError(f"--warp-graph-mode must be one of {', '.join(WARP_GRAPH_MODES)}, got {self.warp_graph_mode!r}")
         if not isinstance(self.substep_unroll, int) or self.substep_unroll < 1:
             raise ValueError(f"--substep-unroll must be an int >= 1, got {self.substep_unroll!r}")
-        from mjx_envs.control import REFRESH_MODES
         if self.osc_refresh is not None and self.osc_refresh not in REFRESH_MODES:
             raise ValueError(f"--osc-refresh must be one of {', '.join(REFRESH_MODES)}, got {self.osc_refresh!r}")
         if self.render not in RENDER_CHOICES:
