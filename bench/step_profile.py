@@ -328,6 +328,7 @@ def main(argv=None) -> int:
                 r["qpos_diff_worlds"] = {ref[0]: {"median": float(np.median(d)), "over_1e-6": int((d > 1e-6).sum()),
                                                   "worlds": int(d.size)}}
             report["modes"][key] = r
+            save_json(args.out, report)  # each row as it ends: a time limit loses only the one in flight
             queued = (f"   queued: dispatch {1e3 * r['dispatch_s_per_step']:8.2f} ms, done {1e3 * r['queued_s_per_step']:8.2f} ms"
                       " a step" if "dispatch_s_per_step" in r else "")
             diff = "".join(f"   qpos vs {k}: max |diff| {v:.3g}, median over worlds {r['qpos_diff_worlds'][k]['median']:.3g},"
@@ -338,6 +339,7 @@ def main(argv=None) -> int:
             if args.harness and not timing and not donate:
                 h = time_harness(env, args.steps, args.replan)
                 report["modes"][f"harness {key}"] = h
+                save_json(args.out, report)
                 print(f"{'harness ' + key:<28} step {1e3 * h['step_s']:9.2f} ms   (cameras and done check once per "
                       f"{args.replan} steps; first replan {h['first_replan_s']:.1f} s)", flush=True)
             # the profiler's trace: of the first mode named (per unroll value, with and without donation)

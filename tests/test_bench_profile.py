@@ -111,6 +111,22 @@ def test_step_profile_unroll_harness_and_trace_rows(tmp_path):
 
 
 @needs_sources
+def test_step_profile_writes_rows_before_the_trace(tmp_path, monkeypatch):
+    """A run killed while its trace is taken (a call's time limit) keeps the step and harness rows."""
+    def killed(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sp, "_trace_row", killed)
+    out = tmp_path / "p.json"
+    with pytest.raises(KeyboardInterrupt):
+        sp.main(["--suite", "libero_goal", "--worlds", "1", "--steps", "1", "--no-render", "--harness",
+                 "--replan", "1", "--trace", "1", "--trace-dir", str(tmp_path / "tr"), "--out", str(out)])
+    rep = json.loads(out.read_text())
+    assert set(rep["modes"]) == {"default", "harness default"}
+    assert rep["modes"]["default"]["step_s"] > 0 and rep["modes"]["harness default"]["step_s"] > 0
+
+
+@needs_sources
 def test_step_profile_refresh_rows_step_alike(tmp_path):
     """--refresh kinematics robot: one row per way the controller refreshes the robot's kinematics,
     and the robot's own JAX kinematics step the scene as MJX-warp's do (float32 rounding apart)."""
