@@ -15,6 +15,9 @@ reports the prefill's and one step's matmul FLOPs and the KVCache's bytes.
 --context padded runs the instruction zero-padded to text_len rows (513 context rows, the layout of
 the reference and of this code before 2026-12-25); compact (the default) passes it at its length and
 `build_context` keeps one padding row with `context_bias` (22 rows for the 20-token instruction).
+--action-kv concat slots compares how a denoising step joins its keys and values to the cache's
+(ForeWAMConfig.action_kv_layout): copied beside the video part each layer and step, or written in
+place into per-layer buffers carried through the step loop.
 
 Random weights (latency does not depend on their values). Median of --repeats timed calls after
 --warmup calls, each ended with block_until_ready. Prints a table and writes JSON with the device.
@@ -42,6 +45,7 @@ from bench._flops import count_flops  # noqa: E402
 from bench._report import save_json  # noqa: E402
 from bench._trace import print_summary, profile_calls  # noqa: E402
 from forewam_jax.policy import encode_current  # noqa: E402
+from forewam_jax.config import ACTION_KV_LAYOUTS  # noqa: E402
 
 
 def timed(fn, *args, warmup: int, repeats: int) -> tuple[float, float]:
@@ -107,19 +111,23 @@ def trace_calls(fn, args: tuple, calls: int, trace_dir: Path, top: int = 40) -> 
 
 def bench_one(preset: str, dtype: str, b: int, params32, warmup: int, repeats: int, attention: str = "auto",
               unroll: int = 1, reference: dict | None = None, context: str = "compact", save=None,
-              trace: int = 0, trace_dir: Path = Path("/tmp/latency_trace")) -> dict:
+              trace: int = 0, trace_dir: Path = Path("/tmp/latency_trace"), action_kv: str = "concat") -> dict:
     """One row. reference: {(dtype, batch): actions} of the first variant, for the parity column
     (max |actions - reference| with the same weights, observation and noise). save(row): called
-    after each stage with the row so far. trace: calls of the 10-step policy traced (trace_calls)."""
+    after each stage with the row so far. trace: calls of the 10-step policy traced (trace_calls).
+    action_kv: ForeWAMConfig.action_kv_layout. "slots" carries buffers through the step loop, so its
+    one step is not timed alone (None); `denoise_step_ms_from_policy` ((10 steps - 2 steps) / 8) is
+    the per-step cost of every row."""
     save = save or (lambda row: None)
-    cfg = get_config(preset, dtype=dtype, param_dtype=dtype, attention=attention, layer_unroll=unroll)
+    cfg = get_config(preset, dtype=dtype, param_dtype=dtype, attention=attention, layer_unroll=unroll,
+                     action_kv_layout=action_kv)
     params = params32 if dtype == "float32" else jax.jit(lambda p: cast_params(p, jnp.dtype(dtype)))(params32)
     obs = make_obs(cfg, b, context=context)
     rng = jax.random.key(0)
     from forewam_jax.layers import resolve_attention
 
     row = {"preset": preset, "dtype": dtype, "batch": b, "attention": resolve_attention(attention, dtype),
-           "unroll": unroll, "context": context}
+           "unroll": unroll, "context": context, "action_kv_layout": action_kv}
 
     enc = jax.jit(lambda p, im: encode_current(p, im, cfg))
     row["vae_encode_ms"], row["vae_encode_first_ms"] = timed(enc, params, obs["images"], warmup=warmup, repeats=repeats)
@@ -140,7 +148,11 @@ def bench_one(preset: str, dtype: str, b: int, params32, warmup: int, repeats: i
     a = jax.random.normal(rng, (b, cfg.horizon, cfg.action_dim))
     step = jax.jit(lambda p, kv, a: denoise_step(p, kv, a, 0.5, config=cfg))
     row["denoise_step_gflop"] = count_flops(step, params, kv, a) / 1e9
-    row["denoise_step_ms"], row["denoise_step_first_ms"] = timed(step, params, kv, a, warmup=warmup, repeats=repeats)
+    if action_kv == "concat":
+        row["denoise_step_ms"], row["denoise_step_first_ms"] = timed(step, params, kv, a, warmup=warmup,
+                                                                     repeats=repeats)
+    else:
+        row["denoise_step_ms"] = row["denoise_step_first_ms"] = None
     save(row)
     del kv
 
@@ -154,9 +166,10 @@ def bench_one(preset: str, dtype: str, b: int, params32, warmup: int, repeats: i
             row["max_abs_diff_vs_first"] = float(np.max(np.abs(acts - ref)))
         if n == 10 and trace:
             row["trace_policy_10step"] = trace_calls(
-                fn, (params, obs, rng), trace, trace_dir / f"{dtype}_b{b}_{row['attention']}_u{unroll}_{context}")
+                fn, (params, obs, rng), trace, trace_dir / f"{dtype}_b{b}_{row['attention']}_u{unroll}_{context}_{action_kv}")
         save(row)
     row["policy_10step_chunks_per_s"] = b / row["policy_10step_ms"] * 1e3
+    row["denoise_step_ms_from_policy"] = (row["policy_10step_ms"] - row["policy_2step_ms"]) / 8
     return row
 
 
@@ -168,6 +181,8 @@ def main(argv=None):
     ap.add_argument("--attention", nargs="+", default=["auto"], choices=["auto", "xla", "cudnn"],
                     help="attention kernels to compare (ForeWAMConfig.attention)")
     ap.add_argument("--unroll", type=int, nargs="+", default=[1], help="DiT layers per scan iteration")
+    ap.add_argument("--action-kv", nargs="+", default=["concat"], choices=list(ACTION_KV_LAYOUTS),
+                    help="how a denoising step joins its keys to the cache's (ForeWAMConfig.action_kv_layout)")
     ap.add_argument("--context", nargs="+", default=["compact"], choices=CONTEXTS,
                     help="instruction at its length (compact) or zero-padded to text_len (padded)")
     ap.add_argument("--flops-only", action="store_true",
@@ -198,8 +213,9 @@ def main(argv=None):
         print(f"wrote {args.out}")
         return
     params32 = init_params(get_config(args.preset), jax.random.key(0))
-    cols = ["dtype", "batch", "attention", "unroll", "context_rows", "prefill_gflop", "denoise_step_gflop",
-            "vae_encode_ms", "prefill_ms", "denoise_step_ms", "policy_10step_ms",
+    cols = ["dtype", "batch", "attention", "unroll", "action_kv_layout", "context_rows", "prefill_gflop",
+            "denoise_step_gflop", "vae_encode_ms", "prefill_ms", "denoise_step_ms", "denoise_step_ms_from_policy",
+            "policy_10step_ms",
             "policy_2step_ms", "policy_10step_chunks_per_s", "policy_10step_first_ms", "max_abs_diff_vs_first"]
     print(" | ".join(f"{c:>14}" for c in cols), flush=True)
     reference = {}
@@ -207,12 +223,13 @@ def main(argv=None):
         for b in args.batch:
             for attn in args.attention:
                 for unroll in args.unroll:
-                    for context in args.context:
+                    for context, layout in [(c, k) for c in args.context for k in args.action_kv]:
                         row = bench_one(args.preset, dtype, b, params32, args.warmup, args.repeats, attn, unroll,
                                         reference, context, trace=args.trace, trace_dir=args.trace_dir,
-                                        save=lambda r: write(args, device, rows + [dict(r, partial=True)]))
+                                        save=lambda r: write(args, device, rows + [dict(r, partial=True)]),
+                                        action_kv=layout)
                         rows.append(row)
-                        print(" | ".join(f"{row[c]:>14.4g}" if isinstance(row[c], float) else f"{row[c]:>14}"
+                        print(" | ".join(f"{row[c]:>14.4g}" if isinstance(row[c], float) else f"{str(row[c]):>14}"
                                          for c in cols), flush=True)
                         print_trace(row.get("trace_policy_10step"))
                         # Written after every row: a run cut by a time limit keeps the rows it finished.

@@ -78,7 +78,8 @@ class ActionDiTConfig:
 # Attention kernels (layers.attention) and the ForeWAMConfig fields that only choose how the model is
 # executed, not what it computes (a checkpoint may be run or resumed with other values).
 ATTENTION_IMPLS = ("auto", "xla", "cudnn")
-EXECUTION_FIELDS = ("attention", "layer_unroll")
+ACTION_KV_LAYOUTS = ("concat", "slots")
+EXECUTION_FIELDS = ("attention", "layer_unroll", "action_kv_layout")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -108,10 +109,16 @@ class ForeWAMConfig:
     # DiT layers per `lax.scan` iteration (unrolling removes loop overhead at batch 1, compiles longer).
     attention: str = "auto"
     layer_unroll: int = 1
+    # How a denoising step joins its action keys/values to the cache's video ones: "concat" copies the
+    # video part each layer and step; "slots" keeps per-layer buffers with room for the action rows,
+    # carried through the step loop and written in place (`model.denoise_step_slots`; layers unrolled).
+    action_kv_layout: str = "concat"
 
     def __post_init__(self):
         if self.attention not in ATTENTION_IMPLS:
             raise ValueError(f"attention={self.attention!r}: expected one of {', '.join(ATTENTION_IMPLS)}")
+        if self.action_kv_layout not in ACTION_KV_LAYOUTS:
+            raise ValueError(f"action_kv_layout={self.action_kv_layout!r}: expected one of {', '.join(ACTION_KV_LAYOUTS)}")
         if self.layer_unroll < 1:
             raise ValueError(f"layer_unroll must be >= 1, got {self.layer_unroll}")
         if self.routing not in ROUTINGS:

@@ -307,6 +307,25 @@ def prefill(params: dict, z_substrate: jax.Array, context: jax.Array, *, config:
     return KVCache(k=out.k, v=out.v, ctx_k=ctx_k, ctx_v=ctx_v, ctx_bias=context_bias(context, config)), out.registers
 
 
+def _action_block(bp, y, e0, keys_values, ck, cv, ctx_bias, angles, seg, config):
+    """One action DiT block. y [B, A, da]; keys_values(k, v) -> (keys, values, extra) gives the
+    self-attention's keys/values [B, S_keys + A, H, Dh] from the block's own k, v [B, A, H, Dh]
+    (the video part of the cache first); extra is returned beside the block's output."""
+    dtype, heads, eps = _dtype(config), config.video.num_heads, config.action.eps
+    mod = block_modulation(bp, e0)
+    q, k, v = self_qkv(bp, y, mod, seg, angles, heads, eps, dtype)
+    keys, values, extra = keys_values(k, v)
+    out = attention(q, keys, values, impl=config.attention)
+    return block_post(bp, y, out, mod, seg, ck, cv, heads, eps, dtype, config.attention, ctx_bias), extra
+
+
+def _action_inputs(params, a_t, sigma, config):
+    lay = token_layout(config)
+    y, temb, e0, _ = _embed_actions(params, a_t, sigma, None, config)
+    angles = rope_angles(jnp.asarray(lay.action_positions), config.video.head_dim, config.video.rope_theta)
+    return y, temb, e0, angles, ((0, a_t.shape[1]),)
+
+
 def denoise_step(params: dict, kv: KVCache, a_t: jax.Array, sigma, *, config: ForeWAMConfig,
                  remat: bool = False) -> jax.Array:
     """Action velocity v(a_t, sigma) [B, H, action_dim], reading the cache layer by layer.
@@ -314,37 +333,86 @@ def denoise_step(params: dict, kv: KVCache, a_t: jax.Array, sigma, *, config: Fo
     a_t [B, H, action_dim]; sigma scalar or [B]. The context enters through kv.ctx_k/ctx_v.
     remat: `jax.checkpoint` each block (training).
     """
-    dtype, heads, eps = _dtype(config), config.video.num_heads, config.action.eps
-    lay = token_layout(config)
-    y, temb, e0, _ = _embed_actions(params, a_t, sigma, None, config)
-    angles = rope_angles(jnp.asarray(lay.action_positions), config.video.head_dim, config.video.rope_theta)
-    seg = ((0, a_t.shape[1]),)
-    keys_idx = lay.action_video_keys
+    dtype = _dtype(config)
+    y, temb, e0, angles, seg = _action_inputs(params, a_t, sigma, config)
+    keys_idx = token_layout(config).action_video_keys
     full = len(keys_idx) == kv.k.shape[2]
 
     def layer(y, xs):
         bp, vk, vv, ck, cv = xs
         if not full:  # e.g. `base` routing: actions read C only
             vk, vv = vk[:, keys_idx], vv[:, keys_idx]
-        mod = block_modulation(bp, e0)
-        q, k, v = self_qkv(bp, y, mod, seg, angles, heads, eps, dtype)
-        out = attention(q, jnp.concatenate([vk.astype(dtype), k], 1), jnp.concatenate([vv.astype(dtype), v], 1),
-                        impl=config.attention)
-        return block_post(bp, y, out, mod, seg, ck, cv, heads, eps, dtype, config.attention, kv.ctx_bias), None
+        concat = lambda k, v: (jnp.concatenate([vk.astype(dtype), k], 1), jnp.concatenate([vv.astype(dtype), v], 1),
+                               None)
+        return _action_block(bp, y, e0, concat, ck, cv, kv.ctx_bias, angles, seg, config)
 
     if remat:
         layer = jax.checkpoint(layer, prevent_cse=False)  # inside scan CSE cannot undo the remat
     y, _ = jax.lax.scan(layer, y, (params["action_dit"]["blocks"], kv.k, kv.v, kv.ctx_k, kv.ctx_v),
                         unroll=config.layer_unroll)
-    return head(params["action_dit"]["head"], y, temb, seg, eps, dtype)
+    return head(params["action_dit"]["head"], y, temb, seg, config.action.eps, dtype)
+
+
+def action_kv_slots(kv: KVCache, horizon: int, *, config: ForeWAMConfig) -> tuple[tuple, tuple]:
+    """Per-layer key and value buffers for `denoise_step_slots`: L arrays [B, S_keys + horizon, H, Dh]
+    each, the video keys the actions read (all of S_video, or C under `base` routing) in the compute
+    dtype, then `horizon` rows that every step overwrites with its own action keys and values."""
+    dtype = _dtype(config)
+    keys_idx = token_layout(config).action_video_keys
+    full = len(keys_idx) == kv.k.shape[2]
+
+    def slots(x):  # x [L, B, S_video, H, Dh]
+        x = x if full else x[:, :, keys_idx]
+        pad = jnp.zeros(x.shape[1:2] + (horizon,) + x.shape[3:], dtype)
+        return tuple(jnp.concatenate([x[l].astype(dtype), pad], 1) for l in range(x.shape[0]))
+
+    return slots(kv.k), slots(kv.v)
+
+
+def denoise_step_slots(params: dict, kv: KVCache, k_slots: tuple, v_slots: tuple, a_t: jax.Array, sigma, *,
+                       config: ForeWAMConfig) -> tuple[jax.Array, tuple, tuple]:
+    """`denoise_step` reading per-layer buffers that already hold the video keys (`action_kv_slots`):
+    each layer writes its action keys/values into the buffer's last rows instead of concatenating them
+    to a copy of the video part. Carried through a loop, the buffers are updated in place, so a step
+    moves only its own A rows. The layers run as a Python loop (unrolled; `layer_unroll` does not apply).
+
+    Returns (velocity [B, H, action_dim], k_slots, v_slots)."""
+    dtype = _dtype(config)
+    y, temb, e0, angles, seg = _action_inputs(params, a_t, sigma, config)
+    blocks = params["action_dit"]["blocks"]
+    at = k_slots[0].shape[1] - a_t.shape[1]  # first action row
+    new_k, new_v = [], []
+    for l in range(len(k_slots)):
+        def place(k, v, l=l):
+            kb = jax.lax.dynamic_update_slice_in_dim(k_slots[l], k.astype(dtype), at, axis=1)
+            vb = jax.lax.dynamic_update_slice_in_dim(v_slots[l], v.astype(dtype), at, axis=1)
+            return kb, vb, (kb, vb)
+
+        bp = jax.tree.map(lambda x, l=l: x[l], blocks)
+        y, (kb, vb) = _action_block(bp, y, e0, place, kv.ctx_k[l], kv.ctx_v[l], kv.ctx_bias, angles, seg, config)
+        new_k.append(kb)
+        new_v.append(vb)
+    return head(params["action_dit"]["head"], y, temb, seg, config.action.eps, dtype), tuple(new_k), tuple(new_v)
 
 
 def denoise_actions(params: dict, kv: KVCache, noise: jax.Array, *, config: ForeWAMConfig,
                     num_steps: int | None = None) -> jax.Array:
     """Euler flow-matching integration from sigma=1 (noise [B, H, A]) to 0 in a `lax.scan`; the cache
-    is an explicit input of every step and never recomputed. Returns actions [B, H, A]."""
+    is an explicit input of every step and never recomputed. Returns actions [B, H, A].
+
+    `config.action_kv_layout == "slots"`: the steps carry `action_kv_slots` buffers (`denoise_step_slots`)."""
     n = config.num_denoise_steps if num_steps is None else num_steps
     sig = jnp.asarray(flow.inference_sigmas(n, config.shift))
+
+    if config.action_kv_layout == "slots":
+        def step(carry, s):
+            a, ks, vs = carry
+            v, ks, vs = denoise_step_slots(params, kv, ks, vs, a, s[0], config=config)
+            return (a + (s[1] - s[0]) * v.astype(a.dtype), ks, vs), None
+
+        carry0 = (noise.astype(jnp.float32),) + action_kv_slots(kv, noise.shape[1], config=config)
+        (a0, _, _), _ = jax.lax.scan(step, carry0, (sig[:-1], sig[1:]))
+        return a0
 
     def step(a, s):
         s_now, s_next = s

@@ -29,6 +29,23 @@ def test_compact_and_padded_context_rows(tmp_path, capsys):
     assert "policy_10step_ms" in capsys.readouterr().out
 
 
+def test_action_kv_layouts_rows(tmp_path):
+    """--action-kv concat slots: one row each, the same actions; the slots row times the step only
+    inside the policy (its buffers are carried), every row gives the step from the policy's times."""
+    out = tmp_path / "lat.json"
+    latency.main(["--preset", "tiny", "--batch", "1", "--dtype", "float32", "--action-kv", "concat", "slots",
+                  "--warmup", "1", "--repeats", "2", "--out", str(out)])
+    concat, slots = json.loads(out.read_text())["rows"]
+    assert (concat["action_kv_layout"], slots["action_kv_layout"]) == ("concat", "slots")
+    assert concat["denoise_step_ms"] > 0 and slots["denoise_step_ms"] is None
+    for row in (concat, slots):
+        assert row["denoise_step_ms_from_policy"] == pytest.approx(
+            (row["policy_10step_ms"] - row["policy_2step_ms"]) / 8)
+    assert slots["max_abs_diff_vs_first"] < 1e-5
+    with pytest.raises(SystemExit):
+        latency.main(["--action-kv", "ring"])
+
+
 def test_small_instruction_is_compact():
     """The 20-token instruction of the wan2.1-1.3b and small presets: 22 context rows, or 513 padded."""
     from forewam_jax import get_config

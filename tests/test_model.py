@@ -1,6 +1,7 @@
 """Model core: parameter counts, Future-KV cache equivalence, attention routing, RoPE, flow schedule."""
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -303,3 +304,43 @@ def test_execution_options_do_not_change_results(tiny):
         cfg.replace(attention="flash")
     with pytest.raises(ValueError, match="layer_unroll"):
         cfg.replace(layer_unroll=0)
+
+
+@pytest.mark.parametrize("routing", ["seed", "base"])
+def test_action_kv_slots_equal_concat(tiny, routing):
+    """action_kv_layout="slots" integrates the same actions as "concat" (the cache's video keys in
+    per-layer buffers with the action rows written in place; under `base` routing only C is kept),
+    its step loop concatenates nothing, and a bad layout is refused by name."""
+    from forewam_jax.model import action_kv_slots, denoise_actions
+
+    cfg, params = tiny
+    cfg = cfg.replace(routing=routing)
+    z, text, proprio, a_t, _ = _inputs(cfg)
+    ctx = build_context(params, text, proprio, cfg)
+    kv, _ = jax.jit(lambda p, z, x: prefill(p, z, x, config=cfg))(params, z, ctx)
+
+    def run(c, steps=3):
+        return jax.jit(lambda p, kv, n: denoise_actions(p, kv, n, config=c, num_steps=steps))(params, kv, a_t)
+
+    slots = cfg.replace(action_kv_layout="slots")
+    np.testing.assert_allclose(run(slots), run(cfg), rtol=1e-5, atol=1e-5)
+    ks, vs = action_kv_slots(kv, cfg.horizon, config=cfg)
+    n_keys = len(token_layout(cfg).action_video_keys)
+    assert len(ks) == cfg.action.num_layers and n_keys == (kv.k.shape[2] if routing == "seed" else cfg.group_sizes["C"])
+    assert ks[0].shape == (a_t.shape[0], n_keys + cfg.horizon) + kv.k.shape[3:]
+    np.testing.assert_array_equal(vs[-1][:, :n_keys], kv.v[-1][:, token_layout(cfg).action_video_keys])
+
+    def concats(jaxpr, inside=False):  # concatenations of the video keys inside the denoising loop
+        n = 0
+        for e in jaxpr.eqns:
+            n += inside and e.primitive.name == "concatenate" and e.invars[0].aval.shape[1:2] == (n_keys,)
+            n += sum(concats(sub, True) for sub in jax.extend.core.jaxprs_in_params(e.params))
+        return n
+
+    def loop_concats(c):
+        j = jax.make_jaxpr(lambda p, kv, n: denoise_actions(p, kv, n, config=c, num_steps=2))(params, kv, a_t)
+        return concats(j.jaxpr)
+
+    assert loop_concats(slots) == 0 < loop_concats(cfg)
+    with pytest.raises(ValueError, match="action_kv_layout"):
+        cfg.replace(action_kv_layout="ring")
