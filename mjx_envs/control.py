@@ -78,8 +78,8 @@ class OSCConfig:
     substep_unroll: int = 1
     # Where each substep's fresh robot kinematics come from (REFRESH_MODES; OSCController's
     # docstring). Speed only: the modes agree to float32 rounding (tests/test_control.py). 'robot'
-    # leaves one MJX-warp call a substep instead of three; it stays opt-in until it is measured on
-    # a GPU (bench/step_profile.py --refresh robot kinematics; bench/NOTES.md section 8).
+    # leaves one MJX-warp call a substep instead of three, but on an H100 that made libero_10's step
+    # only 1.6-2% faster and its compilation 5 s longer, so it stays opt-in (bench/NOTES.md section 11).
     refresh: str = "kinematics"
 
     @property
