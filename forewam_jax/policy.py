@@ -137,16 +137,17 @@ class CheckpointPolicy:
     ``num_steps=None``: the checkpoint's meta ``flash.num_steps`` for a Flash (distilled) checkpoint
     (``python train.py --stage flash``), else ``config.num_denoise_steps`` (10).
 
-    ``dtype``, ``attention``, ``layer_unroll`` (None: the checkpoint's) run the same weights another
-    way: ``dtype`` is the compute dtype of matmuls and attention ("bfloat16" for speed on a GPU; the
-    actions then differ by bf16 rounding), ``attention`` and ``layer_unroll`` are execution-only
+    ``dtype``, ``attention``, ``layer_unroll``, ``action_kv_layout`` (None: the checkpoint's) run the
+    same weights another way: ``dtype`` is the compute dtype of matmuls and attention ("bfloat16" for
+    speed on a GPU; the actions then differ by bf16 rounding), the others are execution-only
     (config.EXECUTION_FIELDS; bench/NOTES.md has their speed). A set override shows in ``name``.
     """
 
     multi_task = True  # reads observations and per-world instructions only: worlds may mix tasks
 
     def __init__(self, ckpt_dir: str, num_steps: int | None = None, text_cache: str | None = None, *,
-                 dtype: str | None = None, attention: str | None = None, layer_unroll: int | None = None):
+                 dtype: str | None = None, attention: str | None = None, layer_unroll: int | None = None,
+                 action_kv_layout: str | None = None):
         import os
         import sys
 
@@ -158,8 +159,8 @@ class CheckpointPolicy:
         if restored is None:
             raise ValueError(f"{ckpt_dir!r} holds no finished checkpoint")
         state, meta = restored
-        overrides = {k: v for k, v in (("dtype", dtype), ("attention", attention), ("layer_unroll", layer_unroll))
-                     if v is not None}
+        overrides = {k: v for k, v in (("dtype", dtype), ("attention", attention), ("layer_unroll", layer_unroll),
+                                       ("action_kv_layout", action_kv_layout)) if v is not None}
         if dtype is not None and dtype not in ("bfloat16", "float32"):
             raise ValueError(f"policy dtype must be bfloat16 or float32, got {dtype!r}")
         self.config = model_config_from_dict(meta["model_config"]).replace(**overrides)
@@ -216,5 +217,5 @@ class CheckpointPolicy:
 def load_checkpoint_policy(ckpt_dir: str, num_steps: int | None = None,
                            text_cache: str | None = None, **execution) -> CheckpointPolicy:
     """``forewam:CKPT`` of evaluate.py (see :class:`CheckpointPolicy`; ``execution``: its dtype,
-    attention and layer_unroll overrides)."""
+    attention, layer_unroll and action_kv_layout overrides)."""
     return CheckpointPolicy(ckpt_dir, num_steps=num_steps, text_cache=text_cache, **execution)

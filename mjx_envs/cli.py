@@ -57,6 +57,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--layer-unroll", type=int, default=None,
                     help="forewam policies: DiT layers per scan iteration (30 unrolls the 1.3B model: faster at "
                          "batch 1, compiles longer; default: the checkpoint's, 1)")
+    ap.add_argument("--action-kv-layout", default=None, choices=E.ACTION_KV_LAYOUTS,
+                    help="forewam policies: how a denoising step joins its keys and values to the cache's "
+                         "(concat: copied each layer and step; slots: written in place; default: the checkpoint's, concat)")
     ap.add_argument("--jobs", type=int, default=1,
                     help="worker processes at once, one task id each, or one per shared scene (overlaps env builds, "
                          "compilation and host work; each loads its own policy)")
@@ -95,7 +98,7 @@ def main(argv=None) -> int:
         plus_suites=tuple(args.plus_suites) if args.plus_suites else None, bundle=args.bundle,
         text_cache=args.text_cache, render=args.render, robot_init=args.robot_init, layout=args.layout,
         progress=not args.no_progress, policy_dtype=args.policy_dtype, attention=args.attention,
-        layer_unroll=args.layer_unroll, jobs=args.jobs, merge_tasks=not args.no_merge_tasks,
+        layer_unroll=args.layer_unroll, action_kv_layout=args.action_kv_layout, jobs=args.jobs, merge_tasks=not args.no_merge_tasks,
         naccdmax_per_world=args.naccdmax_per_world, substep_unroll=args.substep_unroll,
         warp_graph_mode=args.warp_graph_mode, osc_refresh=args.osc_refresh)
     try:

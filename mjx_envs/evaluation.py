@@ -83,6 +83,9 @@ from mjx_envs.env import NUM_WAIT_STEPS, WARP_GRAPH_MODES, EpisodeProtocol, rele
 from mjx_envs.tasks import MAX_STEPS, get_suite, get_task
 from mjx_envs.workers import run_first_alone, write_json_atomic
 
+# forewam_jax.config.ACTION_KV_LAYOUTS, written out: mjx_envs imports without the model (a test checks they agree)
+ACTION_KV_LAYOUTS = ("concat", "slots")
+
 __all__ = ["EvalConfig", "EpisodeSpec", "plan_episodes", "run_evaluation", "make_policy", "summarize",
            "SUITE_CHOICES", "PERTURB_CHOICES"]
 
@@ -122,10 +125,12 @@ class EvalConfig:
     # that needs none (what a vision policy costs, with the zero policy); always: every step; never
     render: str = "auto"
     progress: bool = True
-    # forewam policies only, None = the checkpoint's: compute dtype, attention kernel, DiT layers per scan step
+    # forewam policies only, None = the checkpoint's: compute dtype, attention kernel, DiT layers per scan
+    # step, how a denoising step joins its keys to the cache's (ForeWAMConfig.action_kv_layout)
     policy_dtype: str | None = None
     attention: str | None = None
     layer_unroll: int | None = None
+    action_kv_layout: str | None = None
     # CCD slots per world (mjx_envs/env.py; None: as many as contacts). The convex narrowphase's scratch
     # buffers scale with it: batches of ~2,000 worlds and more need fewer (96-128) to fit a GPU
     naccdmax_per_world: int | None = None
@@ -148,7 +153,8 @@ class EvalConfig:
     def policy_execution(self) -> dict:
         """The set forewam execution overrides, as CheckpointPolicy's keyword arguments."""
         return {k: v for k, v in (("dtype", self.policy_dtype), ("attention", self.attention),
-                                  ("layer_unroll", self.layer_unroll)) if v is not None}
+                                  ("layer_unroll", self.layer_unroll), ("action_kv_layout", self.action_kv_layout))
+                if v is not None}
 
     def validate(self) -> None:
         if self.suite not in SUITE_CHOICES:
@@ -192,8 +198,12 @@ class EvalConfig:
             raise ValueError(f"--attention must be auto, xla or cudnn, got {self.attention!r}")
         if self.layer_unroll is not None and self.layer_unroll < 1:
             raise ValueError(f"--layer-unroll must be >= 1, got {self.layer_unroll}")
+        if self.action_kv_layout not in (None,) + ACTION_KV_LAYOUTS:
+            raise ValueError(f"--action-kv-layout must be one of {', '.join(ACTION_KV_LAYOUTS)}, "
+                             f"got {self.action_kv_layout!r}")
         if self.policy_execution() and not self.policy.startswith("forewam:"):
-            flags = ", ".join("--" + k.replace("_", "-") for k in ("policy_dtype", "attention", "layer_unroll")
+            flags = ", ".join("--" + k.replace("_", "-") for k in ("policy_dtype", "attention", "layer_unroll",
+                                                                   "action_kv_layout")
                               if getattr(self, k) is not None)
             raise ValueError(f"{flags} apply to forewam:CKPT policies only, not --policy {self.policy}")
         if self.plus_suites is not None:

@@ -88,6 +88,8 @@ def test_evaluate_layout_axis_adds_objects(tmp_path, capsys):
     (["--warp-graph-mode", "CUDA"], "--warp-graph-mode must be one of WARP, NONE"),
     (["--render", "sometimes"], "invalid choice"),
     (["--osc-refresh", "joints"], "invalid choice"),
+    (["--action-kv-layout", "slots"], "--action-kv-layout apply to forewam:CKPT policies only"),
+    (["--action-kv-layout", "ring"], "invalid choice"),
     (["--policy", "forewam:/nonexistent", "--layer-unroll", "0"], "--layer-unroll must be >= 1"),
 ])
 def test_bad_flags(tmp_path, capsys, flags, msg):
@@ -191,6 +193,15 @@ def test_evaluate_forewam_checkpoint(tmp_path, capsys):
     assert main(args + ["--policy", f"forewam:{ck}:2", "--replan-steps", "2", "--layer-unroll", "2",
                         "--out", str(out2)]) == 0
     assert json.loads((out2 / "results.json").read_text())["run"]["policy"] == res["run"]["policy"] + ":layer_unroll=2"
+    out3 = tmp_path / "ev_slots"
+    assert main(args + ["--policy", f"forewam:{ck}:2", "--replan-steps", "2", "--action-kv-layout", "slots",
+                        "--out", str(out3)]) == 0
+    res3 = json.loads((out3 / "results.json").read_text())
+    from forewam_jax.config import ACTION_KV_LAYOUTS
+
+    assert E.ACTION_KV_LAYOUTS == ACTION_KV_LAYOUTS  # the flag offers the model's layouts
+    assert res3["run"]["policy"] == res["run"]["policy"] + ":action_kv_layout=slots"
+    assert [e["success"] for e in res3["episodes"]] == [e["success"] for e in res["episodes"]]
     assert len(res["episodes"]) == 3 and all(e["steps"] == 3 for e in res["episodes"])
     assert "fallback encoder" in capsys.readouterr().err
     assert main(["--policy", f"forewam:{tmp_path / 'nothing'}", "--out", str(tmp_path / "e2"), "--no-progress"]) == 2

@@ -155,8 +155,13 @@ def test_checkpoint_policy_execution_overrides(tmp_path):
     np.testing.assert_allclose(a_bf16, a, atol=0.05 * float(np.abs(a).max()) + 1e-3)
     with pytest.raises(ValueError, match="bfloat16 or float32"):
         CheckpointPolicy(ck, dtype="float16")
+    slots = CheckpointPolicy(ck, num_steps=2, action_kv_layout="slots")
+    assert slots.name == base.name + ":action_kv_layout=slots"
+    np.testing.assert_allclose(slots(obs, ctx), a, atol=1e-5)
     with pytest.raises(ValueError, match="layer_unroll"):
         CheckpointPolicy(ck, layer_unroll=0)
+    with pytest.raises(ValueError, match="action_kv_layout"):
+        CheckpointPolicy(ck, action_kv_layout="ring")
 
 
 def test_batch_contexts_keep_one_shape_and_the_actions(setup):
