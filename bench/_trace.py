@@ -8,6 +8,7 @@ import glob
 import gzip
 import json
 import os
+import re
 import time
 from pathlib import Path
 
@@ -30,7 +31,11 @@ def summarize_trace(events: list[dict], steps: int, top: int = 30) -> dict:
     """Chrome/perfetto trace events (``ph`` "X" with ``pid``, ``tid``, ``ts``, ``dur`` in us; "M"
     metadata naming processes and threads) over ``steps`` control steps -> per stream (process /
     thread) the ms busy per step and op count per step, and the ``top`` heaviest op names overall
-    (ms per step, count per step, the stream they ran on)."""
+    (ms per step, count per step, the stream they ran on). On the device streams alone (``/device:``)
+    as well: ``device_ops``, the ``top`` heaviest kernels with their time a launch and the ``args``
+    of one launch (XLA records sizes there), and ``device_families``, kernels grouped by name without
+    its numeric suffix (``loop_add_fusion_3`` and ``_7`` are one family), which shows how much of a
+    step is many small kernels of a kind."""
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
     pname, tname = {}, {}
@@ -40,6 +45,7 @@ def summarize_trace(events: list[dict], steps: int, top: int = 30) -> dict:
             (pname if e["name"] == "process_name" else tname)[key] = e.get("args", {}).get("name", "")
     per_stream = collections.defaultdict(list)
     per_op = collections.defaultdict(lambda: [0.0, 0, ""])
+    dev_op = collections.defaultdict(lambda: [0.0, 0, None])  # name -> [us, launches, args of one]
     for e in events:
         if e.get("ph") != "X" or "dur" not in e:
             continue
@@ -50,6 +56,12 @@ def summarize_trace(events: list[dict], steps: int, top: int = 30) -> dict:
         op[0] += dur
         op[1] += 1
         op[2] = stream
+        if stream.startswith("/device:"):
+            d = dev_op[e.get("name", "?")]
+            d[0] += dur
+            d[1] += 1
+            if d[2] is None:
+                d[2] = {k: str(v)[:200] for k, v in (e.get("args") or {}).items()}
     streams = sorted(({"stream": k, "busy_ms_per_step": busy_ms(v) / 1e3 / steps, "ops_per_step": len(v) / steps,
                        "span_ms_per_step": (max(b for _, b in v) - min(a for a, _ in v)) / 1e3 / steps}
                       for k, v in per_stream.items()), key=lambda r: -r["busy_ms_per_step"])
@@ -58,7 +70,20 @@ def summarize_trace(events: list[dict], steps: int, top: int = 30) -> dict:
     # Warp graph captures on the host (MJX-warp's WARP mode captures anew when a call's buffer
     # addresses are new): each one runs its kernels eagerly from Python, the step's host cost
     captures = sum(1 for e in events if e.get("ph") == "X" and "capture_begin" in e.get("name", ""))
-    return {"streams": streams, "ops": ops[:top], "captures_per_step": captures / steps}
+    device_ops = sorted(({"op": k, "ms_per_step": v[0] / 1e3 / steps, "count_per_step": v[1] / steps,
+                          "us_per_launch": v[0] / v[1], "args": v[2]} for k, v in dev_op.items()),
+                        key=lambda r: -r["ms_per_step"])
+    fam = collections.defaultdict(lambda: [0.0, 0, 0])  # family -> [us, launches, names]
+    for k, v in dev_op.items():
+        f = fam[re.sub(r"[._]?\d+$", "", k) or k]
+        f[0] += v[0]
+        f[1] += v[1]
+        f[2] += 1
+    families = sorted(({"family": k, "ms_per_step": v[0] / 1e3 / steps, "count_per_step": v[1] / steps,
+                        "us_per_launch": v[0] / v[1], "names": v[2]} for k, v in fam.items()),
+                      key=lambda r: -r["ms_per_step"])
+    return {"streams": streams, "ops": ops[:top], "device_ops": device_ops[:top], "device_families": families[:top],
+            "device_launches_per_step": sum(v[1] for v in dev_op.values()) / steps, "captures_per_step": captures / steps}
 
 
 def read_trace(trace_dir: Path, calls: int, top: int = 30) -> dict:
@@ -98,3 +123,8 @@ def print_summary(t: dict, top: int, per: str = "step") -> None:
               f"  {r['ops_per_step']:7.0f} ops a {per}")
     for r in t.get("ops", [])[:top]:
         print(f"  {r['op'][:60]:<60} {r['ms_per_step']:8.3f} ms {r['count_per_step']:6.0f}x  {r['stream'][:30]}")
+    if t.get("device_families"):
+        print(f"  device: {t['device_launches_per_step']:.0f} launches a {per}; by kernel family:")
+        for r in t["device_families"][:top]:
+            print(f"  {r['family'][:60]:<60} {r['ms_per_step']:8.3f} ms {r['count_per_step']:6.0f}x "
+                  f"{r['us_per_launch']:7.1f} us a launch  ({r['names']} names)")

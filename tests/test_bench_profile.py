@@ -63,6 +63,26 @@ def test_trace_summary_per_stream_and_op():
         sp.summarize_trace(ev, steps=0)
 
 
+def test_trace_summary_device_kernels_and_families():
+    """The device streams alone: kernels by time with one launch's args, and families of kernel names
+    that differ only by their number; host ops are not in them."""
+    ev = [{"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/device:GPU:0"}},
+          {"ph": "X", "pid": 1, "tid": 7, "name": "loop_add_fusion_1", "ts": 0, "dur": 3},
+          {"ph": "X", "pid": 1, "tid": 7, "name": "loop_add_fusion_12", "ts": 5, "dur": 5},
+          {"ph": "X", "pid": 1, "tid": 7, "name": "loop_add_fusion_12", "ts": 20, "dur": 4},
+          {"ph": "X", "pid": 1, "tid": 7, "name": "memcpy128", "ts": 30, "dur": 8, "args": {"bytes": 3670016}},
+          {"ph": "X", "pid": 2, "tid": 1, "name": "host_op_3", "ts": 0, "dur": 100}]
+    t = sp.summarize_trace(ev, steps=1)
+    assert [o["op"] for o in t["device_ops"]] == ["loop_add_fusion_12", "memcpy128", "loop_add_fusion_1"]
+    memcpy = t["device_ops"][1]
+    assert memcpy["us_per_launch"] == 8 and memcpy["args"] == {"bytes": "3670016"}
+    fams = {f["family"]: f for f in t["device_families"]}
+    assert set(fams) == {"loop_add_fusion", "memcpy"}
+    assert fams["loop_add_fusion"]["names"] == 2 and fams["loop_add_fusion"]["count_per_step"] == 3
+    assert fams["loop_add_fusion"]["us_per_launch"] == pytest.approx(4.0)
+    assert t["device_launches_per_step"] == 4
+
+
 def test_env_refuses_an_unknown_graph_mode():
     with pytest.raises(ValueError, match="warp_graph_mode must be one of WARP, NONE"):
         mjx_envs.make("libero_goal", 0, num_worlds=1, render=False, warp_graph_mode="CUDA")
