@@ -319,6 +319,13 @@ def _action_block(bp, y, e0, keys_values, ck, cv, ctx_bias, angles, seg, config)
     return block_post(bp, y, out, mod, seg, ck, cv, heads, eps, dtype, config.attention, ctx_bias), extra
 
 
+def _action_video_keys(config: ForeWAMConfig, s_video: int) -> np.ndarray | None:
+    """Indices of the S_video cached tokens the action queries read, or None for all of them
+    (e.g. `base` routing reads C only)."""
+    keys_idx = token_layout(config).action_video_keys
+    return None if len(keys_idx) == s_video else keys_idx
+
+
 def _action_inputs(params, a_t, sigma, config):
     lay = token_layout(config)
     y, temb, e0, _ = _embed_actions(params, a_t, sigma, None, config)
@@ -335,12 +342,11 @@ def denoise_step(params: dict, kv: KVCache, a_t: jax.Array, sigma, *, config: Fo
     """
     dtype = _dtype(config)
     y, temb, e0, angles, seg = _action_inputs(params, a_t, sigma, config)
-    keys_idx = token_layout(config).action_video_keys
-    full = len(keys_idx) == kv.k.shape[2]
+    keys_idx = _action_video_keys(config, kv.k.shape[2])
 
     def layer(y, xs):
         bp, vk, vv, ck, cv = xs
-        if not full:  # e.g. `base` routing: actions read C only
+        if keys_idx is not None:
             vk, vv = vk[:, keys_idx], vv[:, keys_idx]
         concat = lambda k, v: (jnp.concatenate([vk.astype(dtype), k], 1), jnp.concatenate([vv.astype(dtype), v], 1),
                                None)
@@ -358,11 +364,10 @@ def action_kv_slots(kv: KVCache, horizon: int, *, config: ForeWAMConfig) -> tupl
     each, the video keys the actions read (all of S_video, or C under `base` routing) in the compute
     dtype, then `horizon` rows that every step overwrites with its own action keys and values."""
     dtype = _dtype(config)
-    keys_idx = token_layout(config).action_video_keys
-    full = len(keys_idx) == kv.k.shape[2]
+    keys_idx = _action_video_keys(config, kv.k.shape[2])
 
     def slots(x):  # x [L, B, S_video, H, Dh]
-        x = x if full else x[:, :, keys_idx]
+        x = x if keys_idx is None else x[:, :, keys_idx]
         pad = jnp.zeros(x.shape[1:2] + (horizon,) + x.shape[3:], dtype)
         return tuple(jnp.concatenate([x[l].astype(dtype), pad], 1) for l in range(x.shape[0]))
 
